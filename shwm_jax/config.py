@@ -1,0 +1,271 @@
+"""Configuration: every hyperparameter of the paper's Table 2 and §3.3.2, the budgets
+of Algorithm 1 and the variant switches of DESIGN §4, in one frozen dataclass.
+
+``Config`` is a ``flax.struct`` dataclass, i.e. a pytree:
+
+* fields declared with ``static(...)`` change shapes or Python control flow (network
+  sizes, budgets, the variant, the env preset).  They live in the tree *definition*,
+  so two configs that differ in them compile separately;
+* every other field is a float leaf.  A sweep over, say, ``policy_lr`` or ``eta``
+  passes configs that differ only in leaves, so ``jax.jit(train)`` compiles once and
+  the points can be stacked and ``vmap``ped.
+
+Inside jitted code always read numeric hyperparameters from the config argument (do
+not close over Python floats) so they stay traced.
+
+Presets: ``paper`` (Algorithm 1 as written), ``full`` (more envs and updates),
+``smoke`` (seconds, for tests).  ``Config.validate()`` rejects out-of-range values
+with a message naming the field, the value and the allowed range.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+from flax import struct
+
+VARIANTS = (
+    "shwm-nm",
+    "no-map",
+    "no-uncertainty-propagation",
+    "no-ensemble",
+    "no-bonus",
+    "deterministic-latent",
+)
+REFERENCE_POLICIES = ("random", "oracle")
+MAP_WRITE_UNCERTAINTY = ("local", "total")
+PRESETS = ("paper", "full", "smoke")
+
+
+def static(default: Any):
+    return struct.field(pytree_node=False, default=default)
+
+
+@struct.dataclass
+class Config:
+    # ---------------------------------------------------------------- run / env
+    env_id: str = static("GridNav-Paper-8x8")
+    variant: str = static("shwm-nm")
+    preset: str = static("paper")
+
+    # ------------------------------------------- phase 1: data collection (Alg. 1)
+    collect_episodes: int = static(500)  # N random-policy episodes
+    train_frac: float = static(0.70)  # split by episode 70/15/15
+    val_frac: float = static(0.15)
+
+    # -------------------------------------------- phase 2: world-model pre-training
+    wm_epochs: int = static(50)
+    wm_batch_size: int = static(32)
+    det_dim: int = static(16)  # d_t (Eq. 8)
+    sto_dim: int = static(16)  # s_t (Eq. 9)
+    ensemble_size: int = static(5)  # M (Eq. 12)
+    wm_lr: float = 3e-4
+    kl_weight: float = 0.01  # beta_KL (Eq. 28)
+    logvar_min: float = -10.0  # clip of log sigma^2 (DESIGN §3)
+    logvar_max: float = 5.0
+
+    # ------------------------------------------------------ neural map (Eq. 16-23)
+    map_size: int = static(0)  # 0 -> 2N+1 (17 for the 8x8 env), start-relative frame
+    feature_dim: int = static(64)
+    map_write_uncertainty: str = static("local")  # "local" (default) | "total" (literal Eq. 18)
+    map_alpha: float = 0.5  # Eq. 17
+    map_beta: float = 0.3  # Eq. 18
+    map_gamma: float = 2.0  # Eq. 20 uncertainty penalty
+    map_smooth_weight: float = 0.001  # lambda_map (Eq. 23, 28)
+    u_enc_scale: float = 0.1  # Eq. 15: U_enc / 10
+    u_dyn_scale: float = 0.1  # Eq. 15: U_dyn / 10
+
+    # -------------------------------------------------------- phase 3: PPO (Eq. 24-27)
+    num_envs: int = static(1)
+    rollout_steps: int = static(50)  # steps per env per update (one episode at the paper's budget)
+    num_updates: int = static(100)  # Alg. 1: 100 episodes, one update each
+    ppo_epochs: int = static(4)
+    num_minibatches: int = static(1)  # minibatches split environments, not time
+    updates_per_chunk: int = static(10)  # phase 3 runs as compiled chunks of updates
+    policy_lr: float = 1e-4
+    discount: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    vf_coef: float = 0.5
+    ent_coef: float = 0.01
+    max_grad_norm: float = 0.5
+    eta: float = 0.01  # uncertainty bonus (Eq. 27)
+    eps_max: float = 0.3  # Eq. 25
+    eps_min: float = 0.01
+    eps_decay: float = 0.995
+    joint_training: bool = static(False)  # continue Eq. 28 on rollout data in phase 3
+
+    # ---------------------------------------------------------------- evaluation
+    eval_episodes: int = static(1000)
+
+    # ------------------------------------------------------------ derived switches
+    @property
+    def use_map(self) -> bool:
+        """``no-map``: c = 0 and U_map = 0 (DESIGN §4)."""
+        return self.variant != "no-map"
+
+    @property
+    def propagate_uncertainty(self) -> bool:
+        """``no-uncertainty-propagation``: U_total only feeds the bonus; gamma = 0."""
+        return self.variant != "no-uncertainty-propagation"
+
+    @property
+    def stochastic_latent(self) -> bool:
+        """``deterministic-latent``: s = mu, no KL, U_enc = 0."""
+        return self.variant != "deterministic-latent"
+
+    @property
+    def latent_dim(self) -> int:
+        return self.det_dim + self.sto_dim
+
+    def resolved_map_size(self, grid_size: int) -> int:
+        return self.map_size if self.map_size > 0 else 2 * grid_size + 1
+
+    # ------------------------------------------------------------------ methods
+    def replace(self, **updates) -> Config:  # noqa: D401 (flax provides this; typed here)
+        return dataclasses.replace(self, **updates)
+
+    def for_variant(self, variant: str) -> Config:
+        """The config with ``variant`` set and the numbers it implies (DESIGN §4)."""
+        cfg = self.replace(variant=variant)
+        if variant == "no-ensemble":
+            cfg = cfg.replace(ensemble_size=1)
+        elif variant == "no-bonus":
+            cfg = cfg.replace(eta=0.0)
+        elif variant == "no-uncertainty-propagation":
+            cfg = cfg.replace(map_gamma=0.0)
+        return cfg
+
+    def to_dict(self) -> dict[str, Any]:
+        out = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            try:
+                v = v.item()  # a 0-d array leaf
+            except AttributeError:
+                pass
+            out[f.name] = v
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Config:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown Config field(s) {sorted(unknown)}; allowed: {', '.join(sorted(names))}")
+        return cls(**d)
+
+    def validate(self, grid_size: int | None = None) -> Config:
+        """Raise ``ValueError`` naming the field, its value and the allowed range."""
+        import envs  # local import: envs does not depend on shwm_jax
+
+        def bad(name, allowed):
+            raise ValueError(f"Config.{name}={getattr(self, name)!r} is invalid; allowed: {allowed}")
+
+        if self.env_id not in envs.PRESETS:
+            bad("env_id", ", ".join(envs.PRESETS))
+        if self.variant not in VARIANTS:
+            bad("variant", ", ".join(VARIANTS))
+        if self.preset not in PRESETS and self.preset != "custom":
+            bad("preset", ", ".join(PRESETS) + ", custom")
+        if self.map_write_uncertainty not in MAP_WRITE_UNCERTAINTY:
+            bad("map_write_uncertainty", ", ".join(MAP_WRITE_UNCERTAINTY))
+        positive_ints = (
+            "collect_episodes wm_epochs wm_batch_size det_dim sto_dim ensemble_size feature_dim "
+            "num_envs rollout_steps num_updates ppo_epochs num_minibatches updates_per_chunk eval_episodes"
+        ).split()
+        for name in positive_ints:
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                bad(name, "an integer >= 1")
+        if not isinstance(self.map_size, int) or self.map_size < 0:
+            bad("map_size", "0 (= 2N+1) or an integer >= 2N+1")
+        for name in ("train_frac", "val_frac"):
+            if not (0.0 < getattr(self, name) < 1.0):
+                bad(name, "(0, 1)")
+        if self.train_frac + self.val_frac >= 1.0:
+            bad("val_frac", f"(0, {1.0 - self.train_frac:g}) so that the test split is non-empty")
+        for name in ("wm_lr", "policy_lr"):
+            v = _num(getattr(self, name))
+            if not (v > 0 and math.isfinite(v)):
+                bad(name, "a finite number > 0")
+        for name in ("kl_weight", "map_smooth_weight", "u_enc_scale", "u_dyn_scale", "vf_coef", "ent_coef",
+                     "eta", "map_gamma"):
+            v = _num(getattr(self, name))
+            if not (v >= 0 and math.isfinite(v)):
+                bad(name, "a finite number >= 0")
+        if not _num(self.max_grad_norm) > 0:
+            bad("max_grad_norm", "a number > 0")
+        for name in ("map_alpha", "map_beta", "discount", "gae_lambda", "eps_max", "eps_min", "eps_decay"):
+            if not (0.0 <= _num(getattr(self, name)) <= 1.0):
+                bad(name, "[0, 1]")
+        if not (0.0 < _num(self.clip_eps) < 1.0):
+            bad("clip_eps", "(0, 1)")
+        if _num(self.eps_min) > _num(self.eps_max):
+            raise ValueError(
+                f"Config.eps_min={_num(self.eps_min)!r} is larger than Config.eps_max={_num(self.eps_max)!r}; "
+                "allowed: eps_min <= eps_max"
+            )
+        if _num(self.logvar_min) >= _num(self.logvar_max):
+            bad("logvar_min", f"< logvar_max={_num(self.logvar_max)!r}")
+        if self.num_envs % self.num_minibatches != 0:
+            bad("num_minibatches", f"a divisor of num_envs={self.num_envs}")
+        if self.variant == "no-ensemble" and self.ensemble_size != 1:
+            bad("ensemble_size", "1 for variant 'no-ensemble' (use Config.for_variant)")
+        if grid_size is None:
+            grid_size = envs.PRESETS[self.env_id].size
+        need = 2 * grid_size - 1  # any offset pos - start in [-(N-3), N-3] must fit; 2N+1 by default
+        if self.map_size and self.map_size < need:
+            bad("map_size", f"0 (= 2N+1 = {2 * grid_size + 1}) or an integer >= {need} for a {grid_size}x{grid_size} grid")
+        # The batch must fit the training split (each episode has at least one transition).
+        n_train = int(self.collect_episodes * self.train_frac)
+        if n_train < 1:
+            bad("collect_episodes", f"large enough that train_frac={self.train_frac} of it is >= 1 episode")
+        max_len = envs.PRESETS[self.env_id].max_steps
+        if self.wm_batch_size > n_train * max_len:
+            bad("wm_batch_size", f"<= the training split's capacity ({n_train * max_len} transitions)")
+        return self
+
+
+def _num(v) -> float:
+    try:
+        return float(v)
+    except TypeError:  # array leaf
+        return float(v.item())
+
+
+def get_preset(name: str, **overrides) -> Config:
+    """``paper`` (Algorithm 1 as written), ``full`` or ``smoke``, with field overrides."""
+    if name == "paper":
+        cfg = Config(preset="paper")
+    elif name == "full":
+        cfg = Config(
+            preset="full",
+            collect_episodes=500,
+            wm_epochs=20,
+            wm_batch_size=256,
+            num_envs=64,
+            rollout_steps=50,
+            num_updates=200,
+            num_minibatches=4,
+            updates_per_chunk=20,
+            policy_lr=3e-4,
+        )
+    elif name == "smoke":
+        cfg = Config(
+            preset="smoke",
+            collect_episodes=20,
+            wm_epochs=2,
+            wm_batch_size=32,
+            num_envs=4,
+            rollout_steps=16,
+            num_updates=4,
+            num_minibatches=2,
+            updates_per_chunk=2,
+            eval_episodes=32,
+        )
+    else:
+        raise ValueError(f"unknown preset {name!r}; allowed: {', '.join(PRESETS)}")
+    return cfg.replace(**overrides) if overrides else cfg
