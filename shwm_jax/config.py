@@ -95,7 +95,6 @@ class Config:
     eps_max: float = 0.3  # Eq. 25
     eps_min: float = 0.01
     eps_decay: float = 0.995
-    joint_training: bool = static(False)  # continue Eq. 28 on rollout data in phase 3
 
     # ---------------------------------------------------------------- evaluation
     eval_episodes: int = static(1000)

@@ -1,0 +1,180 @@
+"""The SHWM-NM agent's per-step computation (DESIGN §3, paper §3.2.2-3.2.3).
+
+Per step, in this order:
+
+1. encode o_t -> z_t = [d_t; s_t] and U_enc (Eq. 8-11);
+2. U_dyn from the ensemble's prediction of z_t given (z_{t-1}, a_{t-1}) (Eq. 12-14;
+   0 on an episode's first step);
+3. read the neural map with q = MLP_query(z_t) -> context c_t and U_map (Eq. 19-22);
+4. U_total = clip(U_enc/10 + U_dyn/10 + U_map, 0, 1) (Eq. 7, 15);
+5. write f(z_t) at the agent's cell (Eq. 17-18) with the write uncertainty of
+   ``config.map_write_uncertainty`` ("local" = clip(U_enc/10 + U_dyn/10, 0, 1), the
+   default; "total" = U_total as Eq. 18 reads literally);
+6. policy and value on [z_t; c_t; U_total] (Eq. 24), epsilon of Eq. 25.
+
+Steps 1-2 depend only on the (frozen) world model, so the rollout stores z, U_enc and
+U_dyn and the PPO loss *replays* steps 3-6 (``map_step``) from the map state stored at
+the segment start; that is how gradients reach f and MLP_query.
+
+Variants (DESIGN §4, switches on ``Config``):
+
+* ``no-map``: c = 0 and U_map = 0; nothing is written.
+* ``no-uncertainty-propagation``: U_total is computed for the bonus only.  The policy
+  sees 0 in its place, the map write uses u = 0 (a plain neural map), the read's
+  penalty gamma is 0, and epsilon is the un-modulated schedule
+  max(eps_min, eps_max * decay^u).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import distrax
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from shwm_jax import neural_map, uncertainty
+from shwm_jax.config import Config
+
+
+class PolicyNet(nn.Module):
+    """MLP(97 -> 128 -> 128 -> 4) with LayerNorm + ReLU (Eq. 24, §3.3.2)."""
+
+    num_actions: int = 4
+
+    @nn.compact
+    def __call__(self, x):
+        for _ in range(2):
+            x = nn.relu(nn.LayerNorm()(nn.Dense(128)(x)))
+        return nn.Dense(self.num_actions, kernel_init=nn.initializers.orthogonal(0.01))(x)
+
+
+class ValueNet(nn.Module):
+    """MLP(97 -> 128 -> 64 -> 1) (§3.3.2)."""
+
+    @nn.compact
+    def __call__(self, x):
+        x = nn.relu(nn.Dense(128)(x))
+        x = nn.relu(nn.Dense(64)(x))
+        return nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0))(x)[..., 0]
+
+
+class AgentNets(NamedTuple):
+    policy: PolicyNet
+    value: ValueNet
+    proj: nn.Module
+    query: nn.Module
+
+
+def make_nets(config: Config) -> AgentNets:
+    return AgentNets(
+        PolicyNet(), ValueNet(), neural_map.MapProjection(config.feature_dim),
+        neural_map.QueryMLP(feature_dim=config.feature_dim),
+    )
+
+
+def init_agent_params(key: jax.Array, config: Config) -> dict:
+    nets = make_nets(config)
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    x = jnp.zeros((config.latent_dim + config.feature_dim + 1,))
+    z = jnp.zeros((config.latent_dim,))
+    return {
+        "policy": nets.policy.init(k1, x)["params"],
+        "value": nets.value.init(k2, x)["params"],
+        "proj": nets.proj.init(k3, z)["params"],
+        "query": nets.query.init(k4, z)["params"],
+    }
+
+
+class MapStepOut(NamedTuple):
+    logits: jax.Array  # [A]
+    value: jax.Array  # []
+    u_map: jax.Array
+    u_total: jax.Array
+    eps: jax.Array
+    map_norm: jax.Array  # mean feature norm of the map after the write
+
+
+def write_uncertainty(u_enc, u_dyn, u_total, config: Config):
+    if not config.propagate_uncertainty:
+        return jnp.zeros_like(u_total)
+    if config.map_write_uncertainty == "total":
+        return u_total
+    return uncertainty.u_local(u_enc, u_dyn, config)
+
+
+def epsilon(u_total, updates_done, config: Config):
+    """Eq. 25 (DESIGN §3); the un-modulated schedule without uncertainty propagation."""
+    if not config.propagate_uncertainty:
+        return jnp.maximum(config.eps_min, config.eps_max * config.eps_decay ** updates_done)
+    return uncertainty.exploration_epsilon(u_total, updates_done, config)
+
+
+def map_step(
+    params: dict,
+    nets: AgentNets,
+    map_state: neural_map.MapState,
+    cell: jax.Array,
+    z: jax.Array,
+    u_enc: jax.Array,
+    u_dyn: jax.Array,
+    updates_done: jax.Array,
+    config: Config,
+) -> tuple[neural_map.MapState, MapStepOut]:
+    """Steps 3-6 for one agent: read, U_total, write, policy/value heads."""
+    if config.use_map:
+        q = nets.query.apply({"params": params["query"]}, z)
+        gamma = config.map_gamma if config.propagate_uncertainty else 0.0
+        context, u_map, _ = neural_map.read(map_state, q, gamma)
+    else:
+        context = jnp.zeros((config.feature_dim,), z.dtype)
+        u_map = jnp.zeros((), z.dtype)
+    u_tot = uncertainty.u_total(u_enc, u_dyn, u_map, config)
+    if config.use_map:
+        value_feature = nets.proj.apply({"params": params["proj"]}, z)
+        u_write = write_uncertainty(u_enc, u_dyn, u_tot, config)
+        map_state = neural_map.write(map_state, cell, value_feature, u_write, config.map_alpha, config.map_beta)
+    u_in = u_tot if config.propagate_uncertainty else jnp.zeros_like(u_tot)
+    x = jnp.concatenate([z, context, u_in[None]])
+    logits = nets.policy.apply({"params": params["policy"]}, x)
+    value = nets.value.apply({"params": params["value"]}, x)
+    eps = epsilon(u_tot, updates_done, config)
+    map_norm = jnp.mean(jnp.linalg.norm(map_state.features, axis=-1))
+    return map_state, MapStepOut(logits, value, u_map, u_tot, eps, map_norm)
+
+
+def behaviour_log_prob(logits, action, eps):
+    """log[(1 - eps) pi(a) + eps / A]: the epsilon-mixture that actually chose the action."""
+    num_actions = logits.shape[-1]
+    p = jax.nn.softmax(logits)
+    pa = jnp.take_along_axis(p, action[..., None], axis=-1)[..., 0]
+    return jnp.log((1.0 - eps) * pa + eps / num_actions)
+
+
+def mixture_probs(logits, eps):
+    """The full behaviour distribution (1 - eps) pi + eps / A (sums to 1)."""
+    num_actions = logits.shape[-1]
+    return (1.0 - eps)[..., None] * jax.nn.softmax(logits) + (eps / num_actions)[..., None]
+
+
+def sample_action(key, logits, eps):
+    """With probability eps a uniform action, else a ~ pi (Eq. 25)."""
+    k_eps, k_unif, k_pi = jax.random.split(key, 3)
+    a_pi = distrax.Categorical(logits=logits).sample(seed=k_pi)
+    a_unif = jax.random.randint(k_unif, (), 0, logits.shape[-1])
+    return jnp.where(jax.random.uniform(k_eps) < eps, a_unif, a_pi).astype(jnp.int32)
+
+
+def perceive(wm_params, obs, prev_z, prev_action, first, key, config: Config):
+    """Steps 1-2: z_t (sampled when ``key`` is given), U_enc and U_dyn (0 on a first step).
+
+    Depends on the world model only, which is frozen in phase 3.
+    """
+    from shwm_jax import world_model  # late import: world_model imports networks
+
+    latent = world_model.encode(wm_params, obs, config, key)
+    u_enc = world_model.latent_u_enc(latent, config)
+    members = world_model.predict_next(wm_params, prev_z, prev_action, config)
+    u_dyn = jnp.where(first, 0.0, uncertainty.u_dyn(members))
+    return latent.z, u_enc, u_dyn

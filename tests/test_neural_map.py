@@ -1,0 +1,313 @@
+"""Tests for shwm_jax.neural_map (paper Eq. 16–23, DESIGN §3)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from shwm_jax import neural_map as nm
+from shwm_jax.config import Config
+
+
+def _random_state(rng: np.random.Generator, h=5, f=4) -> nm.MapState:
+    return nm.MapState(
+        features=jnp.asarray(rng.normal(size=(h, h, f)), jnp.float32),
+        uncertainty=jnp.asarray(rng.uniform(size=(h, h)), jnp.float32),
+    )
+
+
+def _np_read(features, uncertainty, query, gamma):
+    """NumPy (float64) transcription of Eq. 20–22."""
+    m = np.asarray(features, np.float64)
+    u = np.asarray(uncertainty, np.float64)
+    q = np.asarray(query, np.float64)
+    f = m.shape[-1]
+    logits = (np.einsum("ijf,f->ij", m, q) - gamma * u) / np.sqrt(f)
+    e = np.exp(logits - logits.max())
+    attn = e / e.sum()
+    return np.einsum("ij,ijf->f", attn, m), float((attn * u).sum()), attn
+
+
+def _np_smoothness(features):
+    """NumPy transcription of Eq. 23 with explicit loops (N = H*W, existing pairs only)."""
+    m = np.asarray(features, np.float64)
+    h, w, _ = m.shape
+    total = 0.0
+    for i in range(h):
+        for j in range(w):
+            if i + 1 < h:
+                total += np.sum((m[i, j] - m[i + 1, j]) ** 2)
+            if j + 1 < w:
+                total += np.sum((m[i, j] - m[i, j + 1]) ** 2)
+    return total / (h * w)
+
+
+def _random_walk(rng, steps, map_size):
+    c = np.array([map_size // 2, map_size // 2])
+    moves = np.array([[-1, 0], [1, 0], [0, -1], [0, 1]])
+    cells = []
+    for _ in range(steps):
+        c = np.clip(c + moves[rng.integers(4)], 0, map_size - 1)
+        cells.append(c.copy())
+    return np.asarray(cells, np.int32)
+
+
+# ------------------------------------------------------------------- init / cell_index
+
+
+def test_init_shapes_and_values():
+    s = nm.init(17, 64)
+    assert s.features.shape == (17, 17, 64) and s.features.dtype == jnp.float32
+    assert s.uncertainty.shape == (17, 17) and s.uncertainty.dtype == jnp.float32
+    assert float(jnp.abs(s.features).max()) == 0.0
+    assert float(s.uncertainty.min()) == 1.0 == float(s.uncertainty.max())
+    assert s.map_size == 17 and s.feature_dim == 64
+
+
+def test_cell_index_start_relative_frame():
+    map_size = Config().resolved_map_size(8)
+    assert map_size == 17
+    start = jnp.array([3, 5])
+    np.testing.assert_array_equal(nm.cell_index(start, start, map_size), [8, 8])
+    np.testing.assert_array_equal(nm.cell_index(jnp.array([4, 3]), start, map_size), [9, 6])
+    # extreme offsets of the 8x8 env (free cells [1, 6]^2) stay inside the map
+    np.testing.assert_array_equal(nm.cell_index(jnp.array([6, 6]), jnp.array([1, 1]), map_size), [13, 13])
+    np.testing.assert_array_equal(nm.cell_index(jnp.array([1, 1]), jnp.array([6, 6]), map_size), [3, 3])
+    # clipped, never wrapped
+    np.testing.assert_array_equal(nm.cell_index(jnp.array([0, 30]), jnp.array([20, 0]), 5), [0, 4])
+    idx = jax.jit(jax.vmap(nm.cell_index, in_axes=(0, 0, None)), static_argnums=2)(
+        jnp.array([[1, 1], [2, 3]]), jnp.array([[1, 1], [1, 1]]), 17
+    )
+    assert idx.dtype == jnp.int32
+    np.testing.assert_array_equal(idx, [[8, 8], [9, 10]])
+
+
+# ------------------------------------------------------------------------------ write
+
+
+def test_write_hand_computed_one_cell():
+    rng = np.random.default_rng(0)
+    s = _random_state(rng, h=3, f=2)
+    s = nm.MapState(
+        features=s.features.at[1, 2].set(jnp.array([2.0, -4.0])),
+        uncertainty=s.uncertainty.at[1, 2].set(0.5),
+    )
+    out = jax.jit(nm.write)(s, jnp.array([1, 2]), jnp.array([1.0, 3.0]), 0.2, 0.5, 0.3)
+    # Eq. 17: 0.5*[2, -4] + 0.5*(1-0.2)*[1, 3] = [1.4, -0.8];  Eq. 18: 0.3*0.5 + 0.7*0.2 = 0.29
+    np.testing.assert_allclose(out.features[1, 2], [1.4, -0.8], rtol=1e-6)
+    np.testing.assert_allclose(out.uncertainty[1, 2], 0.29, rtol=1e-6)
+    mask = np.ones((3, 3), bool)
+    mask[1, 2] = False
+    np.testing.assert_array_equal(np.asarray(out.features)[mask], np.asarray(s.features)[mask])
+    np.testing.assert_array_equal(np.asarray(out.uncertainty)[mask], np.asarray(s.uncertainty)[mask])
+    assert out.features.dtype == jnp.float32 and out.uncertainty.dtype == jnp.float32
+
+
+def test_write_with_traced_config_hyperparameters():
+    cfg = Config()
+    s = nm.init(cfg.resolved_map_size(8), cfg.feature_dim)
+
+    @jax.jit
+    def f(cfg, s, v):
+        return nm.write(s, jnp.array([8, 8]), v, 0.0, cfg.map_alpha, cfg.map_beta)
+
+    v = jnp.ones(64)
+    out = f(cfg, s, v)
+    np.testing.assert_allclose(out.features[8, 8], 0.5 * np.ones(64), rtol=1e-6)  # (1 - 0.5) * 1 * 1
+    np.testing.assert_allclose(out.uncertainty[8, 8], 0.3, rtol=1e-6)  # 0.3*1 + 0.7*0
+    out2 = f(cfg.replace(map_alpha=0.9, map_beta=0.8), s, v)  # same compiled function, other leaves
+    np.testing.assert_allclose(out2.features[8, 8], 0.1 * np.ones(64), rtol=1e-5)
+    np.testing.assert_allclose(out2.uncertainty[8, 8], 0.8, rtol=1e-6)
+
+
+# ------------------------------------------------------------------------------- read
+
+
+@pytest.mark.parametrize("gamma", [0.0, 2.0, 7.5])
+def test_read_matches_numpy(gamma):
+    rng = np.random.default_rng(1)
+    s = _random_state(rng, h=17, f=64)
+    q = jnp.asarray(rng.normal(size=64), jnp.float32)
+    ctx, u_map, attn = jax.jit(nm.read)(s, q, gamma)
+    ref_ctx, ref_u, ref_attn = _np_read(s.features, s.uncertainty, q, gamma)
+    assert ctx.shape == (64,) and u_map.shape == () and attn.shape == (17, 17)
+    np.testing.assert_allclose(attn, ref_attn, rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(ctx, ref_ctx, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(u_map, ref_u, rtol=1e-5)
+    np.testing.assert_allclose(float(attn.sum()), 1.0, rtol=1e-5)
+    assert ref_attn.max() > 2.0 / (17 * 17)  # not the trivial uniform case
+
+
+def test_read_initial_map_is_uniform_with_u_map_one():
+    _, u_map, attn = nm.read(nm.init(17, 64), jnp.ones(64), 2.0)
+    np.testing.assert_allclose(attn, np.full((17, 17), 1 / 289), rtol=1e-5)
+    np.testing.assert_allclose(u_map, 1.0, rtol=1e-6)
+
+
+def test_read_prefers_low_uncertainty_as_gamma_grows():
+    rng = np.random.default_rng(2)
+    s = _random_state(rng, h=6, f=8)
+    low = np.zeros((6, 6), bool)
+    low[::2] = True  # half the rows certain
+    s = s.replace(uncertainty=jnp.asarray(np.where(low, 0.1, 0.9), jnp.float32))
+    q = jnp.asarray(rng.normal(size=8), jnp.float32)
+    gammas = [0.0, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0]
+    read_g = jax.jit(jax.vmap(nm.read, in_axes=(None, None, 0)))
+    _, u_maps, attn = read_g(s, q, jnp.asarray(gammas))
+    mass_low = np.asarray(attn)[:, low].sum(axis=1)
+    assert np.all(np.diff(mass_low) > 0), mass_low
+    assert np.all(np.diff(np.asarray(u_maps)) < 0), u_maps
+    assert mass_low[-1] > 0.9 and mass_low[0] < 0.9
+
+
+# ------------------------------------------------------ write-uncertainty fixed point
+
+
+def _walk_scan(mode: str, steps=50, u_local=0.2, seed=3):
+    cfg = Config()
+    map_size, f = cfg.resolved_map_size(8), cfg.feature_dim
+    rng = np.random.default_rng(seed)
+    cells = jnp.asarray(_random_walk(rng, steps, map_size))
+    values = jnp.asarray(rng.normal(size=(steps, f)), jnp.float32)  # fake f(z_t)
+    queries = jnp.asarray(rng.normal(size=(steps, f)), jnp.float32)  # fake MLP_query(z_t)
+
+    def step(state, inp):
+        cell, v, q = inp
+        _, u_map, _ = nm.read(state, q, cfg.map_gamma)
+        u_total = jnp.clip(u_local + u_map, 0.0, 1.0)  # Eq. 15 with U_local = U_enc/10 + U_dyn/10
+        u_write = u_total if mode == "total" else jnp.asarray(u_local, jnp.float32)
+        return nm.write(state, cell, v, u_write, cfg.map_alpha, cfg.map_beta), (u_map, u_total)
+
+    state, (u_maps, u_totals) = jax.jit(lambda s: jax.lax.scan(step, s, (cells, values, queries)))(
+        nm.init(map_size, f)
+    )
+    visited = np.zeros((map_size, map_size), bool)
+    visited[np.asarray(cells)[:, 0], np.asarray(cells)[:, 1]] = True
+    return state, visited, np.asarray(u_maps), np.asarray(u_totals)
+
+
+def test_literal_total_write_is_stuck_at_initial_uncertainty():
+    state, visited, _, u_totals = _walk_scan("total")
+    assert visited.sum() >= 5  # the walk went somewhere
+    np.testing.assert_array_equal(np.asarray(state.uncertainty), 1.0)  # U never leaves 1
+    np.testing.assert_array_equal(np.asarray(state.features), 0.0)  # (1 - U_total) = 0: nothing written
+    np.testing.assert_array_equal(u_totals, 1.0)
+
+
+def test_local_write_lowers_uncertainty_on_visited_cells():
+    state, visited, u_maps, _ = _walk_scan("local")
+    u = np.asarray(state.uncertainty)
+    assert u[visited].max() < u[~visited].min()
+    np.testing.assert_array_equal(u[~visited], 1.0)
+    feats = np.abs(np.asarray(state.features)).sum(-1)
+    assert np.all(feats[visited] > 0) and np.all(feats[~visited] == 0)
+    assert u_maps[-1] < u_maps[0]  # the read sees the learned certainty
+
+
+# ------------------------------------------------------------------------ smoothness
+
+
+def test_smoothness_loss_matches_numpy_and_is_zero_for_constant_map():
+    rng = np.random.default_rng(4)
+    s = _random_state(rng, h=5, f=3)
+    s = s.replace(features=s.features[:, :4])  # non-square, to pin the axes (H=5, W=4)
+    np.testing.assert_allclose(jax.jit(nm.smoothness_loss)(s), _np_smoothness(s.features), rtol=1e-5)
+    const = nm.MapState(features=jnp.full((5, 5, 3), 0.7), uncertainty=jnp.ones((5, 5)))
+    assert float(nm.smoothness_loss(const)) == 0.0
+    # hand-computed: 2x2x1 map [[0, 1], [0, 0]] -> pairs (0,0)-(0,1)=1, (0,1)-(1,1)=1, others 0; N=4
+    tiny = nm.MapState(features=jnp.array([[[0.0], [1.0]], [[0.0], [0.0]]]), uncertainty=jnp.ones((2, 2)))
+    np.testing.assert_allclose(nm.smoothness_loss(tiny), 2.0 / 4.0)
+
+
+# ------------------------------------------------------------------------- gradients
+
+
+def test_gradients_reach_query_and_value_feature():
+    rng = np.random.default_rng(5)
+    s = _random_state(rng, h=7, f=8)
+    q = jnp.asarray(rng.normal(size=8), jnp.float32)
+    w = jnp.asarray(rng.normal(size=8), jnp.float32)
+
+    g_ctx = jax.grad(lambda q: jnp.dot(nm.read(s, q, 2.0)[0], w))(q)
+    g_u = jax.grad(lambda q: nm.read(s, q, 2.0)[1])(q)
+    for g in (g_ctx, g_u):
+        assert np.all(np.isfinite(g)) and float(jnp.abs(g).max()) > 1e-6
+
+    def write_then_read(v):
+        s2 = nm.write(nm.init(7, 8), jnp.array([3, 4]), v, 0.2, 0.5, 0.3)
+        ctx, u_map, _ = nm.read(s2, q, 2.0)
+        return jnp.dot(ctx, w) + u_map
+
+    g_v = jax.grad(write_then_read)(jnp.asarray(rng.normal(size=8), jnp.float32))
+    assert np.all(np.isfinite(g_v)) and float(jnp.abs(g_v).max()) > 1e-6
+
+
+def test_gradients_reach_projection_and_query_params():
+    z = jnp.asarray(np.random.default_rng(6).normal(size=32), jnp.float32)
+    proj, qmlp = nm.MapProjection(64), nm.QueryMLP()
+    p_params = proj.init(jax.random.key(0), z)
+    q_params = qmlp.init(jax.random.key(1), z)
+    assert p_params["params"]["dense"]["kernel"].shape == (32, 64)
+    assert q_params["params"]["hidden"]["kernel"].shape == (32, 64)
+    assert q_params["params"]["out"]["kernel"].shape == (64, 64)
+    assert qmlp.apply(q_params, z).shape == (64,)
+
+    def loss(pp, qp):  # two steps of the recursion: write f(z), then read with MLP_query(z)
+        s = nm.init(17, 64)
+        s = nm.write(s, jnp.array([8, 8]), proj.apply(pp, z), 0.2, 0.5, 0.3)
+        s = nm.write(s, jnp.array([8, 9]), proj.apply(pp, -z), 0.4, 0.5, 0.3)
+        ctx, u_map, _ = nm.read(s, qmlp.apply(qp, z), 2.0)
+        return jnp.sum(ctx**2) + u_map
+
+    gp, gq = jax.jit(jax.grad(loss, argnums=(0, 1)))(p_params, q_params)
+    for g in jax.tree_util.tree_leaves((gp, gq)):
+        assert np.all(np.isfinite(g)) and float(jnp.abs(g).max()) > 0
+
+
+# ------------------------------------------------------------------------------ vmap
+
+
+def test_vmap_over_batch_of_maps_equals_loop():
+    rng = np.random.default_rng(7)
+    b, h, f = 3, 5, 4
+    states = [_random_state(rng, h=h, f=f) for _ in range(b)]
+    batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
+    cells = jnp.array([[0, 0], [2, 3], [4, 4]])
+    values = jnp.asarray(rng.normal(size=(b, f)), jnp.float32)
+    u_w = jnp.array([0.1, 0.5, 0.9])
+    queries = jnp.asarray(rng.normal(size=(b, f)), jnp.float32)
+
+    wb = jax.jit(jax.vmap(nm.write, in_axes=(0, 0, 0, 0, None, None)))(batch, cells, values, u_w, 0.5, 0.3)
+    rb = jax.jit(jax.vmap(nm.read, in_axes=(0, 0, None)))(wb, queries, 2.0)
+    lb = jax.vmap(nm.smoothness_loss)(wb)
+    for k in range(b):
+        wk = nm.write(states[k], cells[k], values[k], u_w[k], 0.5, 0.3)
+        np.testing.assert_allclose(wb.features[k], wk.features, rtol=1e-6)
+        np.testing.assert_allclose(wb.uncertainty[k], wk.uncertainty, rtol=1e-6)
+        for got, want in zip(rb, nm.read(wk, queries[k], 2.0), strict=True):
+            np.testing.assert_allclose(got[k], want, rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(lb[k], nm.smoothness_loss(wk), rtol=1e-5)
+
+
+# ------------------------------------------------------------------------ reset_where
+
+
+def test_reset_where_under_vmap():
+    rng = np.random.default_rng(8)
+    states = [_random_state(rng, h=5, f=4) for _ in range(3)]
+    batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
+    done = jnp.array([True, False, True])
+    out = jax.jit(jax.vmap(lambda s, d: nm.reset_where(s, d, 5, 4)))(batch, done)
+    fresh = nm.init(5, 4)
+    for k in range(3):
+        want = fresh if bool(done[k]) else states[k]
+        np.testing.assert_array_equal(out.features[k], want.features)
+        np.testing.assert_array_equal(out.uncertainty[k], want.uncertainty)
+    single = nm.reset_where(states[1], jnp.bool_(False))
+    np.testing.assert_array_equal(single.features, states[1].features)
+    with pytest.raises(ValueError, match="map_size"):
+        nm.reset_where(states[0], True, 7, 4)
+    with pytest.raises(ValueError, match="feature_dim"):
+        nm.reset_where(states[0], True, 5, 8)
