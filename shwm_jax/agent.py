@@ -97,8 +97,10 @@ class MapStepOut(NamedTuple):
 
 
 def write_uncertainty(u_enc, u_dyn, u_total, config: Config):
+    """The u of Eq. 17-18: "local" = clip(U_enc/10 + U_dyn/10, 0, 1), "total" = U_total, 0 without
+    uncertainty propagation."""
     if not config.propagate_uncertainty:
-        return jnp.zeros_like(u_total)
+        return jnp.zeros_like(u_enc)
     if config.map_write_uncertainty == "total":
         return u_total
     return uncertainty.u_local(u_enc, u_dyn, config)
@@ -178,3 +180,38 @@ def perceive(wm_params, obs, prev_z, prev_action, first, key, config: Config):
     members = world_model.predict_next(wm_params, prev_z, prev_action, config)
     u_dyn = jnp.where(first, 0.0, uncertainty.u_dyn(members))
     return latent.z, u_enc, u_dyn
+
+
+def sequential_writes(config: Config) -> bool:
+    """Whether the map's written values depend on its reads (the literal ``"total"`` Eq. 18)."""
+    return config.use_map and config.propagate_uncertainty and config.map_write_uncertainty == "total"
+
+
+def replay_segment(params: dict, nets: AgentNets, z, u_enc, u_dyn, cells, first, map_size: int,
+                   config: Config):
+    """Steps 3-6 for a whole segment [T] of one agent at once (``neural_map.segment_replay``).
+
+    Same numbers as running ``map_step`` over the segment from a fresh map, for every
+    configuration but the literal ``"total"`` write (``sequential_writes``).  Returns
+    (logits [T, A], values [T], smooth [T]).
+    """
+    if sequential_writes(config):
+        raise ValueError("replay_segment needs map_write_uncertainty='local' (the 'total' write is sequential)")
+    if config.use_map:
+        q = nets.query.apply({"params": params["query"]}, z)
+        gamma = config.map_gamma if config.propagate_uncertainty else 0.0
+        u_write = write_uncertainty(u_enc, u_dyn, None, config)
+        feats = nets.proj.apply({"params": params["proj"]}, z)
+        values = (1.0 - config.map_alpha) * (1.0 - u_write)[:, None] * feats
+        context, u_map, smooth = neural_map.segment_replay(
+            values, u_write, cells, first, q, gamma, config.map_alpha, config.map_beta, map_size
+        )
+    else:
+        context = jnp.zeros(z.shape[:-1] + (config.feature_dim,), z.dtype)
+        u_map = smooth = jnp.zeros(z.shape[:-1], z.dtype)
+    u_tot = uncertainty.u_total(u_enc, u_dyn, u_map, config)
+    u_in = u_tot if config.propagate_uncertainty else jnp.zeros_like(u_tot)
+    x = jnp.concatenate([z, context, u_in[..., None]], axis=-1)
+    logits = nets.policy.apply({"params": params["policy"]}, x)
+    values_out = nets.value.apply({"params": params["value"]}, x)
+    return logits, values_out, smooth

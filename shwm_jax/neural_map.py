@@ -203,3 +203,74 @@ class QueryMLP(nn.Module):
     def __call__(self, z):
         h = nn.relu(nn.Dense(self.hidden_dim, name="hidden")(z))
         return nn.Dense(self.feature_dim, name="out")(h)
+
+
+def segment_replay(values, u_write, cells, first, queries, gamma, alpha, beta, map_size: int):
+    """All reads of one segment at once, in closed form (Eq. 17-23); no per-step map carry.
+
+    Equivalent to running, for t = 0..T-1 from a fresh map (``first[0]`` must be True):
+    ``reset_where(first[t])`` -> ``read(query[t])`` -> ``write(cells[t], values[t], u_write[t])``
+    -> ``smoothness_loss``, when the written values and uncertainties do not depend on the
+    reads (``map_write_uncertainty="local"``; the literal ``"total"`` write needs the
+    sequential scan).  Used by the PPO loss, whose backward pass through the dense 17x17x64
+    map carry costs ~20x more.
+
+    Why it is exact: within an episode the map holds non-zero features / uncertainty < 1
+    only in written cells, so (with ``e`` the episode of a step and ``rank_s`` the number of
+    earlier writes to ``cells[s]`` in it)
+
+    * the cell's value right after write ``s`` is ``R_s = sum_{s'} G[s, s'] v_{s'}`` with
+      ``G[s, s'] = alpha^(rank_s - rank_s')`` over earlier-or-equal writes to the same cell
+      (Eq. 17 unrolled; ``v = (1 - alpha)(1 - u) f(z)`` is passed in as ``values``
+      already multiplied), and likewise ``UR_s = beta^(rank_s+1) + (1-beta) sum G_beta u``
+      (Eq. 18);
+    * the read at ``t`` (before the write at ``t``) sees each visited cell through its
+      latest write ``s < t`` and every never-written cell with feature 0 and uncertainty 1;
+      the latter all share the logit ``-gamma / sqrt(F)`` and enter the softmax as one term
+      weighted by their count (Eq. 20-22);
+    * Eq. 23 over all neighbour pairs equals ``sum_c deg(c) ||M_c||^2 - sum_{c != c'
+      adjacent} M_c . M_c'`` over written cells (unwritten cells are 0), ``deg`` counting the
+      neighbours inside the map.
+
+    Args (one segment of one agent; ``T`` steps): ``values`` [T, F], ``u_write`` [T],
+    ``cells`` int [T, 2], ``first`` bool [T], ``queries`` [T, F].  Returns ``(context [T,
+    F], u_map [T], smooth [T])`` where ``smooth[t]`` is Eq. 23 of the map after write ``t``.
+    """
+    t_len, f = values.shape
+    steps = jnp.arange(t_len)
+    ep = jnp.cumsum(first.astype(jnp.int32))
+    same_cell = jnp.all(cells[:, None, :] == cells[None, :, :], axis=-1)
+    same = same_cell & (ep[:, None] == ep[None, :])  # [s, s']
+    earlier = steps[None, :] < steps[:, None]  # s' < s
+    rank = jnp.sum(same & earlier, axis=1)  # earlier writes to the same cell in the episode
+    chain = same & (steps[None, :] <= steps[:, None])
+    power = jnp.where(chain, rank[:, None] - rank[None, :], 0).astype(values.dtype)
+    r = (jnp.where(chain, alpha**power, 0.0)) @ values  # [T, F] value after write s
+    ur = beta ** (rank + 1).astype(values.dtype) + (1.0 - beta) * (jnp.where(chain, beta**power, 0.0) @ u_write)
+    # next write to the same cell (T if none): s is the latest write of its cell for t in (s, next_s].
+    later = same & (steps[None, :] > steps[:, None])
+    next_s = jnp.min(jnp.where(later, steps[None, :], t_len), axis=1)
+    same_ep = ep[:, None] == ep[None, :]  # [t, s]
+    visible = (steps[None, :] < steps[:, None]) & (steps[:, None] <= next_s[None, :]) & same_ep  # read at t
+    scale = jnp.sqrt(jnp.asarray(f, values.dtype))
+    logits = (jnp.einsum("tf,sf->ts", queries, r, precision=_HIGHEST) - gamma * ur[None, :]) / scale
+    unvisited = map_size * map_size - jnp.sum(visible, axis=1)
+    logit_u = -gamma / scale
+    mx = jax.lax.stop_gradient(jnp.maximum(jnp.max(jnp.where(visible, logits, -jnp.inf), axis=1), logit_u))
+    w = jnp.where(visible, jnp.exp(logits - mx[:, None]), 0.0)
+    w_u = unvisited * jnp.exp(logit_u - mx)
+    z = jnp.sum(w, axis=1) + w_u
+    attn = w / z[:, None]
+    context = jnp.einsum("ts,sf->tf", attn, r, precision=_HIGHEST)
+    u_map = attn @ ur + w_u / z
+    # Eq. 23 after the write at t: the latest writes s <= t < next_s of the episode.
+    held = (steps[None, :] <= steps[:, None]) & (steps[:, None] < next_s[None, :]) & same_ep  # [t, s]
+    i, j = cells[:, 0], cells[:, 1]
+    deg = ((i > 0).astype(values.dtype) + (i < map_size - 1) + (j > 0) + (j < map_size - 1))
+    adj = (jnp.abs(i[:, None] - i[None, :]) + jnp.abs(j[:, None] - j[None, :])) == 1
+    gram = jnp.einsum("sf,uf->su", r, r, precision=_HIGHEST)
+    sq = jnp.diagonal(gram)
+    held_f = held.astype(values.dtype)
+    pair = jnp.einsum("ts,tu->tsu", held_f, held_f) * adj[None].astype(values.dtype)
+    smooth = (held_f @ (deg * sq) - jnp.einsum("tsu,su->t", pair, gram)) / (map_size * map_size)
+    return context, u_map, smooth

@@ -1,16 +1,20 @@
 """Phase 3: uncertainty-driven PPO (paper §3.2.3, Eq. 24-27; DESIGN §3).
 
 * Rollout: a ``lax.scan`` over ``config.rollout_steps`` with the environment vmapped
-  over ``config.num_envs`` (auto-reset; the neural map is reset at every episode start).
+  over ``config.num_envs``.  Each segment starts fresh episodes (env and map reset, as
+  Algorithm 1 resets both per episode); inside it the env auto-resets and the map is
+  reset at every episode start.
 * Advantages: GAE (gamma, lambda) on r_t + eta * U_total_t (Eq. 27).  Termination does
   not bootstrap; truncation at the step limit bootstraps from the value of
   ``info["final_obs"]``; the segment end bootstraps from the next observation.
 * Loss: the clipped objective (Eq. 26) with the ratio of the epsilon-mixture
   probabilities (1 - eps) pi(a) + eps / 4 (the behaviour probability that chose the
   action, eps as stored), value loss, entropy bonus and lambda_map * smoothness
-  (Eq. 23).  The loss *replays* the map recursion over the rollout from the map state
-  stored at the segment start (resetting at episode starts), so gradients reach f and
-  MLP_query, as recurrent PPO does; minibatches split environments, not time.
+  (Eq. 23, averaged over the maps after each write).  The loss *replays* the map
+  recursion over the rollout from the fresh map at the segment start (resetting at
+  episode starts), so gradients reach f and MLP_query, as recurrent PPO does; by default
+  in closed form (``neural_map.segment_replay``, exact and ~20x cheaper to differentiate
+  than a scan over the dense map); minibatches split environments, not time.
 * optax Adam(policy_lr) after global-norm clipping; epochs and minibatches are nested
   scans.  The world model is frozen in phase 3.
 
@@ -29,7 +33,7 @@ import optax
 from flax import struct
 
 import envs
-from shwm_jax import agent, neural_map
+from shwm_jax import agent, neural_map, uncertainty, world_model
 from shwm_jax.config import Config
 
 
@@ -43,6 +47,8 @@ class ActorCarry:
     prev_z: jax.Array
     prev_action: jax.Array
     first: jax.Array  # the current obs is an episode's first
+    u_dyn: jax.Array  # U_dyn of the current obs, from the ensemble's prediction at the previous step
+    final_obs: jax.Array  # the pre-reset observation of the latest step (for bootstrapping)
 
 
 class Transition(NamedTuple):
@@ -92,9 +98,7 @@ def map_size_for(config: Config) -> int:
 def init_actor(key: jax.Array, config: Config, num_envs: int) -> ActorCarry:
     env, env_params = env_and_params(config)
     obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), env_params)
-    m = map_size_for(config)
-    one = neural_map.init(m, config.feature_dim)
-    maps = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_envs, *x.shape)), one)
+    maps = fresh_maps(config, num_envs)
     return ActorCarry(
         env_state=env_state,
         obs=obs,
@@ -102,7 +106,14 @@ def init_actor(key: jax.Array, config: Config, num_envs: int) -> ActorCarry:
         prev_z=jnp.zeros((num_envs, config.latent_dim)),
         prev_action=jnp.zeros((num_envs,), jnp.int32),
         first=jnp.ones((num_envs,), bool),
+        u_dyn=jnp.zeros((num_envs,)),
+        final_obs=obs,
     )
+
+
+def fresh_maps(config: Config, num_envs: int) -> neural_map.MapState:
+    one = neural_map.init(map_size_for(config), config.feature_dim)
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (num_envs, *x.shape)), one)
 
 
 def init_ppo(key: jax.Array, wm_params: dict, config: Config) -> PPOState:
@@ -118,12 +129,22 @@ def init_ppo(key: jax.Array, wm_params: dict, config: Config) -> PPOState:
     )
 
 
-def agent_forward(agent_params, wm_params, c: ActorCarry, key, updates_done, config: Config, greedy: bool = False):
-    """One agent's steps 1-6 (unbatched ``c``)."""
+def agent_forward(agent_params, wm_params, c: ActorCarry, key, updates_done, config: Config,
+                  greedy: bool = False, known_u_dyn: bool = False):
+    """One agent's steps 1-6 (unbatched ``c``).
+
+    With ``known_u_dyn`` the carry's ``u_dyn`` (computed by the rollout right after the
+    previous action, see ``rollout``) is used instead of re-running the ensemble on
+    (prev_z, prev_action): same number, one ensemble pass per step instead of two.
+    """
     nets = agent.make_nets(config)
-    z, u_enc, u_dyn = agent.perceive(
-        wm_params, c.obs, c.prev_z, c.prev_action, c.first, None if greedy else key, config
-    )
+    k = None if greedy else key
+    if known_u_dyn:
+        latent = world_model.encode(wm_params, c.obs, config, k)
+        z, u_enc = latent.z, world_model.latent_u_enc(latent, config)
+        u_dyn = jnp.where(c.first, 0.0, c.u_dyn)
+    else:
+        z, u_enc, u_dyn = agent.perceive(wm_params, c.obs, c.prev_z, c.prev_action, c.first, k, config)
     m = map_size_for(config)
     map_state = neural_map.reset_where(c.map_state, c.first, m, config.feature_dim)
     cell = neural_map.cell_index(c.env_state.agent_pos, c.env_state.start_pos, m)
@@ -134,24 +155,34 @@ def agent_forward(agent_params, wm_params, c: ActorCarry, key, updates_done, con
 def rollout(state: PPOState, config: Config) -> tuple[PPOState, Transition, jax.Array]:
     """Collect ``rollout_steps`` x ``num_envs`` transitions; returns the bootstrap value too."""
     env, env_params = env_and_params(config)
+    mid_truncation = config.rollout_steps > env_params.max_steps
 
     def one_env(c: ActorCarry, key):
         k_z, k_act, k_env, k_final = jax.random.split(key, 4)
         z, u_enc, u_dyn, cell, map_after, out = agent_forward(
-            state.agent_params, state.wm_params, c, k_z, state.updates_done, config
+            state.agent_params, state.wm_params, c, k_z, state.updates_done, config, known_u_dyn=True
         )
         action = agent.sample_action(k_act, out.logits, out.eps)
         blp = agent.behaviour_log_prob(out.logits, action, out.eps)
         obs2, env_state2, reward, term, trunc, info = env.step(k_env, c.env_state, action, env_params)
-        # Value of the pre-reset observation, for bootstrapping a truncated episode.
+        # U_dyn of the next observation (Eq. 14 from (z_t, a_t)), shared by the pre-reset
+        # observation's value below and by the next step when the episode goes on.
+        u_dyn_next = uncertainty.u_dyn(world_model.predict_next(state.wm_params, z, action, config))
+        # Value of the pre-reset observation, for bootstrapping a truncated episode.  When
+        # truncation can only fall on the segment's last step (segments start fresh episodes
+        # and are at most max_steps long) it is the segment's bootstrap value, computed once.
         fc = c.replace(obs=info["final_obs"], map_state=map_after, prev_z=z, prev_action=action,
-                       first=jnp.bool_(False))
-        *_, out_f = agent_forward(state.agent_params, state.wm_params, fc, k_final, state.updates_done, config)
+                       first=jnp.bool_(False), u_dyn=u_dyn_next)
+        if mid_truncation:
+            final_value = agent_forward(state.agent_params, state.wm_params, fc, k_final, state.updates_done,
+                                        config, known_u_dyn=True)[-1].value
+        else:
+            final_value = jnp.zeros_like(out.value)
         done = term | trunc
-        new_c = ActorCarry(env_state2, obs2, map_after, z, action, done)
+        new_c = ActorCarry(env_state2, obs2, map_after, z, action, done, u_dyn_next, info["final_obs"])
         tr = Transition(
             z, u_enc, u_dyn, cell, c.first, action, blp, out.eps, out.value, reward, term, trunc,
-            out_f.value, out.u_map, out.u_total, out.map_norm, info["episode_return"],
+            final_value, out.u_map, out.u_total, out.map_norm, info["episode_return"],
             info["episode_length"], info["optimal_steps"],
         )
         return new_c, tr
@@ -160,11 +191,19 @@ def rollout(state: PPOState, config: Config) -> tuple[PPOState, Transition, jax.
         keys = jax.random.split(key, config.num_envs)
         return jax.vmap(one_env)(carry, keys)
 
-    key, k_roll, k_last = jax.random.split(state.key, 3)
-    actor, traj = jax.lax.scan(step, state.actor, jax.random.split(k_roll, config.rollout_steps))
+    key, k_reset, k_roll, k_last = jax.random.split(state.key, 4)
+    # Every segment starts fresh episodes (Algorithm 1: "reset environment and neural map").
+    actor = init_actor(k_reset, config, config.num_envs)
+    actor, traj = jax.lax.scan(step, actor, jax.random.split(k_roll, config.rollout_steps))
+    # Bootstrap value: of the last step's pre-reset observation (its next observation when the
+    # episode goes on; ignored by GAE after a termination).
+    boot = actor.replace(obs=actor.final_obs, first=jnp.zeros_like(actor.first))
     last = jax.vmap(
-        lambda c, k: agent_forward(state.agent_params, state.wm_params, c, k, state.updates_done, config)[-1].value
-    )(actor, jax.random.split(k_last, config.num_envs))
+        lambda c, k: agent_forward(state.agent_params, state.wm_params, c, k, state.updates_done, config,
+                                   known_u_dyn=True)[-1].value
+    )(boot, jax.random.split(k_last, config.num_envs))
+    if not mid_truncation:
+        traj = traj._replace(final_value=traj.final_value.at[-1].set(last))
     return state.replace(actor=actor, key=key), traj, last
 
 
@@ -192,17 +231,25 @@ def gae(rewards, values, final_values, last_value, terminated, truncated, discou
 
 
 def replay(agent_params, init_map, traj: Transition, updates_done, config: Config):
-    """Re-run steps 3-6 over a segment [T, B] from the stored map at its start."""
+    """Re-run steps 3-6 over a segment [T, B]; returns (logits, values, smoothness) [T, B, ...].
+
+    Segments start fresh episodes (``rollout`` resets env and map), so by default every
+    read is computed at once in closed form (``agent.replay_segment``); the literal
+    ``"total"`` write, whose written values depend on the reads, is replayed step by
+    step with the dense map from ``init_map``.
+    """
     nets = agent.make_nets(config)
     m = map_size_for(config)
+    if not agent.sequential_writes(config):
+        fn = lambda x: agent.replay_segment(agent_params, nets, x.z, x.u_enc, x.u_dyn, x.cell, x.first, m, config)
+        return jax.vmap(fn, in_axes=1, out_axes=1)(traj)
 
     def one(map_state, x):
         map_state = neural_map.reset_where(map_state, x.first, m, config.feature_dim)
         map_state, out = agent.map_step(
             agent_params, nets, map_state, x.cell, x.z, x.u_enc, x.u_dyn, updates_done, config
         )
-        smooth = neural_map.smoothness_loss(map_state) if config.use_map else jnp.zeros(())
-        return map_state, (out.logits, out.value, smooth)
+        return map_state, (out.logits, out.value, neural_map.smoothness_loss(map_state))
 
     def step(maps, x):
         return jax.vmap(one)(maps, x)
@@ -228,8 +275,8 @@ def ppo_loss(agent_params, init_map, traj: Transition, adv, targets, updates_don
 
 def update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
     """One PPO update: rollout, GAE, ``ppo_epochs`` x ``num_minibatches`` gradient steps."""
-    init_map = state.actor.map_state
     state, traj, last_value = rollout(state, config)
+    init_map = fresh_maps(config, config.num_envs)
     rewards = traj.reward + config.eta * traj.u_total
     adv, targets = gae(rewards, traj.value, traj.final_value, last_value, traj.terminated, traj.truncated,
                        config.discount, config.gae_lambda)

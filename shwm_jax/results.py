@@ -142,3 +142,32 @@ def environment_info() -> dict:
         "devices": [str(d) for d in jax.devices()],
         "cpu_count": os.cpu_count(),
     }
+
+
+def validate_metrics(metrics: dict) -> None:
+    """Check a ``metrics.json`` dict against DESIGN §5's schema; raise ``ValueError`` naming the problem."""
+
+    def need(cond, msg):
+        if not cond:
+            raise ValueError(f"metrics.json: {msg}")
+
+    for key, typ in (("config", dict), ("env", str), ("variant", str), ("seeds", list), ("per_seed", list),
+                     ("summary", dict), ("timing", dict)):
+        need(isinstance(metrics.get(key), typ), f"'{key}' must be a {typ.__name__}")
+    need(len(metrics["per_seed"]) == len(metrics["seeds"]), "one per_seed entry per seed")
+    for entry, seed in zip(metrics["per_seed"], metrics["seeds"], strict=True):
+        need(entry.get("seed") == seed, f"per_seed seed {entry.get('seed')} != {seed}")
+        ev = entry.get("eval")
+        need(isinstance(ev, dict), "per_seed[].eval must be a dict")
+        missing = [k for k in EVAL_KEYS if k not in ev]
+        need(not missing, f"per_seed[].eval lacks {missing}")
+        for k in EVAL_KEYS:
+            need(ev[k] is None or isinstance(ev[k], int | float), f"eval.{k} must be a number or null")
+        need(0.0 <= ev["success_rate"] <= 1.0, f"success_rate {ev['success_rate']} not in [0, 1]")
+        need(ev["trajectory_length"] >= ev["optimal_length"] * ev["success_rate"] - 1e-6,
+             "trajectory_length shorter than optimal")
+    for k, s in metrics["summary"].items():
+        need(set(s) >= {"mean", "std", "ci95", "iqm"}, f"summary.{k} needs mean, std, ci95, iqm")
+        need(len(s["ci95"]) == 2, f"summary.{k}.ci95 must be [lo, hi]")
+    missing = [k for k in TIMING_KEYS if k not in metrics["timing"]]
+    need(not missing, f"timing lacks {missing}")

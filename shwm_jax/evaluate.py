@@ -1,0 +1,256 @@
+"""Generic episode runner and reference-policy evaluation (DESIGN §5).
+
+``run_episodes`` plays ``num_episodes`` independent episodes in parallel with any policy
+written as a per-episode step function, for exactly ``params.max_steps`` steps inside one
+``lax.scan`` with an "alive" mask (``env.reset`` + ``env.step_env``, no auto-reset).  It is
+a pure function of its key, so it can be jitted (``env``, ``act_fn`` and ``num_episodes``
+static, see ``run_episodes_jit``) or traced inside a larger jitted program.
+
+The policy step ``act_fn(carry, key, obs, env_state, first) -> (action, new_carry, aux)``
+sees one episode (it is vmapped over episodes):
+
+* ``carry`` -- the policy's per-episode recurrent state (e.g. a neural map), any pytree;
+* ``key``   -- a fresh PRNG key for this episode and step;
+* ``obs``   -- float32[N, N, C], the observation the action responds to;
+* ``env_state`` -- the ``EnvState`` (privileged; reference policies use it);
+* ``first`` -- bool scalar, True on the episode's first step;
+* ``aux``   -- dict of float scalars (may be empty) averaged over the episode's alive steps.
+
+``carry_init`` is a single episode's initial carry, broadcast to every episode
+(``jnp.broadcast_to``); a policy that needs per-episode random initialisation can do it in
+``act_fn`` when ``first`` is True.  After an episode ends its env state, observation and
+carry are frozen, so ``act_fn`` never sees a finished episode's successor states change.
+
+Conventions (DESIGN §5): the return is undiscounted; ``length`` counts steps and equals the
+step limit for failures; ``optimal_length`` is the BFS distance start -> goal;
+``path_efficiency`` is ``optimal_length / length`` for successes and 0 for failures.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from envs.grid_nav import EnvParams, EnvState, GridNav
+
+ActFn = Callable[
+    [Any, jax.Array, jax.Array, EnvState, jax.Array], tuple[jax.Array, Any, dict[str, jax.Array]]
+]
+
+
+class EpisodeMetrics(NamedTuple):
+    """Per-episode results; every field has shape ``[num_episodes]``."""
+
+    episode_return: jax.Array  # float32, undiscounted
+    success: jax.Array  # bool, reached the goal within the step limit
+    length: jax.Array  # int32, steps taken (the step limit for failures)
+    optimal_length: jax.Array  # int32, BFS shortest-path length from the start
+    path_efficiency: jax.Array  # float32, optimal/length for successes, 0 for failures
+
+
+def _select(mask: jax.Array, new: Any, old: Any) -> Any:
+    """Per-episode ``where(mask, new, old)`` over pytrees with a leading episode axis."""
+
+    def sel(a, b):
+        m = mask.reshape(mask.shape + (1,) * (a.ndim - 1))
+        return jnp.where(m, a, b)
+
+    return jax.tree.map(sel, new, old)
+
+
+def run_episodes(
+    key: jax.Array,
+    env: GridNav,
+    env_params: EnvParams,
+    act_fn: ActFn,
+    carry_init: Any,
+    num_episodes: int,
+) -> tuple[EpisodeMetrics, dict[str, jax.Array]]:
+    """Run ``num_episodes`` episodes in parallel for ``env_params.max_steps`` steps.
+
+    Returns ``(metrics, aux)``: ``EpisodeMetrics`` with ``[num_episodes]`` arrays and a dict
+    mapping each key of ``act_fn``'s aux output to its per-episode mean over alive steps
+    (shape ``[num_episodes]``).
+    """
+    if not isinstance(num_episodes, int) or num_episodes < 1:
+        raise ValueError(f"num_episodes={num_episodes!r} is invalid; allowed: an integer >= 1")
+    e = num_episodes
+    k_reset, k_run = jax.random.split(key)
+    obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, e), env_params)
+    carry = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x), (e, *jnp.shape(x))), carry_init)
+    policy = jax.vmap(act_fn)
+    step = jax.vmap(env.step_env, in_axes=(0, 0, 0, None))
+
+    first0 = jnp.ones((e,), jnp.bool_)
+    keys0 = jax.random.split(k_run, (e, 2))[:, 0]
+    _, _, aux_shape = jax.eval_shape(policy, carry, keys0, obs, state, first0)
+    aux0 = jax.tree.map(lambda s: jnp.zeros((e,), jnp.float32), aux_shape)
+    for name, s in aux_shape.items():
+        if s.shape != (e,):
+            raise ValueError(f"act_fn aux[{name!r}] must be a scalar per episode; got shape {s.shape[1:]}")
+
+    def body(c, k):
+        obs, state, carry, alive, first, ret, success, aux_sum = c
+        ks = jax.random.split(k, (e, 2))
+        k_act, k_env = ks[:, 0], ks[:, 1]
+        action, new_carry, aux = policy(carry, k_act, obs, state, first)
+        new_obs, new_state, reward, terminated, truncated, _ = step(k_env, state, action, env_params)
+        alive_f = alive.astype(jnp.float32)
+        ret = ret + reward * alive_f
+        success = success | (terminated & alive)
+        aux_sum = jax.tree.map(lambda s, a: s + a.astype(jnp.float32) * alive_f, aux_sum, aux)
+        obs = _select(alive, new_obs, obs)
+        state = _select(alive, new_state, state)
+        carry = _select(alive, new_carry, carry)
+        alive = alive & ~(terminated | truncated)
+        return (obs, state, carry, alive, jnp.zeros_like(first), ret, success, aux_sum), None
+
+    zeros_f, zeros_b = jnp.zeros((e,), jnp.float32), jnp.zeros((e,), jnp.bool_)
+    init = (obs, state, carry, first0, first0, zeros_f, zeros_b, aux0)
+    step_keys = jax.random.split(k_run, env_params.max_steps)
+    (_, final, _, _, _, ret, success, aux_sum), _ = jax.lax.scan(body, init, step_keys)
+    # Every episode has ended: truncation fires at time == max_steps, so time is the length.
+    length = final.time.astype(jnp.int32)
+    optimal = final.episode_optimal_steps.astype(jnp.int32)
+    efficiency = jnp.where(success, optimal / jnp.maximum(length, 1), 0.0).astype(jnp.float32)
+    metrics = EpisodeMetrics(ret, success, length, optimal, efficiency)
+    aux = jax.tree.map(lambda s: s / jnp.maximum(length, 1).astype(jnp.float32), aux_sum)
+    return metrics, aux
+
+
+run_episodes_jit = jax.jit(run_episodes, static_argnames=("env", "act_fn", "num_episodes"))
+run_episodes_jit.__doc__ = "``jax.jit(run_episodes)`` with ``env``, ``act_fn`` and ``num_episodes`` static."
+
+
+def summarize(metrics: EpisodeMetrics, aux: dict[str, jax.Array] | None = None) -> dict[str, float]:
+    """Means over episodes with DESIGN §5's names (plus the mean of every aux key, if given).
+
+    ``avg_reward`` (undiscounted return), ``success_rate`` (fraction in [0, 1]),
+    ``trajectory_length``, ``optimal_length``, ``path_efficiency``.
+    """
+    m = jax.device_get(metrics)
+    out = {
+        "avg_reward": float(np.mean(m.episode_return)),
+        "success_rate": float(np.mean(m.success)),
+        "trajectory_length": float(np.mean(m.length)),
+        "optimal_length": float(np.mean(m.optimal_length)),
+        "path_efficiency": float(np.mean(m.path_efficiency)),
+    }
+    for name, value in (jax.device_get(aux) or {}).items():
+        out[name] = float(np.mean(value))
+    return out
+
+
+@functools.lru_cache(maxsize=16)
+def _reference_runner(policy: str, num_episodes: int):
+    """A jitted ``(key, params) -> EpisodeMetrics`` for a reference policy.
+
+    The params are a traced argument, so one compile serves every value of the traceable
+    fields (slip, rewards, density) of one static configuration.
+    """
+    env = GridNav()
+    policy_fn = envs.REFERENCE_POLICIES[policy]
+
+    def run(key, params):
+        def act_fn(carry, key, obs, state, first):
+            del obs, first
+            return policy_fn(key, state, params), carry, {}
+
+        return run_episodes(key, env, params, act_fn, (), num_episodes)[0]
+
+    return jax.jit(run)
+
+
+def evaluate_reference(
+    key: jax.Array | int, env_id: str, policy: str, num_episodes: int = 1000, **param_overrides
+) -> dict[str, float]:
+    """Evaluate a reference policy (``"random"`` or ``"oracle"``) on a preset; returns ``summarize``'s dict.
+
+    ``key`` is a PRNG key or an int seed; ``param_overrides`` replace fields of the
+    preset's ``EnvParams`` (e.g. ``slip_prob=0.0``).
+    """
+    if policy not in envs.REFERENCE_POLICIES:
+        raise ValueError(f"unknown policy {policy!r}; allowed: {', '.join(envs.REFERENCE_POLICIES)}")
+    if not isinstance(num_episodes, int) or num_episodes < 1:
+        raise ValueError(f"num_episodes={num_episodes!r} is invalid; allowed: an integer >= 1")
+    _, params = envs.make(env_id, **param_overrides)
+    if isinstance(key, int | np.integer):
+        key = jax.random.key(int(key))
+    return summarize(_reference_runner(policy, num_episodes)(key, params))
+
+
+__all__ = [
+    "EpisodeMetrics",
+    "evaluate_agent",
+    "evaluate_reference",
+    "run_episodes",
+    "run_episodes_jit",
+    "summarize",
+]
+
+
+# --------------------------------------------------------------------- the agent
+def agent_act_fn(agent_params, wm_params, config):
+    """Greedy SHWM-NM policy step for ``run_episodes``: latent mean, argmax, no epsilon.
+
+    The carry is (map state, previous latent, previous action); aux holds the
+    uncertainty components of each step and the map's mean feature norm.
+    """
+    from shwm_jax import ppo
+
+    def act(carry, key, obs, env_state, first):
+        map_state, prev_z, prev_action = carry
+        c = ppo.ActorCarry(env_state, obs, map_state, prev_z, prev_action, first, jnp.float32(0), obs)
+        z, u_enc, u_dyn, _, map_after, out = ppo.agent_forward(
+            agent_params, wm_params, c, key, jnp.int32(0), config, greedy=True
+        )
+        action = jnp.argmax(out.logits).astype(jnp.int32)
+        aux = {
+            "u_enc": u_enc,
+            "u_dyn": u_dyn,
+            "u_map": out.u_map,
+            "u_total": out.u_total,
+            "map_norm": out.map_norm,
+        }
+        return action, (map_after, z, action), aux
+
+    return act
+
+
+def agent_carry_init(config):
+    from shwm_jax import neural_map, ppo
+
+    m = ppo.map_size_for(config)
+    return (neural_map.init(m, config.feature_dim), jnp.zeros((config.latent_dim,)), jnp.int32(0))
+
+
+def evaluate_agent(key, agent_params, wm_params, config, num_episodes: int | None = None) -> dict:
+    """Greedy evaluation on ``config.eval_episodes`` fresh episodes (jittable, vmappable over seeds).
+
+    Returns jnp scalars: avg_reward, success_rate, trajectory_length, optimal_length,
+    path_efficiency and the mean (over each episode's steps, then episodes) of u_enc,
+    u_dyn, u_map, u_total and map_norm.
+    """
+    env, params = envs.make(config.env_id)
+    n = config.eval_episodes if num_episodes is None else num_episodes
+    metrics, aux = run_episodes(
+        key, env, params, agent_act_fn(agent_params, wm_params, config), agent_carry_init(config), n
+    )
+    return {**summarize_jnp(metrics), **{k: jnp.mean(v) for k, v in aux.items()}}
+
+
+def summarize_jnp(metrics: EpisodeMetrics) -> dict:
+    """``summarize`` in jnp (traceable)."""
+    return {
+        "avg_reward": jnp.mean(metrics.episode_return),
+        "success_rate": jnp.mean(metrics.success.astype(jnp.float32)),
+        "trajectory_length": jnp.mean(metrics.length.astype(jnp.float32)),
+        "optimal_length": jnp.mean(metrics.optimal_length.astype(jnp.float32)),
+        "path_efficiency": jnp.mean(metrics.path_efficiency),
+    }
