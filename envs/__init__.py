@@ -1,6 +1,9 @@
 """Pure-JAX GridNav environments (DESIGN §2) and their gymnasium adapter.
 
     env, params = envs.make("GridNav-Paper-8x8")
+
+Importing ``envs`` also registers the gymnasium ids ``shwm/<preset>-v0`` (string entry
+points, so it costs only gymnasium's ~0.1 s import; see ``envs/gym_adapter.py``).
 """
 
 from __future__ import annotations
@@ -16,7 +19,9 @@ PRESETS: dict[str, EnvParams] = {
     # Partial observability: the goal is visible only inside a 3x3 window; 10% slip.
     "GridNav-PO-8x8": EnvParams(size=8, max_steps=50, view_radius=1, layout="empty", slip_prob=0.1),
     # Four rooms with random doors, 5x5 view window, 5% slip.
-    "GridNav-Rooms-13x13": EnvParams(size=13, max_steps=100, view_radius=2, layout="four_rooms", slip_prob=0.05),
+    "GridNav-Rooms-13x13": EnvParams(
+        size=13, max_steps=100, view_radius=2, layout="four_rooms", slip_prob=0.05
+    ),
 }
 
 
@@ -36,11 +41,15 @@ def make(name: str, **overrides) -> tuple[GridNav, EnvParams]:
     return GridNav(), params
 
 
-def register_gymnasium() -> None:
-    """Register every preset as ``shwm/<preset>-v0`` (idempotent)."""
+def register_gymnasium() -> list[str]:
+    """Register every preset as ``shwm/<preset>-v0`` (idempotent); return the ids.
+
+    ``import envs`` already calls this (string entry points only, so it is cheap); call it
+    again after adding a preset to ``PRESETS``.
+    """
     from envs.gym_adapter import register_all
 
-    register_all()
+    return register_all()
 
 
 __all__ = [
@@ -55,3 +64,6 @@ __all__ = [
     "random_policy",
     "register_gymnasium",
 ]
+
+# `gym.make("shwm/GridNav-Paper-8x8-v0")` works after `import envs`.
+register_gymnasium()

@@ -17,6 +17,14 @@ Choices the paper leaves open (written down here, see also the README):
   ``info["final_obs"]`` and for the first observation of the next episode; within an
   episode every step draws fresh noise.  This halves the random numbers drawn per
   step, which dominate a step's cost on CPU (see ``benchmarks/env_throughput.py``).
+* The noise field is a counter-based hash: one 32-bit seed per field drawn with
+  ``jax.random`` from the step's key, then Wellons' ``lowbias32`` integer hash of the
+  Weyl sequence ``seed + i * 0x9E3779B9`` over the N*N cells, whose top 24 bits give
+  ``U[0, 1)`` exactly as float32.  Drawing the 64 cells with ``jax.random.uniform``
+  costs 32 Threefry blocks per env and step, about half of a step's time on CPU; with
+  the hash ``jit(vmap(step))`` at 4,096 envs runs about twice as fast.  It passes the
+  uniformity / independence checks in ``tests/test_env.py`` (it is observation noise,
+  not a source of randomness for the dynamics, which keep using ``jax.random``).
 * Slip uses a single uniform ``u``: the action is replaced when ``u < slip_prob`` and
   the replacement is ``floor(4 u / slip_prob)``, which is uniform over the four
   actions given ``u < slip_prob``.
@@ -128,6 +136,15 @@ class GridNav:
 
     num_actions: int = NUM_ACTIONS
 
+    # The object holds no state, so all instances are interchangeable: equal and equally
+    # hashed, so a jit with the env as a static argument compiles once, not once per
+    # ``envs.make`` call.
+    def __eq__(self, other: object) -> bool:
+        return type(other) is type(self)
+
+    def __hash__(self) -> int:
+        return hash(type(self))
+
     @staticmethod
     def default_params() -> EnvParams:
         return EnvParams()
@@ -160,7 +177,8 @@ class GridNav:
             walls = jnp.where(isolated, border, walls)
             reach = jnp.where(isolated, ~border & ~(_one_hot_cell(start, n) > 0), reach)
             goal = _sample_cell(k_goal, reach)
-            opt = jnp.where(isolated, jnp.sum(jnp.abs(start - goal)), dist[goal[0], goal[1]]).astype(jnp.int32)
+            manhattan = jnp.sum(jnp.abs(start - goal))
+            opt = jnp.where(isolated, manhattan, dist[goal[0], goal[1]]).astype(jnp.int32)
         return EnvState(
             agent_pos=start,
             goal_pos=goal,
@@ -179,8 +197,19 @@ class GridNav:
 
     # ------------------------------------------------------------ observation
     def noise(self, key: jax.Array, params: EnvParams) -> jax.Array:
-        """Channel 2 of the observation: U(0, noise_scale), float32[N, N]."""
-        return jax.random.uniform(key, (params.size, params.size)) * params.noise_scale
+        """Channel 2 of the observation: U[0, noise_scale), float32[N, N] (see the module docstring)."""
+        n = params.size
+        seed = jax.random.bits(key, (), jnp.uint32)
+        x = seed + jnp.arange(n * n, dtype=jnp.uint32) * jnp.uint32(0x9E3779B9)
+        # lowbias32 (C. Wellons, "Prospecting for hash functions"): a bijective 32-bit mixer.
+        x = (x ^ (x >> 16)) * jnp.uint32(0x7FEB352D)
+        x = (x ^ (x >> 15)) * jnp.uint32(0x846CA68B)
+        x = x ^ (x >> 16)
+        u = (x >> 8).astype(jnp.float32) * jnp.float32(1.0 / (1 << 24))
+        scale = jnp.asarray(params.noise_scale, jnp.float32)
+        # Keep the upper bound open even where u * scale would round up to scale.
+        noise = jnp.minimum(u * scale, jnp.nextafter(scale, jnp.float32(0)))
+        return noise.reshape(n, n)
 
     def get_obs(self, state: EnvState, noise: jax.Array, params: EnvParams) -> jax.Array:
         """float32[N, N, C]: agent, goal, noise (+ walls when the layout has inner walls).
@@ -292,9 +321,9 @@ class GridNav:
         if params.view_radius is not None:
             idx = jnp.arange(n)
             k = params.view_radius
-            vis = (jnp.abs(idx - state.agent_pos[0]) <= k)[:, None] & (jnp.abs(idx - state.agent_pos[1]) <= k)[
-                None, :
-            ]
+            rows = jnp.abs(idx - state.agent_pos[0]) <= k
+            cols = jnp.abs(idx - state.agent_pos[1]) <= k
+            vis = rows[:, None] & cols[None, :]
             img = jnp.where(vis[..., None], img, 0.85)
         img = jnp.where(state.walls[..., None], jnp.array([0.25, 0.25, 0.25]), img)
         for pos, colour in (

@@ -1,0 +1,389 @@
+"""Gymnasium adapters for GridNav (DESIGN §2): a single ``gymnasium.Env`` and a JAX ``VectorEnv``.
+
+    import gymnasium as gym
+    import envs                                   # registers shwm/<preset>-v0 (cheap, see below)
+    env = gym.make("shwm/GridNav-Paper-8x8-v0")
+    vec = gym.make_vec("shwm/GridNav-Paper-8x8-v0", num_envs=1024, vectorization_mode="vector_entry_point")
+
+Choices written down here:
+
+* **Registration.** ``register_all()`` registers every preset of ``envs.PRESETS`` as
+  ``shwm/<preset>-v0`` with string entry points, so it imports nothing heavy;
+  ``import envs`` calls it (through ``envs.register_gymnasium``).  gymnasium is a hard
+  dependency of the package and takes ~0.1 s to import next to JAX's ~1 s.
+  ``max_episode_steps`` is left ``None``: the env truncates itself at
+  ``EnvParams.max_steps``, so no ``TimeLimit`` wrapper is added.
+* **Randomness.** ``reset(seed=...)`` seeds gymnasium's ``self.np_random``; the JAX key of
+  the episode is derived from one ``uint32`` drawn from it, so ``reset(seed=s)`` is
+  reproducible and ``reset()`` without a seed continues the generator.  Each step splits
+  the key inside the jitted step function.
+* **No auto-reset in the single env.** ``GridNavEnv.step`` uses ``GridNav.step_env``;
+  after ``terminated``/``truncated`` the caller resets (gymnasium's contract).
+* **Vector env.** ``GridNavVectorEnv`` runs ``jit(vmap(GridNav.step))`` (one call per
+  ``step``) and declares ``AutoresetMode.SAME_STEP``: on the step an episode ends, the
+  returned observation is the first observation of the next episode, and, following
+  ``gymnasium.vector.SyncVectorEnv`` in that mode, ``info["final_obs"]`` (an object array,
+  ``None`` for sub-envs that did not end) holds the last observation of the ended episode
+  and ``info["final_info"]`` its info, each with the boolean masks ``_final_obs`` /
+  ``_final_info`` (and ``final_info["_<key>"]``).  The top-level info of an ended sub-env
+  describes the new episode (``episode_length`` 0), exactly as ``SyncVectorEnv`` merges
+  the reset info.  Rewards (float64), the info keys and their dtypes equal those
+  ``SyncVectorEnv`` builds from ``GridNavEnv`` (``tests/test_gym_adapter.py`` checks this).
+* **Info.** ``reset`` and ``step`` always return ``optimal_steps`` (BFS length start ->
+  goal of the current episode), ``episode_return`` and ``episode_length`` (running
+  totals; 0 after a reset) as plain Python numbers.
+* **Observation space.** ``Box(0, 1, (N, N, C), float32)``; the noise channel lies in
+  ``[0, noise_scale)``, so the upper bound is ``max(1, noise_scale)``.
+* **Actions.** The functional API treats an action outside 0..3 as a no-op; here an
+  action outside the action space raises ``ValueError``.  Accepted: Python ints and NumPy
+  / JAX integer scalars (``bool`` is rejected as a likely bug).
+* **Spec of a directly constructed env.** ``GridNavEnv(...)`` sets ``self.spec`` to an
+  ``EnvSpec`` that rebuilds it (``gym.make`` replaces it with the registry's), so
+  ``env.spec.make(render_mode="rgb_array")`` works and ``check_env`` can test every render
+  mode without warning.
+"""
+
+from __future__ import annotations
+
+import numbers
+from typing import Any
+
+import gymnasium
+import jax
+import jax.numpy as jnp
+import numpy as np
+from gymnasium import spaces
+from gymnasium.envs.registration import EnvSpec
+from gymnasium.vector import AutoresetMode
+from gymnasium.vector.utils import batch_space
+
+from envs.grid_nav import NUM_ACTIONS, EnvParams, EnvState, GridNav
+
+NAMESPACE = "shwm"
+VERSION = 0
+ENTRY_POINT = "envs.gym_adapter:GridNavEnv"
+VECTOR_ENTRY_POINT = "envs.gym_adapter:GridNavVectorEnv"
+RENDER_FPS = 10
+
+# GridNav holds no state, so one instance serves every adapter; module-level jitted
+# functions are then compiled once per static EnvParams configuration (static fields
+# are part of the params' treedef, traceable ones are arguments).
+_ENV = GridNav()
+
+
+def env_id(preset: str) -> str:
+    """The gymnasium id of a preset, e.g. ``shwm/GridNav-Paper-8x8-v0``."""
+    return f"{NAMESPACE}/{preset}-v{VERSION}"
+
+
+def _make_params(preset: str, overrides: dict[str, Any]) -> EnvParams:
+    from envs import make  # late import: envs/__init__ imports this module
+
+    _, params = make(preset, **overrides)
+    return params
+
+
+def _observation_space(params: EnvParams) -> spaces.Box:
+    high = max(1.0, float(params.noise_scale))
+    return spaces.Box(low=0.0, high=high, shape=params.obs_shape, dtype=np.float32)
+
+
+def _info(state: EnvState) -> dict[str, Any]:
+    """Host-side info of the current episode (plain Python numbers)."""
+    return {
+        "optimal_steps": int(state.episode_optimal_steps),
+        "episode_return": float(state.episode_return),
+        "episode_length": int(state.time),
+    }
+
+
+# ----------------------------------------------------------------- jitted kernels
+@jax.jit
+def _reset(key: jax.Array, params: EnvParams):
+    key, sub = jax.random.split(key)
+    obs, state = _ENV.reset(sub, params)
+    return key, obs, state
+
+
+@jax.jit
+def _step_env(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams):
+    key, sub = jax.random.split(key)
+    obs, state, reward, terminated, truncated, _ = _ENV.step_env(sub, state, action, params)
+    return key, obs, state, reward, terminated, truncated
+
+
+@jax.jit
+def _render(state: EnvState, params: EnvParams):
+    return _ENV.render(state, params)
+
+
+def _reset_batch(key: jax.Array, params: EnvParams, num_envs: int):
+    key, sub = jax.random.split(key)
+    obs, state = jax.vmap(_ENV.reset, in_axes=(0, None))(jax.random.split(sub, num_envs), params)
+    return key, obs, state
+
+
+def _step_batch(key: jax.Array, state: EnvState, actions: jax.Array, params: EnvParams):
+    key, sub = jax.random.split(key)
+    keys = jax.random.split(sub, actions.shape[0])
+    obs, new_state, reward, terminated, truncated, info = jax.vmap(_ENV.step, in_axes=(0, 0, 0, None))(
+        keys, state, actions, params
+    )
+    return key, obs, new_state, reward, terminated, truncated, info
+
+
+_reset_batch_jit = jax.jit(_reset_batch, static_argnums=2)
+_step_batch_jit = jax.jit(_step_batch)
+_render_batch_jit = jax.jit(jax.vmap(_ENV.render, in_axes=(0, None)))
+
+
+def _seed_key(rng: np.random.Generator) -> jax.Array:
+    """A JAX key derived from one uint32 of gymnasium's generator."""
+    return jax.random.key(int(rng.integers(0, 2**32, dtype=np.uint64)))
+
+
+def _as_action(action: Any) -> int:
+    """Validate one action; return it as an int in 0..3 or raise ``ValueError``."""
+    if isinstance(action, jax.Array):
+        action = np.asarray(action)
+    if isinstance(action, np.ndarray):
+        if action.shape != () or action.dtype.kind not in "iu":
+            raise ValueError(
+                f"invalid action {action!r} (shape {action.shape}, dtype {action.dtype}); allowed: an "
+                f"integer scalar in 0..{NUM_ACTIONS - 1}"
+            )
+        action = action.item()
+    if isinstance(action, bool | np.bool_) or not isinstance(action, numbers.Integral):
+        raise ValueError(
+            f"invalid action {action!r} of type {type(action).__name__}; allowed: an integer in "
+            f"0..{NUM_ACTIONS - 1}"
+        )
+    if not 0 <= int(action) < NUM_ACTIONS:
+        raise ValueError(f"action {action!r} is out of range; allowed: an integer in 0..{NUM_ACTIONS - 1}")
+    return int(action)
+
+
+def _as_actions(actions: Any, num_envs: int) -> np.ndarray:
+    """Validate a batch of actions; return int32[num_envs] or raise ``ValueError``."""
+    if isinstance(actions, jax.Array):
+        actions = np.asarray(actions)
+    arr = np.asarray(actions)
+    if arr.shape != (num_envs,):
+        raise ValueError(
+            f"actions have shape {arr.shape}; allowed: shape ({num_envs},) of integers in "
+            f"0..{NUM_ACTIONS - 1}"
+        )
+    if arr.dtype.kind not in "iu":
+        raise ValueError(
+            f"actions have dtype {arr.dtype}; allowed: integers in 0..{NUM_ACTIONS - 1}, shape ({num_envs},)"
+        )
+    bad = (arr < 0) | (arr >= NUM_ACTIONS)
+    if np.any(bad):
+        idx = np.flatnonzero(bad)
+        raise ValueError(
+            f"actions {arr[idx[:8]].tolist()} at indices {idx[:8].tolist()} are out of range; allowed: "
+            f"integers in 0..{NUM_ACTIONS - 1}"
+        )
+    return arr.astype(np.int32)
+
+
+def _check_render_mode(render_mode: str | None, allowed: list[str]) -> None:
+    if render_mode is not None and render_mode not in allowed:
+        raise ValueError(f"render_mode={render_mode!r} is not supported; allowed: None or {allowed}")
+
+
+# --------------------------------------------------------------------- single env
+class GridNavEnv(gymnasium.Env):
+    """One GridNav episode behind the gymnasium API (no auto-reset).
+
+    Args:
+        preset: a name of ``envs.PRESETS``.
+        render_mode: ``None`` or ``"rgb_array"`` (``render()`` returns uint8 ``(N*16, N*16, 3)``).
+        **param_overrides: replace fields of the preset's ``EnvParams``.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": RENDER_FPS}
+
+    def __init__(self, preset: str = "GridNav-Paper-8x8", render_mode: str | None = None, **param_overrides):
+        _check_render_mode(render_mode, self.metadata["render_modes"])
+        self.preset = preset
+        self.params = _make_params(preset, param_overrides)
+        self.env = _ENV
+        self.render_mode = render_mode
+        self.observation_space = _observation_space(self.params)
+        self.action_space = spaces.Discrete(NUM_ACTIONS)
+        self._key: jax.Array | None = None
+        self._state: EnvState | None = None
+        self.spec = EnvSpec(
+            id=env_id(preset),
+            entry_point=ENTRY_POINT,
+            kwargs={"preset": preset, **param_overrides},
+            vector_entry_point=VECTOR_ENTRY_POINT,
+        )
+
+    @property
+    def state(self) -> EnvState | None:
+        """The current ``EnvState`` (on device), or ``None`` before the first reset."""
+        return self._state
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        key, obs, state = _reset(_seed_key(self.np_random), self.params)
+        self._key, self._state = key, state
+        obs, state = jax.device_get((obs, state))
+        return np.array(obs, dtype=np.float32), _info(state)
+
+    def step(self, action):
+        a = _as_action(action)
+        if self._state is None:
+            raise RuntimeError("GridNavEnv.step called before reset(); call reset() first")
+        key, obs, state, reward, terminated, truncated = _step_env(
+            self._key, self._state, np.int32(a), self.params
+        )
+        self._key, self._state = key, state
+        obs, state, reward, term, trunc = jax.device_get((obs, state, reward, terminated, truncated))
+        return np.array(obs, dtype=np.float32), float(reward), bool(term), bool(trunc), _info(state)
+
+    def render(self):
+        if self.render_mode is None:
+            return None
+        if self._state is None:
+            raise RuntimeError("GridNavEnv.render called before reset(); call reset() first")
+        return np.array(_render(self._state, self.params))
+
+
+# --------------------------------------------------------------------- vector env
+class GridNavVectorEnv(gymnasium.vector.VectorEnv):
+    """``num_envs`` GridNav episodes stepped by one ``jit(vmap(GridNav.step))`` call (same-step autoreset).
+
+    Args:
+        num_envs: number of parallel episodes (>= 1).
+        preset: a name of ``envs.PRESETS``.
+        render_mode: ``None`` or ``"rgb_array"`` (``render()`` returns a tuple of frames).
+        **param_overrides: replace fields of the preset's ``EnvParams``.
+    """
+
+    metadata = {
+        "render_modes": ["rgb_array"],
+        "render_fps": RENDER_FPS,
+        "autoreset_mode": AutoresetMode.SAME_STEP,
+    }
+
+    def __init__(
+        self,
+        num_envs: int,
+        preset: str = "GridNav-Paper-8x8",
+        render_mode: str | None = None,
+        **param_overrides,
+    ):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, numbers.Integral) or num_envs < 1:
+            raise ValueError(f"num_envs={num_envs!r} is invalid; allowed: an integer >= 1")
+        _check_render_mode(render_mode, self.metadata["render_modes"])
+        self.num_envs = int(num_envs)
+        self.preset = preset
+        self.params = _make_params(preset, param_overrides)
+        self.env = _ENV
+        self.render_mode = render_mode
+        self.single_observation_space = _observation_space(self.params)
+        self.single_action_space = spaces.Discrete(NUM_ACTIONS)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._key: jax.Array | None = None
+        self._state: EnvState | None = None
+
+    @property
+    def state(self) -> EnvState | None:
+        """The batched ``EnvState`` (leading axis ``num_envs``), or ``None`` before reset."""
+        return self._state
+
+    @staticmethod
+    def _batch_info(state: EnvState) -> dict[str, Any]:
+        # Same keys, masks and dtypes SyncVectorEnv builds from GridNavEnv's Python-number infos.
+        n = state.time.shape[0]
+        ones = np.ones(n, dtype=np.bool_)
+        return {
+            "optimal_steps": np.asarray(state.episode_optimal_steps, dtype=np.int64),
+            "_optimal_steps": ones,
+            "episode_return": np.asarray(state.episode_return, dtype=np.float64),
+            "_episode_return": ones.copy(),
+            "episode_length": np.asarray(state.time, dtype=np.int64),
+            "_episode_length": ones.copy(),
+        }
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed, options=options)
+        key, obs, state = _reset_batch_jit(_seed_key(self.np_random), self.params, self.num_envs)
+        self._key, self._state = key, state
+        obs, state = jax.device_get((obs, state))
+        return np.array(obs, dtype=np.float32), self._batch_info(state)
+
+    def step(self, actions):
+        acts = _as_actions(actions, self.num_envs)
+        if self._state is None:
+            raise RuntimeError("GridNavVectorEnv.step called before reset(); call reset() first")
+        key, obs, state, reward, terminated, truncated, info = _step_batch_jit(
+            self._key, self._state, jnp.asarray(acts), self.params
+        )
+        self._key, self._state = key, state
+        obs, host_state, reward, terminated, truncated, info = jax.device_get(
+            (obs, state, reward, terminated, truncated, info)
+        )
+        terminated = np.asarray(terminated, dtype=np.bool_)
+        truncated = np.asarray(truncated, dtype=np.bool_)
+        infos = self._batch_info(host_state)
+        done = terminated | truncated
+        if np.any(done):
+            final_obs = np.full(self.num_envs, fill_value=None, dtype=object)
+            final_np = np.asarray(info["final_obs"], dtype=np.float32)
+            for i in np.flatnonzero(done):
+                final_obs[i] = np.array(final_np[i])
+            final_info = {}
+            fields = (
+                ("optimal_steps", np.int64),
+                ("episode_return", np.float64),
+                ("episode_length", np.int64),
+            )
+            for name, dtype in fields:
+                final_info[name] = np.where(done, np.asarray(info[name], dtype=dtype), dtype(0))
+                final_info[f"_{name}"] = done.copy()
+            infos.update(
+                final_obs=final_obs, _final_obs=done.copy(), final_info=final_info, _final_info=done.copy()
+            )
+        return (
+            np.array(obs, dtype=np.float32),
+            np.asarray(reward, dtype=np.float64),  # SyncVectorEnv's reward dtype
+            terminated,
+            truncated,
+            infos,
+        )
+
+    def render(self):
+        if self.render_mode is None:
+            return None
+        if self._state is None:
+            raise RuntimeError("GridNavVectorEnv.render called before reset(); call reset() first")
+        frames = np.asarray(_render_batch_jit(self._state, self.params))
+        return tuple(frames[i] for i in range(self.num_envs))
+
+
+# -------------------------------------------------------------------- registration
+def register_all() -> list[str]:
+    """Register every preset as ``shwm/<preset>-v0`` (idempotent); return the ids."""
+    from envs import PRESETS  # late import: envs/__init__ imports this module
+
+    ids = []
+    for preset in PRESETS:
+        eid = env_id(preset)
+        if eid not in gymnasium.registry:
+            gymnasium.register(
+                id=eid,
+                entry_point=ENTRY_POINT,
+                vector_entry_point=VECTOR_ENTRY_POINT,
+                max_episode_steps=None,
+                kwargs={"preset": preset},
+            )
+        ids.append(eid)
+    return ids
+
+
+__all__ = ["GridNavEnv", "GridNavVectorEnv", "env_id", "register_all"]
