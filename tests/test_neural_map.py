@@ -311,3 +311,43 @@ def test_reset_where_under_vmap():
         nm.reset_where(states[0], True, 7, 4)
     with pytest.raises(ValueError, match="feature_dim"):
         nm.reset_where(states[0], True, 5, 8)
+
+
+def _dense_segment(values, u, cells, first, q, gamma, alpha, beta, m):
+    """Step-by-step reference: reset -> read -> write (v already scaled) -> smoothness."""
+
+    def step(ms, x):
+        v, uu, c, f, qq = x
+        ms = nm.reset_where(ms, f)
+        ctx, um, _ = nm.read(ms, qq, gamma)
+        feats = ms.features.at[c[0], c[1]].set(alpha * ms.features[c[0], c[1]] + v)
+        unc = ms.uncertainty.at[c[0], c[1]].set(beta * ms.uncertainty[c[0], c[1]] + (1 - beta) * uu)
+        ms = nm.MapState(feats, unc)
+        return ms, (ctx, um, nm.smoothness_loss(ms))
+
+    _, out = jax.lax.scan(step, nm.init(m, values.shape[-1]), (values, u, cells, first, q))
+    return out
+
+
+def test_segment_replay_equals_the_step_by_step_map_and_its_gradients():
+    t_len, f, m = 40, 8, 7
+    k = jax.random.split(jax.random.PRNGKey(0), 5)
+    values = jax.random.normal(k[0], (t_len, f))
+    u = jax.random.uniform(k[1], (t_len,))
+    walk = jax.random.randint(k[2], (t_len, 2), -1, 2)
+    cells = jnp.clip(jnp.cumsum(walk, 0) + 3, 0, m - 1)  # revisits and the map border
+    first = (jax.random.uniform(k[3], (t_len,)) < 0.1).at[0].set(True)
+    q = jax.random.normal(k[4], (t_len, f)) * 2
+    args = (2.0, 0.5, 0.3, m)
+    dense = _dense_segment(values, u, cells, first, q, *args)
+    closed = nm.segment_replay(values, u, cells, first, q, *args)
+    assert int(jnp.sum(first)) >= 2  # the segment spans several episodes
+    for a, b in zip(dense, closed, strict=True):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5)
+    loss_d = lambda v, qq: sum(o.sum() for o in _dense_segment(v, u, cells, first, qq, *args))
+    loss_c = lambda v, qq: sum(o.sum() for o in nm.segment_replay(v, u, cells, first, qq, *args))
+    gd = jax.grad(loss_d, argnums=(0, 1))(values, q)
+    gc = jax.grad(loss_c, argnums=(0, 1))(values, q)
+    for a, b in zip(gd, gc, strict=True):
+        assert float(jnp.abs(a).max()) > 0
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-4)
