@@ -1,79 +1,223 @@
-"""Train SHWM-NM: the whole of Algorithm 1 for several vmapped seeds.
+"""Train SHWM-NM: the whole of Algorithm 1 for several seeds (and sweep points), sharded over devices.
 
     python train.py                                  # paper preset, shwm-nm, 5 seeds, paper env
     python train.py --preset smoke --num-seeds 2 --out runs/smoke
     python train.py --preset full --variant no-map --env GridNav-PO-8x8 --num-seeds 10
+    python train.py --preset smoke --num-seeds 4 --devices 2           # seeds sharded over 2 devices
+    python train.py --preset smoke --sweep "ppo.lr=1e-4,3e-4 eta=0,0.01" --num-seeds 2
+    python train.py --preset smoke --set wm_epochs=5 ensemble_size=3   # single overrides
+    python train.py --resume runs/smoke              # continue a killed or interrupted run
 
-Prints a progress bar per phase, then a results table (mean ± std [95% CI] across
-seeds, with the ``random`` and ``oracle`` reference policies beside it), and writes the
-run directory of DESIGN §5: ``config.json``, ``metrics.json``, ``history.csv``.  An
-existing run directory is never overwritten unless ``--overwrite`` is given (without
-``--out`` a fresh ``runs/<preset>-<variant>-<env>[-k]`` name is chosen).
+Prints a progress bar per phase (``--quiet``: one log line per phase/chunk instead), then a
+results table (mean ± std [95% CI] across seeds, with the ``random`` and ``oracle`` reference
+policies beside it), and writes the run directory of DESIGN §5: ``config.json`` (written first;
+it holds the command's arguments, which ``--resume`` reuses), ``metrics.json``, ``history.csv``
+and ``checkpoints/`` (orbax; the last 2 kept).  A sweep writes ``points/<NNN-key=value...>/``
+with one ``metrics.json``/``history.csv``/``config.json`` per point, plus ``sweep.json`` and
+``summary.md`` (the summary table).  An existing run directory is never overwritten unless
+``--overwrite`` is given (without ``--out`` a fresh ``runs/<preset>-<variant>-<env>[-k]`` name
+is chosen).
+
+Exit status: 0 done; 2 bad command-line/config value or unusable checkpoint (one line on stderr,
+nothing written); 3 non-finite loss or parameters (the message names phase, update and loss
+terms; the last good checkpoint is kept); 130 interrupted by Ctrl-C (a checkpoint is saved first;
+continue with ``--resume``).
+
+Multi-host: start one process per host with the same arguments plus ``--coordinator HOST:PORT
+--num-processes N --process-id I`` (``jax.distributed.initialize``); the seed mesh spans every
+process's devices, each process writes the results of the seeds on its own devices to
+``shards/process-I.json`` and process 0 merges them into ``metrics.json``; checkpoints hold all
+rows and are written by process 0.  The run directory must be on a filesystem shared by all
+processes.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
+import shutil
+import signal
 import sys
+import time
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, NamedTuple
 
+import numpy as np
 import tyro
+
+PRESETS = ("paper", "full", "smoke")  # = shwm_jax.config.PRESETS (importing it here would import JAX)
 
 
 @dataclasses.dataclass
 class Args:
-    preset: Literal["paper", "full", "smoke"] = "paper"
-    """Budget preset (see shwm_jax/config.py)."""
+    preset: str = "paper"
+    """Budget preset: paper | full | smoke (see shwm_jax/config.py)."""
     variant: str = "shwm-nm"
     """shwm-nm | no-map | no-uncertainty-propagation | no-ensemble | no-bonus | deterministic-latent."""
     env: str = "GridNav-Paper-8x8"
     """GridNav-Paper-8x8 | GridNav-PO-8x8 | GridNav-Rooms-13x13."""
     num_seeds: int = 5
-    """Number of seeds, run vmapped."""
+    """Number of seeds, run vmapped (and sharded over --devices)."""
     seed: int = 0
     """First seed; seeds are seed, seed+1, ..."""
     out: str | None = None
     """Run directory (default: a fresh runs/<preset>-<variant>-<env>)."""
     overwrite: bool = False
-    """Allow writing into an existing run directory."""
+    """Allow writing into an existing run directory (its old checkpoints are deleted)."""
     eval_episodes: int | None = None
     """Override the number of evaluation episodes per seed."""
     quiet: bool = False
-    """No progress bars."""
+    """No progress bars: one plain log line per phase and chunk (for log files)."""
+    overrides: Annotated[tuple[str, ...], tyro.conf.arg(name="set")] = ()
+    """Config overrides KEY=VALUE ... (keys: Config field names or sweep aliases, e.g. policy_lr=3e-4)."""
+    sweep: tuple[str, ...] = ()
+    """Sweep axes KEY=V1,V2 ... (one quoted string or several words); runs the Cartesian product x seeds."""
+    devices: int | None = None
+    """Devices per process for the seed mesh (default: all; on CPU sets JAX_NUM_CPU_DEVICES)."""
+    resume: str | None = None
+    """Continue the run in this directory from its latest checkpoint (its saved arguments)."""
+    checkpoints: bool = True
+    """Save a checkpoint after phases 1 and 2 and after every phase-3 chunk."""
+    coordinator: str | None = None
+    """Multi-host: HOST:PORT of process 0 (jax.distributed.initialize)."""
+    num_processes: int = 1
+    """Multi-host: number of processes."""
+    process_id: int = 0
+    """Multi-host: this process's index, 0..num_processes-1."""
 
 
-def fail(msg: str) -> None:
+def fail(msg: str, code: int = 2):
     print(f"error: {msg}", file=sys.stderr)
-    raise SystemExit(2)
+    raise SystemExit(code)
 
 
-def build_config(args: Args):
-    from shwm_jax.config import REFERENCE_POLICIES, VARIANTS, get_preset
+# --------------------------------------------------------------------------- parsing
+def parse_args(argv: list[str] | None = None) -> Args:
+    """tyro parse; with ``--resume DIR`` the saved arguments of DIR are the defaults."""
+    args = tyro.cli(Args, args=argv, description=__doc__)
+    if args.resume is None:
+        return args
+    run = Path(args.resume)
+    if not run.is_dir():
+        fail(f"--resume {args.resume!r}: no such run directory; allowed: a directory written by train.py")
+    try:
+        saved = json.loads((run / "config.json").read_text())["args"]
+        defaults = Args(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in saved.items()})
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        fail(
+            f"--resume {args.resume!r}: cannot read its config.json ({type(e).__name__}: {e}); "
+            "allowed: a run directory written by train.py"
+        )
+    args = tyro.cli(Args, args=argv, default=defaults, description=__doc__)
+    args.out = str(run)
+    return args
 
-    if args.variant in REFERENCE_POLICIES:
-        fail(f"--variant {args.variant!r} is a reference policy; it is always reported beside the agent. "
-             f"Allowed variants: {', '.join(VARIANTS)}")
-    if args.variant not in VARIANTS:
-        fail(f"--variant {args.variant!r} is not a variant; allowed: {', '.join(VARIANTS)}")
+
+def check_args(args: Args) -> None:
+    """Checks that need no JAX."""
+    if args.preset not in PRESETS:
+        fail(f"--preset {args.preset!r} is not a preset; allowed: {', '.join(PRESETS)}")
     if args.num_seeds < 1:
         fail(f"--num-seeds {args.num_seeds} is invalid; allowed: an integer >= 1")
     if args.seed < 0:
         fail(f"--seed {args.seed} is invalid; allowed: an integer >= 0")
-    overrides = {"env_id": args.env}
+    if args.devices is not None and args.devices < 1:
+        fail(f"--devices {args.devices} is invalid; allowed: an integer >= 1")
+    if args.num_processes < 1:
+        fail(f"--num-processes {args.num_processes} is invalid; allowed: an integer >= 1")
+    if not 0 <= args.process_id < args.num_processes:
+        fail(f"--process-id {args.process_id} is invalid; allowed: 0..{args.num_processes - 1}")
+    if args.num_processes > 1 and not args.coordinator:
+        fail("--coordinator is missing; allowed: HOST:PORT of process 0 (required with --num-processes > 1)")
+    if args.num_processes > 1 and not (args.out or args.resume):
+        fail(
+            "--out is missing; allowed: a run directory on a filesystem shared by all processes "
+            "(required with --num-processes > 1)"
+        )
+    if args.coordinator and args.coordinator.rpartition(":")[2].isdigit() is False:
+        fail(f"--coordinator {args.coordinator!r} is invalid; allowed: HOST:PORT")
+    if args.eval_episodes is not None and args.eval_episodes < 1:
+        fail(f"Config.eval_episodes={args.eval_episodes} is invalid; allowed: an integer >= 1")
+
+
+def setup_jax(args: Args) -> None:
+    """Device count and multi-host setup; must run before the first JAX operation."""
+
+    from shwm_jax import sharding
+
+    if args.devices is not None:
+        try:
+            sharding.set_cpu_device_count(args.devices)
+        except RuntimeError as e:
+            fail(str(e))
+    if args.num_processes > 1:
+        sharding.initialize_distributed(args.coordinator, args.num_processes, args.process_id)
+
+
+class Plan(NamedTuple):
+    args: Args
+    seeds: list[int]
+    points: list  # sweep.Point
+    configs: list  # Config per point
+    groups: list[list[int]]  # point indices per static group
+    out: Path
+    is_sweep: bool
+
+
+def build_config(args: Args, overrides: dict | None = None, assign: dict | None = None):
+    """The config of one point: preset (+ env, eval episodes) -> variant -> --set -> sweep assignment.
+
+    Raises ``ValueError`` with a one-line message naming the field, the value and what is allowed.
+    """
+    from shwm_jax.config import REFERENCE_POLICIES, VARIANTS, get_preset
+
+    merged = {**(overrides or {}), **(assign or {})}
+    variant = merged.pop("variant", args.variant)
+    if variant in REFERENCE_POLICIES:
+        raise ValueError(
+            f"--variant {variant!r} is a reference policy; it is always reported beside the agent. "
+            f"Allowed variants: {', '.join(VARIANTS)}"
+        )
+    if variant not in VARIANTS:
+        raise ValueError(f"--variant {variant!r} is not a variant; allowed: {', '.join(VARIANTS)}")
+    base = {"env_id": merged.pop("env_id", args.env)}
     if args.eval_episodes is not None:
-        overrides["eval_episodes"] = args.eval_episodes
+        base["eval_episodes"] = args.eval_episodes
+    cfg = get_preset(args.preset, **base).for_variant(variant)
+    if merged:
+        cfg = cfg.replace(**merged)
+    return cfg.validate()
+
+
+def make_plan(args: Args) -> Plan:
+    """Validate everything and choose the run directory; writes nothing."""
+    from shwm_jax import sweep
+
+    check_args(args)
     try:
-        cfg = get_preset(args.preset, **overrides).for_variant(args.variant)
-        cfg.validate()
-    except ValueError as e:
+        overrides = sweep.parse_set(args.overrides)
+        axes = sweep.parse_sweep(args.sweep)
+    except sweep.SweepError as e:
         fail(str(e))
-    return cfg
+    pts = sweep.points(axes)
+    configs = []
+    for p in pts:
+        try:
+            configs.append(build_config(args, overrides, p.assign))
+        except ValueError as e:
+            fail(f"{e}" + (f" (in sweep point {p.label})" if p.label else ""))
+    seeds = list(range(args.seed, args.seed + args.num_seeds))
+    out = Path(args.resume) if args.resume else choose_run_dir(args)
+    return Plan(args, seeds, pts, configs, sweep.groups(configs), out, bool(axes))
 
 
 def choose_run_dir(args: Args) -> Path:
+    if args.process_id > 0:  # process 0 checks (and creates) the directory; the others follow it
+        return Path(args.out)
     if args.out is not None:
         out = Path(args.out)
+        if out.exists() and not out.is_dir():
+            fail(f"--out {out} exists and is not a directory; allowed: a new or empty directory")
         if out.exists() and any(out.iterdir()) and not args.overwrite:
             fail(f"run directory {out} exists; pass --overwrite to write into it, or choose another --out")
         return out
@@ -85,86 +229,405 @@ def choose_run_dir(args: Args) -> Path:
     return out
 
 
+# --------------------------------------------------------------------------- progress
+class Progress:
+    """A tqdm bar per phase (env steps/s, latest mean return), or log lines with ``quiet``."""
+
+    def __init__(self, quiet: bool, cfg, label: str = ""):
+        self.quiet, self.cfg, self.label = quiet, cfg, (f"{label} " if label else "")
+        self.bar = None
+        self.t0 = time.perf_counter()
+        self.n_rows = 1
+
+    def log(self, msg: str) -> None:
+        print(f"[{time.strftime('%H:%M:%S')}] {self.label}{msg}", file=sys.stderr, flush=True)
+
+    def phase(self, name: str) -> None:
+        self.close()
+        self.t0 = time.perf_counter()
+        if self.quiet:
+            self.log(f"{name}: started")
+            return
+        from tqdm.auto import tqdm
+
+        total = self.cfg.num_updates if name == "policy" else 1
+        self.bar = tqdm(
+            total=total,
+            desc=f"{self.label}{name:>8}",
+            unit="upd" if name == "policy" else "phase",
+            leave=True,
+            dynamic_ncols=True,
+            file=sys.stderr,
+        )
+
+    def phase_end(self, name: str, info: dict) -> None:
+        sec = info.get("seconds") or (time.perf_counter() - self.t0)
+        post = {}
+        if "env_steps" in info and sec > 0:
+            post["env_steps/s"] = f"{info['env_steps'] / sec:,.0f}"
+        if "episodes" in info and sec > 0:
+            post["episodes/s"] = f"{info['episodes'] / sec:,.0f}"
+        if "val_loss" in info:
+            post["val_loss"] = f"{info['val_loss']:.4f}"
+        if self.quiet:
+            extra = ", ".join(f"{k} {v}" for k, v in post.items())
+            self.log(f"{name}: done in {sec:.1f}s" + (f" ({extra})" if extra else ""))
+        elif self.bar is not None:
+            self.bar.update(self.bar.total - self.bar.n)
+            if post:
+                self.bar.set_postfix(post)
+
+    def chunk(self, runner, done, metrics) -> None:
+        c = self.cfg
+        n = next(iter(metrics.values())).shape[1]
+        steps = len(runner.local_real) * n * c.rollout_steps * c.num_envs
+        rate = f"{steps / runner.last_chunk_s:,.0f}" if runner.last_chunk_s > 0 else "-"
+        ret = float(np.mean(metrics["episode_return"][:, -1]))
+        succ = float(np.mean(metrics["success_rate"][:, -1]))
+        if self.quiet:
+            self.log(
+                f"policy: update {done}/{c.num_updates}, mean return {ret:.3f}, success {succ:.2f}, "
+                f"{rate} env steps/s"
+            )
+        elif self.bar is not None:
+            self.bar.update(done - self.bar.n)
+            self.bar.set_postfix({"env_steps/s": rate, "ret": f"{ret:.2f}", "succ": f"{succ:.2f}"})
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+# --------------------------------------------------------------------------- running
+def run_fingerprint(plan: Plan, group: list[int]) -> str:
+    """Checkpoint fingerprint of one group: its configs, the seeds, the sweep assignments and the code
+    version (``SHWM_CODE_VERSION`` overrides the latter: a test hook, so that tests running beside
+    edits of the source tree can resume their own checkpoints)."""
+    import os
+
+    from shwm_jax import checkpoint
+
+    version = os.environ.get("SHWM_CODE_VERSION") or checkpoint.code_version()
+    payload = {
+        "configs": [plan.configs[i].to_dict() for i in group],
+        "seeds": plan.seeds,
+        "points": [plan.points[i].assign for i in group],
+    }
+    return checkpoint.fingerprint(payload, version)
+
+
+def checkpoint_dir(plan: Plan, g: int) -> Path:
+    d = plan.out / "checkpoints"
+    return d / f"group-{g}" if len(plan.groups) > 1 else d
+
+
+def quiet_closed_loop_noise() -> None:
+    """Drop the "Event loop is closed" errors that tensorstore's reader threads raise after orbax has
+    given up on a corrupt checkpoint (see shwm_jax/checkpoint.py); the CheckpointError is what counts."""
+    default = sys.unraisablehook
+
+    def hook(u):
+        if isinstance(u.exc_value, RuntimeError) and "Event loop is closed" in str(u.exc_value):
+            return
+        default(u)
+
+    sys.unraisablehook = hook
+
+
+class Interrupt:
+    """Ctrl-C: the first sets a flag (the runner saves a checkpoint and stops); the second aborts."""
+
+    def __init__(self):
+        self.flag = False
+        self._old = signal.signal(signal.SIGINT, self._handle)
+
+    def _handle(self, signum, frame):
+        if self.flag:
+            raise KeyboardInterrupt
+        self.flag = True
+        print(
+            "\ninterrupt: finishing the current step and saving a checkpoint (Ctrl-C again to abort)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    def __call__(self) -> bool:
+        return self.flag
+
+    def restore(self):
+        signal.signal(signal.SIGINT, self._old)
+
+
 def main(args: Args) -> dict:
-    cfg = build_config(args)
-    out = choose_run_dir(args)
+    check_args(args)
+    setup_jax(args)
+    return execute(make_plan(args))
 
-    import time
 
+def execute(plan: Plan) -> dict:
     import jax
-    import numpy as np
-    from tqdm.auto import tqdm
 
-    from shwm_jax import calibration, evaluate, results
-    from shwm_jax.pipeline import SeedRunner
+    from shwm_jax import calibration, evaluate, results, sharding
+    from shwm_jax.checkpoint import CheckpointError
+    from shwm_jax.pipeline import Interrupted, NonFiniteError, SeedRunner
+    from shwm_jax.sharding import SeedMesh, barrier
 
-    seeds = list(range(args.seed, args.seed + args.num_seeds))
+    args = plan.args
     t_start = time.perf_counter()
-    runner = SeedRunner(cfg, seeds)
-    bars: dict[str, tqdm] = {}
+    pid, nproc = jax.process_index(), jax.process_count()
+    try:
+        mesh = SeedMesh(args.devices)
+    except ValueError as e:
+        fail(str(e))
 
-    def on_phase(name):
-        for b in bars.values():
-            b.close()
-        if not args.quiet:
-            total = cfg.num_updates if name == "policy" else 1
-            bars[name] = tqdm(total=total, desc=f"{name:>8}", unit="upd" if name == "policy" else "phase",
-                              leave=True, dynamic_ncols=True)
+    # Build every runner and, on --resume, read every checkpoint before anything is written.
+    quiet_closed_loop_noise()
+    runners, ckpts, restored = [], [], []
+    for g, group in enumerate(plan.groups):
+        try:
+            runner = SeedRunner([plan.configs[i] for i in group], plan.seeds, mesh=mesh)
+        except ValueError as e:
+            fail(str(e))
+        ck = None
+        if args.checkpoints or args.resume:
+            ck = sharding.checkpointer(checkpoint_dir(plan, g), fingerprint=run_fingerprint(plan, group))
+        rs = None
+        if args.resume:
+            try:
+                if ck.latest_step() is None and g == 0:
+                    raise CheckpointError(
+                        f"no checkpoint found in {ck.directory}; nothing to resume "
+                        "(start the run again without --resume)"
+                    )
+                rs = runner.restore(ck) if ck.latest_step() is not None else None
+            except CheckpointError as e:
+                fail(f"cannot resume: {e}")
+        runners.append(runner)
+        ckpts.append(ck if args.checkpoints else None)
+        restored.append(rs)
 
-    def on_chunk(done, metrics, state, hist):
-        bar = bars.get("policy")
-        if bar is not None:
-            bar.update(done - bar.n)
-            bar.set_postfix(ret=f"{float(np.mean(metrics['episode_return'][:, -1])):.2f}",
-                            succ=f"{float(np.mean(metrics['success_rate'][:, -1])):.2f}")
+    out = plan.out
+    if not args.resume:
+        if pid == 0:
+            out.mkdir(parents=True, exist_ok=True)
+            if args.overwrite and (out / "checkpoints").exists():
+                shutil.rmtree(out / "checkpoints")
+            write_config_json(plan, mesh, results)
+        barrier("shwm-run-dir")
 
-    train_out = runner.run(on_phase=on_phase, on_chunk=on_chunk)
-    for b in bars.values():
-        b.update(b.total - b.n)
-        b.close()
-    calib = calibration.calibration_metrics(train_out.wm_metrics)
-    ev = jax.tree.map(np.asarray, train_out.eval)
-    wm_m = jax.tree.map(np.asarray, train_out.wm_metrics)
-    per_seed = [
-        {"seed": s, "eval": results.per_seed_eval(i, ev, wm_m, calib)} for i, s in enumerate(seeds)
-    ]
+    interrupt = Interrupt()
+    local_rows: list[dict] = []
+    group_info = []
+    timing = {"compile_s": 0.0, "collect_s": 0.0, "pretrain_s": 0.0, "policy_s": 0.0, "eval_s": 0.0}
+    try:
+        for g, group in enumerate(plan.groups):
+            runner = runners[g]
+            label = f"[group {g + 1}/{len(plan.groups)}]" if len(plan.groups) > 1 else ""
+            prog = Progress(args.quiet, runner.config, label)
+            if restored[g] is not None:
+                prog.log(
+                    f"resuming from checkpoint step {restored[g].step} ({restored[g].phase}, "
+                    f"{restored[g].updates_done} updates done)"
+                )
+            try:
+                tout = runner.run(
+                    on_phase=prog.phase,
+                    on_phase_end=prog.phase_end,
+                    on_chunk=lambda d, m, s, h, r=runner, p=prog: p.chunk(r, d, m),
+                    checkpointer=ckpts[g],
+                    restored=restored[g],
+                    should_stop=interrupt,
+                )
+            finally:
+                prog.close()
+                if ckpts[g] is not None:
+                    ckpts[g].close()
+            for k in timing:
+                timing[k] += runner.timing[k]
+            group_info.append(
+                {"points": group, "compiles": dict(runner.compiles), "timing": dict(runner.timing)}
+            )
+            local_rows += row_results(plan, group, runner, tout, calibration, results)
+    except NonFiniteError as e:
+        fail(str(e), 3)
+    except Interrupted as e:
+        where = (
+            f"checkpoint step {e.step} is saved in {out / 'checkpoints'}"
+            if e.step is not None
+            else "no checkpoint was saved (checkpoints are off)"
+        )
+        print(
+            f"interrupted after {e.phase}: {where}; continue with: python train.py --resume {out}",
+            file=sys.stderr,
+        )
+        raise SystemExit(130) from None
+    except CheckpointError as e:
+        fail(f"checkpointing failed: {e}", 1)
+    finally:
+        interrupt.restore()
+
+    # Reference policies, per (env, eval episodes, seed) of this process's rows.
     refs = {}
-    for name in ("random", "oracle"):
-        rows = []
-        for s in seeds:
-            r = evaluate.evaluate_reference(jax.random.PRNGKey(s), cfg.env_id, name, cfg.eval_episodes)
-            rows.append({"seed": s, "eval": {k: float(v) for k, v in r.items()}})
-        refs[name] = {"per_seed": rows, "summary": results.summarize_seeds(rows, results.TABLE_KEYS)}
-    timing = dict(runner.timing)
-    timing["devices"] = jax.device_count()
+    for r in local_rows:
+        cfg = plan.configs[r["point"]]
+        key = (cfg.env_id, cfg.eval_episodes, r["seed"])
+        if key not in refs:
+            refs[key] = {
+                name: {
+                    k: float(v)
+                    for k, v in evaluate.evaluate_reference(
+                        jax.random.PRNGKey(r["seed"]), cfg.env_id, name, cfg.eval_episodes
+                    ).items()
+                }
+                for name in ("random", "oracle")
+            }
+        r["references"] = refs[key]
+
+    timing["devices"] = mesh.size
+    shard = {"process": pid, "rows": local_rows, "timing": timing, "groups": group_info}
+    if nproc > 1:
+        (out / "shards").mkdir(exist_ok=True)
+        results.write_json(out / "shards" / f"process-{pid}.json", shard)
+        barrier("shwm-shards")
+        if pid != 0:
+            print(f"process {pid}: wrote {out / 'shards' / f'process-{pid}.json'}")
+            return {}
+        shards = [json.loads((out / "shards" / f"process-{i}.json").read_text()) for i in range(nproc)]
+    else:
+        shards = [shard]
+    all_rows = [r for s in shards for r in s["rows"]]
     timing["total_s"] = time.perf_counter() - t_start
-    timing["env_steps"] = int(len(seeds) * cfg.num_updates * cfg.rollout_steps * cfg.num_envs)
-    metrics = results.build_metrics(cfg, seeds, per_seed, timing, refs)
+    return write_results(plan, all_rows, timing, shards, results)
 
-    out.mkdir(parents=True, exist_ok=True)
-    results.write_json(out / "config.json", {"config": cfg.to_dict(), "seeds": seeds,
-                                             "environment": results.environment_info()})
-    results.write_json(out / "metrics.json", metrics)
-    rows, cols = results.history_rows(seeds, jax.tree.map(np.asarray, train_out.wm_history),
-                                      train_out.ppo_history)
-    results.write_history(out / "history.csv", rows, cols)
 
-    table = results.results_table(
-        {f"{cfg.variant}": metrics["summary"], "random": refs["random"]["summary"],
-         "oracle": refs["oracle"]["summary"]}
+def row_results(plan: Plan, group: list[int], runner, tout, calibration, results) -> list[dict]:
+    """One dict per local real row: point, seed, eval block, history rows."""
+    calib = calibration.calibration_metrics(tout.wm_metrics)
+    out = []
+    for i, r in enumerate(runner.local_real):
+        p_local, seed = runner.rows[r]
+        ev = results.per_seed_eval(i, tout.eval, tout.wm_metrics, calib)
+        wm_h = {k: v[i : i + 1] for k, v in tout.wm_history.items()}
+        ppo_h = {k: v[i : i + 1] for k, v in tout.ppo_history.items()}
+        hist_rows, cols = results.history_rows([seed], wm_h, ppo_h)
+        out.append({"point": group[p_local], "seed": seed, "eval": ev, "history": hist_rows, "columns": cols})
+    return out
+
+
+def write_config_json(plan: Plan, mesh, results) -> None:
+    args = dataclasses.asdict(plan.args)
+    body = {
+        "config": plan.configs[0].to_dict(),
+        "seeds": plan.seeds,
+        "args": args,
+        "environment": results.environment_info(),
+        "devices": mesh.size,
+    }
+    if plan.is_sweep:
+        body["sweep"] = [
+            {"label": p.label, "dir": f"points/{p.dirname}", "assign": p.assign} for p in plan.points
+        ]
+    results.write_json(plan.out / "config.json", body)
+
+
+def write_results(plan: Plan, rows: list[dict], timing: dict, shards: list[dict], results) -> dict:
+    out = plan.out
+    per_point = {}
+    for p in plan.points:
+        cfg = plan.configs[p.index]
+        mine = sorted((r for r in rows if r["point"] == p.index), key=lambda r: r["seed"])
+        seeds = [r["seed"] for r in mine]
+        per_seed = [{"seed": r["seed"], "eval": r["eval"]} for r in mine]
+        refs = {}
+        for name in ("random", "oracle"):
+            ref_rows = [{"seed": r["seed"], "eval": r["references"][name]} for r in mine]
+            refs[name] = {
+                "per_seed": ref_rows,
+                "summary": results.summarize_seeds(ref_rows, results.TABLE_KEYS),
+            }
+        t = dict(timing)  # of the whole run (every point)
+        t["env_steps"] = sum(
+            len(plan.seeds) * c.num_updates * c.rollout_steps * c.num_envs for c in plan.configs
+        )
+        metrics = results.build_metrics(cfg, seeds, per_seed, t, refs)
+        d = out / "points" / p.dirname if plan.is_sweep else out
+        d.mkdir(parents=True, exist_ok=True)
+        if plan.is_sweep:
+            results.write_json(
+                d / "config.json", {"config": cfg.to_dict(), "seeds": seeds, "assign": p.assign}
+            )
+        results.write_json(d / "metrics.json", metrics)
+        hist = [h for r in mine for h in r["history"]]
+        results.write_history(d / "history.csv", hist, mine[0]["columns"])
+        per_point[p.index] = metrics
+
+    if not plan.is_sweep:
+        metrics = per_point[0]
+        cfg = plan.configs[0]
+        table = results.results_table(
+            {
+                f"{cfg.variant}": metrics["summary"],
+                "random": metrics["references"]["random"]["summary"],
+                "oracle": metrics["references"]["oracle"]["summary"],
+            }
+        )
+        print(
+            f"\n{cfg.env_id}, preset {cfg.preset}, {len(plan.seeds)} seeds "
+            f"({plan.seeds[0]}..{plan.seeds[-1]}); "
+            f"mean ± std [95% bootstrap CI] across seeds, {cfg.eval_episodes} greedy episodes per seed\n"
+        )
+        print(table)
+        wm_keys = ("latent_mse", "recon_mse", "reward_mse", "u_enc", "u_dyn", "u_map", "u_total")
+        print("\nworld model (test split) and uncertainty:\n")
+        print(results.results_table({cfg.variant: metrics["summary"]}, wm_keys))
+        print_timing(metrics["timing"])
+        print(f"run directory: {out}")
+        return metrics
+
+    rows_tbl = {p.label: per_point[p.index]["summary"] for p in plan.points}
+    cfg0 = plan.configs[0]
+    ref = per_point[0]["references"]
+    rows_tbl["random"] = ref["random"]["summary"]
+    rows_tbl["oracle"] = ref["oracle"]["summary"]
+    table = results.results_table(rows_tbl)
+    groups = [g for s in shards[:1] for g in s["groups"]]
+    summary = {
+        "points": [
+            {
+                "index": p.index,
+                "label": p.label,
+                "assign": p.assign,
+                "dir": f"points/{p.dirname}",
+                "summary": per_point[p.index]["summary"],
+            }
+            for p in plan.points
+        ],
+        "seeds": plan.seeds,
+        "groups": groups,
+        "timing": results.to_jsonable(timing),
+    }
+    results.write_json(out / "sweep.json", summary)
+    head = (
+        f"{cfg0.env_id}, preset {cfg0.preset}, {len(plan.points)} sweep points x {len(plan.seeds)} seeds, "
+        f"{len(groups)} compiled group(s); mean ± std [95% bootstrap CI] across seeds"
     )
-    print(f"\n{cfg.env_id}, preset {cfg.preset}, {len(seeds)} seeds ({seeds[0]}..{seeds[-1]}); "
-          f"mean ± std [95% bootstrap CI] across seeds, {cfg.eval_episodes} greedy episodes per seed\n")
+    results.atomic_write_text(out / "summary.md", f"{head}\n\n{table}\n")
+    print(f"\n{head}\n")
     print(table)
-    wm_keys = ("latent_mse", "recon_mse", "reward_mse", "u_enc", "u_dyn", "u_map", "u_total")
-    print("\nworld model (test split) and uncertainty:\n")
-    print(results.results_table({cfg.variant: metrics["summary"]}, wm_keys))
-    t = metrics["timing"]
-    print(f"\ntiming: compile {t['compile_s']:.1f}s, collect {t['collect_s']:.1f}s, pretrain "
-          f"{t['pretrain_s']:.1f}s, policy {t['policy_s']:.1f}s, eval {t['eval_s']:.1f}s, total {t['total_s']:.1f}s")
-    print(f"run directory: {out}")
-    return metrics
+    print_timing(timing)
+    print(f"run directory: {out} (per point: {out / 'points'})")
+    return summary
+
+
+def print_timing(t: dict) -> None:
+    print(
+        f"\ntiming: compile {t['compile_s']:.1f}s, collect {t['collect_s']:.1f}s, pretrain "
+        f"{t['pretrain_s']:.1f}s, policy {t['policy_s']:.1f}s, eval {t['eval_s']:.1f}s, "
+        f"total {t['total_s']:.1f}s"
+        f" on {t.get('devices', 1)} device(s)"
+    )
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(parse_args())

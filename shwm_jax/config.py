@@ -65,6 +65,9 @@ class Config:
     kl_weight: float = 0.01  # beta_KL (Eq. 28)
     logvar_min: float = -10.0  # clip of log sigma^2 (DESIGN §3)
     logvar_max: float = 5.0
+    # Scale of the reward loss's gradient that reaches the encoder (1 = the plain joint gradient of
+    # Eq. 28, 0 = stop-gradient); the reward head itself always gets the full gradient (world_model).
+    reward_encoder_grad: float = 0.01
 
     # ------------------------------------------------------ neural map (Eq. 16-23)
     map_size: int = static(0)  # 0 -> 2N+1 (17 for the 8x8 env), start-relative frame
@@ -195,6 +198,8 @@ class Config:
             v = _num(getattr(self, name))
             if not (v >= 0 and math.isfinite(v)):
                 bad(name, "a finite number >= 0")
+        if not (0.0 <= _num(self.reward_encoder_grad) <= 1.0):
+            bad("reward_encoder_grad", "[0, 1]")
         if not _num(self.max_grad_norm) > 0:
             bad("max_grad_norm", "a number > 0")
         for name in ("map_alpha", "map_beta", "discount", "gae_lambda", "eps_max", "eps_min", "eps_decay"):

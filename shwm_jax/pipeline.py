@@ -1,4 +1,4 @@
-"""Algorithm 1 as one pure function of a PRNG key (paper §3.2.5).
+"""Algorithm 1 as one pure function of a PRNG key (paper §3.2.5), and the sharded, checkpointed driver.
 
     train = make_train(config)          # PureJaxRL style
     out = jax.jit(jax.vmap(train))(jax.random.split(key, num_seeds))
@@ -7,16 +7,55 @@ Phases: 1 collect random-policy episodes (``data.collect``), 2 pre-train the wor
 model (``world_model.pretrain``), 3 PPO with the uncertainty bonus (``ppo``), then
 greedy evaluation (``evaluate.evaluate_agent``).  The seed's key is split once into
 one key per phase (``phase_keys``), so the chunked driver ``SeedRunner`` — which runs
-the same phase functions one jitted, seed-vmapped call at a time, with phase 3 as
-chunks of ``config.updates_per_chunk`` updates and a Python loop (progress, logging,
-checkpoints) between chunks — computes the same numbers as ``train``.
+the same phase functions one jitted call at a time, with phase 3 as chunks of
+``config.updates_per_chunk`` updates and a Python loop (progress, logging, checkpoints,
+non-finite checks) between chunks — computes the same numbers as ``train``.
 
 ``train_fn(key, config)`` takes the config as an argument: configs that differ only in
 numeric leaves share one compilation and can be vmapped together (sweeps).
+
+``SeedRunner`` (the only driver; ``train.py`` and the benchmarks use it)
+-----------------------------------------------------------------------
+
+* **Rows.**  A run is a list of rows = (sweep point, seed), point-major.  Every row carries its
+  own PRNG key *and its own copy of the config's numeric leaves* (the configs are stacked along
+  the row axis), so a sweep over numbers (``policy_lr``, ``eta``, ...) is one compiled program
+  per phase, vmapped over rows; a plain seed run is a one-point sweep.  Configs whose static
+  fields differ (ensemble size, map size, variant, ...) cannot share rows: build one runner per
+  static group (``shwm_jax.sweep.groups``).
+* **Devices.**  Rows are sharded over a 1-D ``"seed"`` mesh (``shwm_jax.sharding.SeedMesh``):
+  every phase is ``jit(shard_map(vmap(fn)))``; the row count is padded to a multiple of the
+  device count by repeating the last row, and the padding is dropped from every result.  One
+  device is a one-device mesh (same code path).  Multi-host: each process reports (``host``)
+  the rows on its own devices; loss checks and checkpoints see all rows (``gather``).
+* **Checkpoints.**  With a ``shwm_jax.checkpoint.Checkpointer``, ``run`` saves the carry after
+  phase 1 (step 0: the dataset), after phase 2 (step 1: world-model parameters, pre-training
+  history and test metrics) and after every phase-3 chunk (step 1+k: the whole ``PPOState`` —
+  agent and world-model parameters, optimizer state, env and map states, PRNG key, update
+  counter — plus the pre-training results and the PPO history so far).  Saved are the real
+  rows (host numpy; padding is rebuilt on restore, so a run may resume on another device
+  count); with several processes the rows are gathered and process 0 writes (see
+  ``sharding.checkpointer``).  ``meta`` records the phase, ``updates_done`` and the row count.
+  Since every phase and chunk is a deterministic function of its inputs, a resumed run computes
+  bit-for-bit what the uninterrupted run does (on the same device count).
+* **Failures.**  After phase 2 its loss history and a jitted all-finite flag of the parameters
+  are checked; after every chunk its per-update losses and the parameters' flag.  A non-finite
+  value raises ``NonFiniteError`` (phase, update/epoch, loss terms, seeds) *before* the bad carry
+  would be saved, so the latest checkpoint is the last good one.  ``should_stop()`` (e.g. a
+  Ctrl-C flag) is polled after every checkpoint; when true, ``Interrupted`` is raised.
+* **Test hooks** (environment variables, read when the runner is built):
+  ``SHWM_DEBUG_NAN=policy:<u>`` makes PPO update ``u`` (1-based) use eta = NaN, i.e. a NaN
+  reward bonus, so that update's value and policy losses are NaN (the selection is always
+  compiled in: ``where(updates_done == nan_at, nan, eta)``, with ``nan_at = -1`` normally, so the
+  hook changes no program); ``SHWM_DEBUG_NAN=pretrain`` runs phase 2 with kl_weight = NaN.
+  ``SHWM_TEST_PAUSE_AT_STEP=<k>`` makes ``run`` print ``paused after checkpoint step k`` to
+  stderr after saving step k and wait until ``should_stop()`` (or a signal kills it).
 """
 
 from __future__ import annotations
 
+import os
+import sys
 import time
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
@@ -27,6 +66,7 @@ import numpy as np
 
 from shwm_jax import calibration, data, evaluate, ppo, world_model
 from shwm_jax.config import Config
+from shwm_jax.sharding import SeedMesh, all_finite
 
 
 class TrainOutput(NamedTuple):
@@ -89,93 +129,520 @@ def seed_keys(seeds: Sequence[int]) -> jax.Array:
     return jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
 
 
-def _timed_compile(fn, *args):
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    return compiled, time.perf_counter() - t0
+# ----------------------------------------------------------------------- per-row phase functions
+def _collect_row(key, cfg):
+    return phase1(key, cfg)
 
 
-def _run(compiled, *args):
+def _pretrain_row(key, dataset, cfg):
+    params, hist, metrics = phase2(key, dataset, cfg)
+    return params, hist, metrics, all_finite(params)
+
+
+def _init_row(key, wm_params, cfg):
+    return phase3_init(key, wm_params, cfg)
+
+
+def _chunk_row(n: int):
+    def _chunk_fn(state, cfg, nan_at):
+        def body(s, _):
+            # The NaN test hook (module docstring): eta is exactly cfg.eta unless updates_done == nan_at.
+            c = cfg.replace(eta=jnp.where(s.updates_done == nan_at, jnp.nan, cfg.eta))
+            return ppo.update(s, c)
+
+        state, metrics = jax.lax.scan(body, state, None, length=n)
+        return state, metrics, all_finite(state.agent_params)
+
+    return _chunk_fn
+
+
+def _eval_row(key, state, cfg):
+    return phase4(key, state, cfg)
+
+
+# ----------------------------------------------------------------------- failures
+PRETRAIN_LOSS_TERMS = (
+    "train_loss",
+    "recon",
+    "kl",
+    "dyn",
+    "reward",
+    "val_loss",
+    "val_recon",
+    "val_kl",
+    "val_dyn",
+    "val_reward",
+    "val_latent_mse",
+)
+POLICY_LOSS_TERMS = ("pg_loss", "value_loss", "entropy", "smooth_loss", "approx_kl", "grad_norm")
+
+
+class NonFiniteError(RuntimeError):
+    """A loss or the parameters became NaN/inf; the message names the phase, step, terms and seeds."""
+
+    def __init__(
+        self,
+        phase: str,
+        where: str,
+        terms: Sequence[str],
+        rows: Sequence[str],
+        last_step: int | None,
+        checkpoint_dir: str | None,
+    ):
+        self.phase, self.where, self.terms, self.rows = phase, where, list(terms), list(rows)
+        self.last_step = last_step
+        if checkpoint_dir is None:
+            saved = "no checkpoint was written (checkpointing is off)"
+        elif last_step is None:
+            saved = f"no good checkpoint exists yet in {checkpoint_dir}"
+        else:
+            saved = f"the last good checkpoint is step {last_step} in {checkpoint_dir}"
+        msg = (
+            f"non-finite {', '.join(self.terms)} in {phase} at {where} ({', '.join(self.rows)}); "
+            f"the run was stopped and {saved}"
+        )
+        super().__init__(msg)
+
+
+class Interrupted(Exception):
+    """``should_stop()`` became true; ``step`` is the checkpoint just saved (None if none)."""
+
+    def __init__(self, step: int | None, phase: str):
+        self.step, self.phase = step, phase
+        super().__init__(f"interrupted after {phase} (checkpoint step {step})")
+
+
+class Restored(NamedTuple):
+    step: int
+    phase: str  # "collect" | "pretrain" | "policy"
+    updates_done: int
+    carry: dict  # host numpy, this process's real rows
+
+
+def _first_nonfinite(hist: dict[str, np.ndarray], order: Sequence[str]):
+    """(index along axis 1, keys non-finite there, row positions) of the first non-finite entry, or None."""
+    bad = {
+        k: ~np.isfinite(np.asarray(v, np.float64))
+        for k, v in hist.items()
+        if np.issubdtype(np.asarray(v).dtype, np.floating)
+    }
+    if not bad or not any(b.any() for b in bad.values()):
+        return None
+    n = next(iter(bad.values())).shape[1]
+    for t in range(n):
+        keys = [k for k, b in bad.items() if b[:, t].any()]
+        if keys:
+            keys.sort(key=lambda k: (order.index(k) if k in order else len(order), k))
+            rows = sorted({int(r) for k in keys for r in np.nonzero(bad[k][:, t])[0]})
+            return t, keys, rows
+    return None
+
+
+# ----------------------------------------------------------------------- the driver
+def _timed(fn, *args):
     t0 = time.perf_counter()
-    out = jax.block_until_ready(compiled(*args))
+    out = jax.block_until_ready(fn(*args))
     return out, time.perf_counter() - t0
 
 
-class SeedRunner:
-    """Runs Algorithm 1 for many seeds, one jitted ``vmap``-over-seeds call per phase.
+def _canon_row_leaf(x):
+    x = np.asarray(x)
+    if x.dtype == np.float64:
+        return x.astype(np.float32)
+    if x.dtype == np.int64:
+        return x.astype(np.int32)
+    return x
 
-    Phase 3 runs as chunks of ``config.updates_per_chunk`` updates; ``on_chunk`` (if
-    given) is called between chunks with ``(updates_done, chunk_metrics, state,
-    history_so_far)`` on the host, which is where progress bars, logging and checkpoints sit.  ``timing``
-    records compile and run seconds per phase.
+
+class SeedRunner:
+    """Runs Algorithm 1 for rows = (config, seed) pairs, one sharded, vmapped, jitted call per phase.
+
+    ``config`` is one ``Config`` or a list of configs with the same static fields (a numeric
+    sweep); rows are ``[(p, s) for p in points for s in seeds]``.  ``devices`` is the number of
+    devices per process for the ``"seed"`` mesh (default all), or pass a ``mesh``.  ``timing``
+    records compile and run seconds per phase; ``compiles`` counts compilations per program.
+    Methods ``collect``/``pretrain``/``init_policy``/``chunk``/``evaluate`` take and return global
+    row-sharded arrays; ``host`` turns them into numpy arrays of this process's real rows,
+    ``gather`` into numpy arrays of all real rows (on every process).
     """
 
-    def __init__(self, config: Config, seeds: Sequence[int]):
-        self.config = config.validate()
-        self.seeds = list(seeds)
-        self.keys = jax.vmap(phase_keys)(seed_keys(self.seeds))
-        self.timing = {"compile_s": 0.0, "collect_s": 0.0, "pretrain_s": 0.0, "policy_s": 0.0, "eval_s": 0.0}
-        self._chunk_cache: dict[int, Any] = {}
+    def __init__(
+        self,
+        config: Config | Sequence[Config],
+        seeds: Sequence[int],
+        *,
+        devices: int | None = None,
+        mesh: SeedMesh | None = None,
+    ):
+        configs = [config] if isinstance(config, Config) else list(config)
+        if not configs:
+            raise ValueError("SeedRunner needs at least one config")
+        for c in configs:
+            c.validate()
+        treedef = jax.tree.structure(configs[0])
+        for c in configs[1:]:
+            if jax.tree.structure(c) != treedef:
+                raise ValueError("SeedRunner configs must share their static fields; one runner per group")
+        self.configs = configs
+        self.config = configs[0]
+        self.seeds = [int(s) for s in seeds]
+        if not self.seeds:
+            raise ValueError("SeedRunner needs at least one seed")
+        self.rows = [(p, s) for p in range(len(configs)) for s in self.seeds]
+        self.num_rows = len(self.rows)
+        self.mesh = mesh if mesh is not None else SeedMesh(devices)
+        self.padded_rows = self.mesh.padded(self.num_rows)
+        self.local_ids = self.mesh.local_row_ids(self.padded_rows)
+        self.local_real = [i for i in self.local_ids if i < self.num_rows]
+        self._real_pos = np.array([i for i, g in enumerate(self.local_ids) if g < self.num_rows], dtype=int)
 
-    def _phase(self, name, fn, *args):
-        compiled, tc = _timed_compile(fn, *args)
-        out, tr = _run(compiled, *args)
-        self.timing["compile_s"] += tc
-        self.timing[name] += tr
+        keys = np.asarray(jax.vmap(phase_keys)(seed_keys([s for _, s in self.rows])))  # [4, R, 2]
+        self.keys = PhaseKeys(*[self.mesh.put(self._pad(k)) for k in keys])
+        cfg_rows = jax.tree.map(
+            lambda *xs: np.stack([_canon_row_leaf(x) for x in xs]), *[configs[p] for p, _ in self.rows]
+        )
+        self.cfg_rows = self.mesh.put(self._pad(cfg_rows))
+
+        nan_at = np.full((self.num_rows,), -1, np.int32)
+        hook = os.environ.get("SHWM_DEBUG_NAN", "")
+        if hook.startswith("policy:"):
+            nan_at[:] = int(hook.split(":", 1)[1]) - 1
+        self._nan_at = self.mesh.put(self._pad(nan_at))
+        self._pretrain_cfg = self.cfg_rows
+        if hook == "pretrain":
+            bad = cfg_rows.replace(kl_weight=np.full_like(cfg_rows.kl_weight, np.nan))
+            self._pretrain_cfg = self.mesh.put(self._pad(bad))
+        pause = os.environ.get("SHWM_TEST_PAUSE_AT_STEP")
+        self._pause_at = int(pause) if pause not in (None, "") else None
+
+        self.timing = {"compile_s": 0.0, "collect_s": 0.0, "pretrain_s": 0.0, "policy_s": 0.0, "eval_s": 0.0}
+        self.compiles: dict[str, int] = {}
+        self.last_chunk_s = 0.0
+        self._programs: dict[str, Any] = {}
+        self._shapes: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------ rows and host views
+    def _pad(self, tree):
+        """Host arrays of the real rows -> of the padded rows (repeat the last row)."""
+        extra = self.padded_rows - self.num_rows
+        if extra == 0:
+            return tree
+        return jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], extra, axis=0)], axis=0), tree)
+
+    def host(self, tree):
+        """Numpy copies of this process's real rows (padding dropped)."""
+        return jax.tree.map(lambda x: x[self._real_pos], self.mesh.local_rows(tree))
+
+    def gather(self, tree):
+        """Numpy copies of all real rows, on every process (a collective with several processes)."""
+        block = self.mesh.local_rows(tree)
+        if self.mesh.process_count > 1:
+            from jax.experimental import multihost_utils
+
+            block = jax.tree.map(np.asarray, multihost_utils.process_allgather(block, tiled=True))
+        return jax.tree.map(lambda x: x[: self.num_rows], block)
+
+    def put_rows(self, tree):
+        """Global row-sharded arrays from host arrays of all real rows (as returned by ``gather``)."""
+        return self.mesh.put(self._pad(tree))
+
+    def local_view(self, tree):
+        """This process's rows of host arrays of all real rows."""
+        idx = np.asarray(self.local_real, dtype=int)
+        return jax.tree.map(lambda x: np.asarray(x)[idx], tree)
+
+    def row_labels(self, rows: Sequence[int]) -> list[str]:
+        """Human labels of real rows (global row indices)."""
+        out = []
+        for r in rows:
+            p, s = self.rows[r]
+            out.append(f"seed {s}" + (f", point {p}" if len(self.configs) > 1 else ""))
         return out
 
+    def _any(self, flag: bool) -> bool:
+        """``flag`` or-ed over processes (so every process takes the same decision)."""
+        if self.mesh.process_count == 1:
+            return bool(flag)
+        from jax.experimental import multihost_utils
+
+        return bool(np.any(multihost_utils.process_allgather(np.array([bool(flag)]))))
+
+    # ------------------------------------------------------------------ programs
+    def _fn(self, name: str, row_fn, num_args: int):
+        if name not in self._programs:
+            self._programs[name] = {"mapped": self.mesh.map(row_fn, num_args), "compiled": None}
+        return self._programs[name]
+
+    def _call(self, name: str, timing_key: str | None, row_fn, *args):
+        prog = self._fn(name, row_fn, len(args))
+        if prog["compiled"] is None:
+            t0 = time.perf_counter()
+            prog["compiled"] = prog["mapped"].lower(*args).compile()
+            self.timing["compile_s"] += time.perf_counter() - t0
+            self.compiles[name] = self.compiles.get(name, 0) + 1
+        out, dt = _timed(prog["compiled"], *args)
+        if timing_key is not None:
+            self.timing[timing_key] += dt
+        return out, dt
+
+    def _shape(self, name: str, row_fn, *args):
+        if name not in self._shapes:
+            self._shapes[name] = jax.eval_shape(self._fn(name, row_fn, len(args))["mapped"], *args)
+        return self._shapes[name]
+
+    # ------------------------------------------------------------------ phases (global arrays)
     def collect(self):
-        fn = jax.vmap(phase1, in_axes=(0, None))
-        return self._phase("collect_s", fn, self.keys.collect, self.config)
+        return self._call("collect", "collect_s", _collect_row, self.keys.collect, self.cfg_rows)[0]
 
     def pretrain(self, dataset):
-        fn = jax.vmap(phase2, in_axes=(0, 0, None))
-        return self._phase("pretrain_s", fn, self.keys.pretrain, dataset, self.config)
+        """Returns (wm_params, history, metrics, params_finite [R'])."""
+        return self._call(
+            "pretrain", "pretrain_s", _pretrain_row, self.keys.pretrain, dataset, self._pretrain_cfg
+        )[0]
 
     def init_policy(self, wm_params):
-        fn = jax.vmap(phase3_init, in_axes=(0, 0, None))
-        return self._phase("policy_s", fn, self.keys.ppo, wm_params, self.config)
+        return self._call("init_policy", "policy_s", _init_row, self.keys.ppo, wm_params, self.cfg_rows)[0]
 
     def chunk(self, state, n: int):
-        if n not in self._chunk_cache:
-            fn = jax.vmap(lambda s, c: ppo.run_updates(s, c, n), in_axes=(0, None))
-            compiled, tc = _timed_compile(fn, state, self.config)
-            self.timing["compile_s"] += tc
-            self._chunk_cache[n] = compiled
-        out, tr = _run(self._chunk_cache[n], state, self.config)
-        self.timing["policy_s"] += tr
+        """``n`` PPO updates; returns (state, metrics [R', n], params_finite [R'])."""
+        out, dt = self._call(f"chunk{n}", "policy_s", _chunk_row(n), state, self.cfg_rows, self._nan_at)
+        self.last_chunk_s = dt
         return out
 
-    def policy(self, state, on_chunk: Callable[[int, dict], None] | None = None, start: int = 0,
-               history: list | None = None):
-        """Run the remaining updates from ``start``; returns (state, history dict [S, U])."""
+    def evaluate(self, state):
+        return self._call("eval", "eval_s", _eval_row, self.keys.eval, state, self.cfg_rows)[0]
+
+    # ------------------------------------------------------------------ checkpoints
+    def layout(self) -> dict:
+        """What a checkpoint's arrays depend on besides the fingerprint: the row count (not the devices)."""
+        return {"rows": self.num_rows}
+
+    def _rows_like(self, tree):
+        return jax.tree.map(lambda s: jax.ShapeDtypeStruct((self.num_rows, *s.shape[1:]), s.dtype), tree)
+
+    def carry_like(self, phase: str, updates_done: int = 0) -> dict:
+        """The ``like`` tree of a checkpointed carry (``jax.eval_shape``: nothing is computed)."""
+        ds = self._shape("collect", _collect_row, self.keys.collect, self.cfg_rows)
+        if phase == "collect":
+            return {"dataset": self._rows_like(ds)}
+        wm_params, wm_hist, wm_metrics, _ = self._shape(
+            "pretrain", _pretrain_row, self.keys.pretrain, ds, self.cfg_rows
+        )
+        pre = {"wm_hist": self._rows_like(wm_hist), "wm_metrics": self._rows_like(wm_metrics)}
+        if phase == "pretrain":
+            return {"wm_params": self._rows_like(wm_params), **pre}
+        state = self._shape("init_policy", _init_row, self.keys.ppo, wm_params, self.cfg_rows)
+        n = min(self.config.updates_per_chunk, self.config.num_updates)
+        _, metrics, _ = self._shape(f"chunk{n}", _chunk_row(n), state, self.cfg_rows, self._nan_at)
+        hist = {k: jax.ShapeDtypeStruct((self.num_rows, updates_done), v.dtype) for k, v in metrics.items()}
+        return {**pre, "state": self._rows_like(state), "ppo_history": hist}
+
+    def restore(self, checkpointer) -> Restored:
+        """Read the latest checkpoint (``CheckpointError`` if absent, mismatching or corrupt)."""
+        from shwm_jax.checkpoint import CheckpointError
+
+        step = checkpointer.latest_step()
+        if step is None:
+            raise CheckpointError(f"no checkpoint found in {checkpointer.directory}; nothing to resume")
+        meta = checkpointer.read_meta(step)
+        if meta.get("layout") != self.layout() or meta.get("phase") not in ("collect", "pretrain", "policy"):
+            raise CheckpointError(
+                f"checkpoint step {step} in {checkpointer.directory} holds {meta.get('layout')}, this run "
+                f"has {self.layout()}; resume with the arguments the run was started with"
+            )
+        like = self.carry_like(meta["phase"], int(meta.get("updates_done", 0)))
+        carry, meta = checkpointer.restore(like, step)
+        carry = jax.tree.map(np.asarray, carry)
+        return Restored(step, meta["phase"], int(meta.get("updates_done", 0)), carry)
+
+    # ------------------------------------------------------------------ the whole run
+    def run(
+        self,
+        on_phase: Callable[[str], None] | None = None,
+        on_chunk=None,
+        *,
+        checkpointer=None,
+        restored: Restored | None = None,
+        should_stop: Callable[[], bool] | None = None,
+        on_phase_end: Callable[[str, dict], None] | None = None,
+    ) -> TrainOutput:
+        """Algorithm 1 for every row, resuming from ``restored`` (see ``restore``) if given.
+
+        ``on_phase(name)`` is called when a phase starts, ``on_phase_end(name, info)`` when it ends
+        (info: seconds, env_steps, ...), ``on_chunk(updates_done, chunk_metrics, state, history)``
+        after every phase-3 chunk (host numpy of this process's real rows).  Returns host numpy
+        arrays of this process's real rows.  With several processes every process calls ``run``;
+        checkpoints hold all rows and are written by process 0 (``checkpointer`` may be None elsewhere).
+        """
         cfg = self.config
-        hist = list(history or [])
-        done = start
+        note = on_phase or (lambda _: None)
+        done_cb = on_phase_end or (lambda *_: None)
+        stop = should_stop or (lambda: False)
+        ckdir = None if checkpointer is None else str(checkpointer.directory)
+        writer = checkpointer is not None and self.mesh.process_index == 0
+        box = {"step": None if restored is None else restored.step}
+        at = -1 if restored is None else {"collect": 0, "pretrain": 1, "policy": 2}[restored.phase]
+        n_local = len(self.local_real)
+
+        def save(phase, carry, updates_done=0):
+            if checkpointer is not None:
+                step = 0 if box["step"] is None else box["step"] + 1
+                if writer:
+                    meta = {"phase": phase, "updates_done": int(updates_done), "layout": self.layout()}
+                    checkpointer.save(step, carry, meta=meta)
+                box["step"] = step
+                if self._pause_at is not None and step == self._pause_at:
+                    print(f"paused after checkpoint step {step}", file=sys.stderr, flush=True)
+                    while not stop():
+                        time.sleep(0.05)
+            if self._any(stop()):
+                raise Interrupted(box["step"], phase)
+
+        # ---- phase 1
+        if at < 0:
+            note("collect")
+            dataset = self.collect()
+            done_cb(
+                "collect",
+                {
+                    "seconds": self.timing["collect_s"],
+                    "env_steps": n_local * cfg.collect_episodes * _max_steps(cfg),
+                },
+            )
+            save("collect", {"dataset": self.gather(dataset)})
+        elif at == 0:
+            dataset = self.put_rows(restored.carry["dataset"])
+        # ---- phase 2
+        if at < 1:
+            note("pretrain")
+            wm_params, wm_hist, wm_metrics, finite = self.pretrain(dataset)
+            del dataset
+            wm_hist_f, wm_metrics_f, finite_f = self.gather((wm_hist, wm_metrics, finite))
+            self._check_pretrain(wm_hist_f, finite_f, ckdir, box["step"])
+            done_cb(
+                "pretrain",
+                {
+                    "seconds": self.timing["pretrain_s"],
+                    "epochs": cfg.wm_epochs,
+                    "val_loss": float(np.mean(wm_hist_f["val_loss"][:, -1])),
+                },
+            )
+            save(
+                "pretrain",
+                {"wm_params": self.gather(wm_params), "wm_hist": wm_hist_f, "wm_metrics": wm_metrics_f},
+            )
+        else:
+            wm_hist_f, wm_metrics_f = restored.carry["wm_hist"], restored.carry["wm_metrics"]
+            if at == 1:
+                wm_params = self.put_rows(restored.carry["wm_params"])
+        # ---- phase 3
+        note("policy")
+        if at < 2:
+            state = self.init_policy(wm_params)
+            done, hist = 0, {}
+        else:
+            state = self.put_rows(restored.carry["state"])
+            done, hist = restored.updates_done, dict(restored.carry["ppo_history"])
+            if done and on_chunk is not None:
+                on_chunk(
+                    done,
+                    self.local_view({k: v[:, -1:] for k, v in hist.items()}),
+                    state,
+                    self.local_view(hist),
+                )
         while done < cfg.num_updates:
             n = min(cfg.updates_per_chunk, cfg.num_updates - done)
-            state, metrics = self.chunk(state, n)
-            metrics = jax.tree.map(np.asarray, metrics)
-            hist.append(metrics)
+            state, metrics, finite = self.chunk(state, n)
+            metrics_f, finite_f = self.gather((metrics, finite))
+            self._check_chunk(metrics_f, finite_f, done, ckdir, box["step"])
+            if hist:
+                hist = {k: np.concatenate([hist[k], metrics_f[k]], axis=1) for k in hist}
+            else:
+                hist = metrics_f
             done += n
             if on_chunk is not None:
-                on_chunk(done, metrics, state, hist)
-        merged = {k: np.concatenate([h[k] for h in hist], axis=1) for k in hist[0]} if hist else {}
-        return state, merged
-
-    def evaluate(self, state):
-        fn = jax.vmap(phase4, in_axes=(0, 0, None))
-        return self._phase("eval_s", fn, self.keys.eval, state, self.config)
-
-    def run(self, on_phase: Callable[[str], None] | None = None, on_chunk=None) -> TrainOutput:
-        note = on_phase or (lambda _: None)
-        note("collect")
-        dataset = self.collect()
-        note("pretrain")
-        wm_params, wm_hist, wm_metrics = self.pretrain(dataset)
-        note("policy")
-        state = self.init_policy(wm_params)
-        state, ppo_hist = self.policy(state, on_chunk)
+                on_chunk(done, self.local_view(metrics_f), state, self.local_view(hist))
+            save(
+                "policy",
+                {
+                    "wm_hist": wm_hist_f,
+                    "wm_metrics": wm_metrics_f,
+                    "state": self.gather(state),
+                    "ppo_history": hist,
+                },
+                done,
+            )
+        done_cb("policy", {"seconds": self.timing["policy_s"]})
+        # ---- evaluation
         note("eval")
         ev = self.evaluate(state)
-        return TrainOutput(wm_params, state.agent_params, wm_hist, ppo_hist, wm_metrics, ev)
+        done_cb("eval", {"seconds": self.timing["eval_s"], "episodes": n_local * cfg.eval_episodes})
+        return TrainOutput(
+            self.host(state.wm_params),
+            self.host(state.agent_params),
+            self.local_view(wm_hist_f),
+            self.local_view(hist),
+            self.local_view(wm_metrics_f),
+            self.host(ev),
+        )
+
+    # ------------------------------------------------------------------ non-finite checks
+    def _check_pretrain(self, hist, finite, ckdir, last_step):
+        found = _first_nonfinite({k: hist[k] for k in PRETRAIN_LOSS_TERMS if k in hist}, PRETRAIN_LOSS_TERMS)
+        if found is not None:
+            t, keys, rows = found
+            raise NonFiniteError(
+                "phase 2 (pretrain)",
+                f"epoch {t + 1} of {self.config.wm_epochs}",
+                keys,
+                self.row_labels(rows),
+                last_step,
+                ckdir,
+            )
+        if not np.all(finite):
+            rows = [int(i) for i in np.nonzero(~np.asarray(finite))[0]]
+            raise NonFiniteError(
+                "phase 2 (pretrain)",
+                f"the end of epoch {self.config.wm_epochs}",
+                ["world-model parameters"],
+                self.row_labels(rows),
+                last_step,
+                ckdir,
+            )
+
+    def _check_chunk(self, metrics, finite, done_before, ckdir, last_step):
+        total = self.config.num_updates
+        found = _first_nonfinite(metrics, POLICY_LOSS_TERMS)
+        if found is not None:
+            t, keys, rows = found
+            raise NonFiniteError(
+                "phase 3 (policy)",
+                f"update {done_before + t + 1} of {total}",
+                keys,
+                self.row_labels(rows),
+                last_step,
+                ckdir,
+            )
+        if not np.all(finite):
+            n = next(iter(metrics.values())).shape[1]
+            rows = [int(i) for i in np.nonzero(~np.asarray(finite))[0]]
+            raise NonFiniteError(
+                "phase 3 (policy)",
+                f"update {done_before + n} of {total}",
+                ["agent parameters"],
+                self.row_labels(rows),
+                last_step,
+                ckdir,
+            )
+
+    # ------------------------------------------------------------------ accounting
+    def env_steps(self) -> int:
+        """PPO env steps of this process's real rows."""
+        c = self.config
+        return int(len(self.local_real) * c.num_updates * c.rollout_steps * c.num_envs)
+
+
+def _max_steps(cfg: Config) -> int:
+    import envs
+
+    return int(envs.PRESETS[cfg.env_id].max_steps)

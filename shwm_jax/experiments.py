@@ -1,0 +1,612 @@
+"""The paper's evaluation (§4), measured: Tables 3-5, Figures 2-8 and a results report, from one command.
+
+    python -m shwm_jax.experiments --tables 3 4 5 --preset paper --num-seeds 10 --out results/paper
+    python -m shwm_jax.experiments --preset full --env GridNav-PO-8x8 --num-seeds 10
+    python -m shwm_jax.experiments --preset smoke --num-seeds 2 --out /tmp/exp_smoke
+    python -m shwm_jax.experiments --preset smoke --variants shwm-nm no-map --out /tmp/exp_two
+
+What runs.  Every trained row of the chosen tables — Table 3: ``deterministic-latent`` (the
+paper's "deterministic world model"), ``no-ensemble`` ("neural map only"), ``no-map``
+("ensemble world model"), ``shwm-nm``; Table 4: each ablation; Table 5: ``shwm-nm`` — is a
+variant of ``shwm_jax.config``.  The variants run **one after another** (each is a different
+compiled program: the variant is a static field of ``Config``), each with all its seeds
+vmapped inside one ``pipeline.SeedRunner`` (Algorithm 1: collect, pre-train, PPO, greedy
+evaluation).  The reference policies ``random`` and ``oracle`` (BFS shortest path; no table
+of the paper has it) are evaluated with the same seeds and episode counts
+(``evaluate.evaluate_reference``, as ``train.py`` does).  ``--variants`` restricts the trained
+variants (rows of the others are reported as "not run").
+
+Output directory (``--out``, default ``results/<preset>`` for the paper env and
+``results/<preset>-<env>`` otherwise)::
+
+    experiment.json            exact command, config, versions, seeds, wall-clock per variant
+    runs/<variant>/            metrics.json (DESIGN §5 schema), history.csv, config.json
+    runs/references.json       random and oracle, per seed and summarised
+    artifacts/*.npz            what the figures are drawn from (histories, episode, calibration)
+    figures/*.png              Figs. 2-8 (``shwm_jax.plots``)
+    table{3,4,5}.md/.csv       the tables with statistics and the paper's values (``shwm_jax.report``)
+    report.md                  everything above assembled
+
+Figures 4-7 come from one greedy episode of seed 0's trained ``shwm-nm`` agent
+(``shwm_jax.trajectory``: the first successful one of ``--trajectory-candidates`` episodes,
+else the first; the report says which), Fig. 8 from seed 0's test-split calibration arrays.
+Per seed, ``metrics.json`` also carries the scaled calibration numbers
+(``ece_scaled``, ``nll_scaled``, ``variance_scale``; ``shwm_jax.calibration``).
+
+A variant whose training hits a non-finite loss (``pipeline.NonFiniteError``) is recorded as
+failed and the sweep goes on.  ``experiment.json`` and the run's files are written after every
+variant, so ``python -m shwm_jax.report DIR`` can report a partial sweep.
+
+Exit status: 0 done (also with failed variants, which the report names); 2 bad argument or
+an existing non-empty ``--out`` without ``--overwrite``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from shwm_jax import report
+
+TABLE_VARIANTS = {
+    3: ("deterministic-latent", "no-ensemble", "no-map", "shwm-nm"),
+    4: ("shwm-nm", "no-map", "no-uncertainty-propagation", "no-ensemble", "no-bonus", "deterministic-latent"),
+    5: ("shwm-nm",),
+}
+RUN_ORDER = (
+    "shwm-nm",
+    "no-map",
+    "no-uncertainty-propagation",
+    "no-ensemble",
+    "no-bonus",
+    "deterministic-latent",
+)
+PACKAGES = ("jax", "jaxlib", "flax", "optax", "distrax", "chex", "numpy", "scipy", "matplotlib", "gymnasium")
+EXTRA_CALIBRATION_KEYS = ("ece_scaled", "nll_scaled", "variance_scale")
+PRESETS = ("paper", "full", "smoke")
+OUTPUT_FILES = (
+    "experiment.json",
+    "report.md",
+    "headline.md",
+    "table[345].md",
+    "table[345].csv",
+    "table5_variants.csv",
+)
+
+
+def log(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+def fail(msg: str, code: int = 2):
+    print(f"error: {msg}", file=sys.stderr)
+    raise SystemExit(code)
+
+
+# ----------------------------------------------------------------------------- arguments
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m shwm_jax.experiments",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--tables",
+        type=int,
+        nargs="+",
+        default=[3, 4, 5],
+        choices=[3, 4, 5],
+        help="which of the paper's tables to reproduce (default: 3 4 5)",
+    )
+    p.add_argument("--preset", default="paper", choices=PRESETS, help="budget preset (default: paper)")
+    p.add_argument(
+        "--env",
+        default="GridNav-Paper-8x8",
+        help="GridNav-Paper-8x8 | GridNav-PO-8x8 | GridNav-Rooms-13x13 (default: the paper's env)",
+    )
+    p.add_argument("--num-seeds", type=int, default=10, help="seeds per row, vmapped (default: 10)")
+    p.add_argument("--seed", type=int, default=0, help="first seed; seeds are seed, seed+1, ... (default: 0)")
+    p.add_argument(
+        "--eval-episodes", type=int, default=None, help="override the evaluation episodes per seed"
+    )
+    p.add_argument(
+        "--variants",
+        nargs="+",
+        default=None,
+        help="train only these variants (default: every variant the tables need)",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config overrides applied to the preset before each variant's switch",
+    )
+    p.add_argument("--out", default=None, help="output directory (default: results/<preset>[-<env>])")
+    p.add_argument("--overwrite", action="store_true", help="allow writing into an existing directory")
+    p.add_argument("--no-figures", dest="figures", action="store_false", help="skip the figures")
+    p.add_argument(
+        "--trajectory-candidates",
+        type=int,
+        default=4,
+        help="greedy episodes played for Figs. 4-7; the first success is drawn (default: 4)",
+    )
+    p.add_argument("--quiet", action="store_true", help="one log line per variant and phase only")
+    return p
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    args = build_parser().parse_args(argv)
+    import envs
+    from shwm_jax.config import VARIANTS
+
+    if args.env not in envs.PRESETS:
+        fail(f"--env {args.env!r} is not an environment; allowed: {', '.join(envs.PRESETS)}")
+    if args.num_seeds < 1:
+        fail(f"--num-seeds {args.num_seeds} is invalid; allowed: an integer >= 1")
+    if args.seed < 0:
+        fail(f"--seed {args.seed} is invalid; allowed: an integer >= 0")
+    if args.eval_episodes is not None and args.eval_episodes < 1:
+        fail(f"--eval-episodes {args.eval_episodes} is invalid; allowed: an integer >= 1")
+    if args.trajectory_candidates < 1:
+        fail(f"--trajectory-candidates {args.trajectory_candidates} is invalid; allowed: an integer >= 1")
+    for v in args.variants or []:
+        if v not in VARIANTS:
+            fail(
+                f"--variants {v!r} is not a variant; allowed: {', '.join(VARIANTS)} "
+                "(the reference policies random and oracle are always evaluated)"
+            )
+    args.tables = sorted(set(args.tables))
+    if args.out is None:
+        name = args.preset if args.env == "GridNav-Paper-8x8" else f"{args.preset}-{args.env}"
+        args.out = str(Path("results") / name)
+    return args
+
+
+def canonical_command(args: argparse.Namespace) -> str:
+    """The command with every option explicit (so it reproduces the run even if defaults change)."""
+    parts = [
+        "python",
+        "-m",
+        "shwm_jax.experiments",
+        "--tables",
+        *map(str, args.tables),
+        "--preset",
+        args.preset,
+        "--env",
+        args.env,
+        "--num-seeds",
+        str(args.num_seeds),
+        "--seed",
+        str(args.seed),
+    ]
+    if args.eval_episodes is not None:
+        parts += ["--eval-episodes", str(args.eval_episodes)]
+    if args.variants:
+        parts += ["--variants", *args.variants]
+    if args.overrides:
+        parts += ["--set", *args.overrides]
+    parts += ["--out", args.out]
+    if args.overwrite:
+        parts.append("--overwrite")
+    if not args.figures:
+        parts.append("--no-figures")
+    if args.trajectory_candidates != 4:
+        parts += ["--trajectory-candidates", str(args.trajectory_candidates)]
+    if args.quiet:
+        parts.append("--quiet")
+    return " ".join(shlex.quote(p) for p in parts)
+
+
+def variants_for(tables: Sequence[int], only: Sequence[str] | None = None) -> list[str]:
+    """The trained variants the tables need, in run order (``shwm-nm`` first), restricted to ``only``."""
+    need = {v for t in tables for v in TABLE_VARIANTS[t]}
+    if only:
+        need = set(only)
+    return [v for v in RUN_ORDER if v in need]
+
+
+def build_configs(args: argparse.Namespace, variants: Sequence[str]) -> dict:
+    from shwm_jax import sweep
+    from shwm_jax.config import get_preset
+
+    try:
+        overrides = sweep.parse_set(args.overrides)
+    except sweep.SweepError as e:
+        fail(str(e))
+    base = {"env_id": args.env, **overrides}
+    if args.eval_episodes is not None:
+        base["eval_episodes"] = args.eval_episodes
+    out = {}
+    for v in variants:
+        try:
+            out[v] = get_preset(args.preset, **base).for_variant(v).validate()
+        except (ValueError, TypeError) as e:
+            fail(f"{e} (variant {v})")
+    return out
+
+
+# ----------------------------------------------------------------------------- provenance
+def versions() -> dict:
+    out = {}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def git_commit() -> str | None:
+    """``git rev-parse HEAD`` (read-only), or None outside a checkout."""
+    try:
+        r = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).resolve().parents[1],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+        return r.stdout.strip() or None if r.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def _now() -> str:
+    return datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
+
+
+# ----------------------------------------------------------------------------- one variant
+def run_variant(cfg, seeds: Sequence[int], label: str, quiet: bool):
+    """Train ``cfg`` for every seed (one SeedRunner); returns (TrainOutput, runner.timing, wall seconds)."""
+    from shwm_jax.pipeline import SeedRunner
+
+    t0 = time.perf_counter()
+    runner = SeedRunner(cfg, seeds)
+
+    def on_phase(name):
+        log(f"{label}: {name}")
+
+    def on_chunk(done, metrics, *_):
+        if quiet:
+            return
+        ret = float(np.mean(np.asarray(metrics["episode_return"])[:, -1]))
+        succ = float(np.mean(np.asarray(metrics["success_rate"])[:, -1]))
+        log(f"{label}: policy update {done}/{cfg.num_updates}, training return {ret:.2f}, success {succ:.2f}")
+
+    tout = runner.run(on_phase=on_phase, on_chunk=on_chunk)
+    return tout, dict(runner.timing), time.perf_counter() - t0
+
+
+def per_seed_rows(tout, seeds: Sequence[int]) -> list[dict]:
+    """``[{"seed", "eval"}]`` with DESIGN §5's eval block plus the scaled calibration numbers."""
+    from shwm_jax import calibration, results
+
+    calib = calibration.calibration_metrics(tout.wm_metrics)
+    rows = []
+    for i, seed in enumerate(seeds):
+        ev = results.per_seed_eval(i, tout.eval, tout.wm_metrics, calib)
+        for k in EXTRA_CALIBRATION_KEYS:
+            if k in calib:
+                ev[k] = float(np.asarray(calib[k])[i])
+        rows.append({"seed": int(seed), "eval": ev})
+    return rows
+
+
+def reference_rows(env_id: str, seeds: Sequence[int], episodes: int) -> dict:
+    """random and oracle per seed, with the keys ``train.py`` uses (``evaluate_reference(PRNGKey(seed))``)."""
+    import jax
+
+    from shwm_jax import evaluate, results
+
+    out = {}
+    for name in report.REFERENCES:
+        per_seed = []
+        for s in seeds:
+            ev = evaluate.evaluate_reference(jax.random.PRNGKey(int(s)), env_id, name, episodes)
+            per_seed.append({"seed": int(s), "eval": {k: float(v) for k, v in ev.items()}})
+        out[name] = {"per_seed": per_seed, "summary": results.summarize_seeds(per_seed, results.TABLE_KEYS)}
+    return out
+
+
+def _per_step(history: dict) -> dict:
+    """The ``[seeds, steps]`` entries of a history (``history.csv`` has one scalar per cell; other shapes,
+    e.g. per-member counts, stay in ``artifacts/history-<variant>.npz``)."""
+    return {k: v for k, v in history.items() if np.ndim(v) == 2}
+
+
+def save_history(path: Path, tout) -> None:
+    arrays = {f"wm_{k}": np.asarray(v) for k, v in tout.wm_history.items()}
+    arrays.update({f"ppo_{k}": np.asarray(v) for k, v in tout.ppo_history.items()})
+    np.savez_compressed(path, **arrays)
+
+
+def save_episode_artifacts(art: Path, tout, cfg, seed: int, candidates: int, variance_scale=None) -> dict:
+    """Seed 0's greedy episode (Figs. 4-7) and calibration arrays (Fig. 8); returns the episode's summary."""
+    import jax
+
+    from shwm_jax import trajectory
+
+    agent0 = jax.tree.map(lambda x: x[0], tout.agent_params)
+    wm0 = jax.tree.map(lambda x: x[0], tout.wm_params)
+    key = jax.random.fold_in(jax.random.PRNGKey(int(seed)), 2024)
+    ep = trajectory.record_greedy_episode(key, agent0, wm0, cfg, candidates)
+    obs = ep["obs"][:8]
+    recon = trajectory.reconstruct(wm0, obs, cfg)
+    feats = ep["map_features"]
+    np.savez_compressed(
+        art / "episode.npz",
+        pos=ep["pos"],
+        start=ep["start"],
+        goal=ep["goal"],
+        walls=ep["walls"],
+        u_enc=ep["u_enc"],
+        u_dyn=ep["u_dyn"],
+        u_map=ep["u_map"],
+        u_total=ep["u_total"],
+        action=ep["action"],
+        map_uncertainty=ep["map_uncertainty"],
+        map_feature_norm=np.linalg.norm(feats, axis=-1),
+        final_features=feats[-1],
+        obs=obs,
+        recon=recon,
+    )
+    wm = tout.wm_metrics
+    m = np.asarray(wm["calib_mask"][0], bool)
+    calib = {
+        "var": np.asarray(wm["calib_var"][0])[m].ravel(),
+        "err": np.asarray(wm["calib_err"][0])[m].ravel(),
+    }
+    if variance_scale is not None:
+        calib["variance_scale"] = np.asarray(variance_scale)
+    np.savez_compressed(art / "calibration.npz", **calib)
+    keys = ("index", "success", "length", "optimal_length", "return", "candidates", "candidate_successes")
+    return {"seed": int(seed), **{k: ep[k] for k in keys}}
+
+
+# ----------------------------------------------------------------------------- figures
+def make_figures(out_dir, variants: Sequence[str], main_variant: str = "shwm-nm") -> dict[str, str]:
+    """Draw Figs. 2-8 from ``artifacts/`` into ``figures/``; returns {file: error} for figures that failed."""
+    from shwm_jax import plots
+
+    out_dir = Path(out_dir)
+    art, figs = out_dir / "artifacts", out_dir / "figures"
+    figs.mkdir(parents=True, exist_ok=True)
+    errors: dict[str, str] = {}
+
+    def attempt(name, fn):
+        try:
+            fn(figs / name)
+        except Exception as e:  # noqa: BLE001 - a broken figure must not lose the tables
+            errors[name] = f"{type(e).__name__}: {e}"
+            log(f"figure {name} failed: {errors[name]}")
+
+    hist = {
+        v: dict(np.load(art / f"history-{v}.npz")) for v in variants if (art / f"history-{v}.npz").exists()
+    }
+    if main_variant in hist:
+        h = hist[main_variant]
+        fig2 = {"wm_u_enc": h.get("wm_u_enc"), "wm_u_dyn": h.get("wm_u_dyn")}
+        fig2.update({k: h.get(f"ppo_{k}") for k in ("u_enc", "u_dyn", "u_map", "u_total")})
+        attempt("fig2_uncertainty.png", lambda p: plots.fig2_uncertainty(fig2, p))
+    if hist:
+        eps = hist[main_variant]["ppo_eps"] if main_variant in hist else None
+        ret = {v: h["ppo_episode_return"] for v, h in hist.items()}
+        succ = {v: h["ppo_success_rate"] for v, h in hist.items()}
+        attempt(
+            "fig3_learning_curves.png",
+            lambda p: plots.fig3_learning_curves(ret, eps, p, "training episode return (env reward)"),
+        )
+        attempt(
+            "fig3_success.png", lambda p: plots.fig3_learning_curves(succ, eps, p, "training success rate")
+        )
+    if (art / "episode.npz").exists():
+        ep = dict(np.load(art / "episode.npz"))
+        ms = ep["map_uncertainty"].shape[-1]
+        offset = np.array([ms // 2, ms // 2]) - ep["start"]
+        attempt(
+            "fig4_uncertainty_heatmap.png",
+            lambda p: plots.fig4_uncertainty_heatmap(
+                ep["map_uncertainty"][-1], ep["walls"], ep["start"], ep["goal"], ep["pos"], offset, p
+            ),
+        )
+        attempt(
+            "fig5_trajectory_uncertainty.png",
+            lambda p: plots.fig5_trajectory_uncertainty(
+                ep["walls"],
+                ep["pos"],
+                ep["u_total"],
+                p,
+                ep["start"],
+                ep["goal"],
+                {k: ep[k] for k in ("u_enc", "u_dyn", "u_map")},
+            ),
+        )
+        attempt(
+            "fig6_map_features.png",
+            lambda p: plots.fig6_map_features(ep["final_features"], ep["map_uncertainty"][-1], p),
+        )
+        attempt("fig7_reconstructions.png", lambda p: plots.fig7_reconstructions(ep["obs"], ep["recon"], p))
+    if (art / "calibration.npz").exists():
+        c = dict(np.load(art / "calibration.npz"))
+        attempt("fig8_reliability.png", lambda p: plots.fig8_reliability(c["var"], c["err"], p))
+        if "variance_scale" in c:
+            attempt(
+                "fig8_reliability_scaled.png",
+                lambda p: plots.fig8_reliability(float(c["variance_scale"]) * c["var"], c["err"], p),
+            )
+    return errors
+
+
+# ----------------------------------------------------------------------------- the sweep
+def prepare_out(args: argparse.Namespace) -> Path:
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        fail(f"--out {out} exists and is not a directory; allowed: a new or empty directory")
+    if out.exists() and any(out.iterdir()):
+        if not args.overwrite:
+            fail(f"output directory {out} exists; pass --overwrite to replace it, or choose another --out")
+        for sub in ("runs", "artifacts", "figures"):  # this module's outputs only; other files are kept
+            shutil.rmtree(out / sub, ignore_errors=True)
+        for name in OUTPUT_FILES:
+            for p in out.glob(name):
+                p.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def run(args: argparse.Namespace) -> Path:
+    """Run the sweep described by ``args`` (see ``parse_args``); returns the report's path."""
+    from shwm_jax import results
+
+    t_start = time.perf_counter()
+    variants = variants_for(args.tables, args.variants)
+    configs = build_configs(args, variants)
+    if not configs:
+        fail("no variant to train; allowed: --tables and/or --variants naming at least one variant")
+    out = prepare_out(args)
+    (out / "runs").mkdir(exist_ok=True)
+    (out / "artifacts").mkdir(exist_ok=True)
+    seeds = list(range(args.seed, args.seed + args.num_seeds))
+    first = next(iter(configs.values()))
+    experiment = {
+        "command": canonical_command(args),
+        "preset": args.preset, "env": args.env, "seeds": seeds, "tables": args.tables, "variants": variants,
+        "eval_episodes": first.eval_episodes, "overrides": list(args.overrides),
+        "versions": versions(), "environment": results.environment_info(), "code_version": _code_version(),
+        "git_commit": git_commit(), "started": _now(), "finished": None,
+        "timing": {"variants": {}, "references_s": 0.0, "figures_s": 0.0, "total_s": None,
+                   "loadavg_start": _loadavg(), "loadavg_end": None},
+        "failed": {}, "trajectory": None, "figure_errors": {},
+    }  # fmt: skip
+
+    def save_experiment():
+        experiment["timing"]["total_s"] = time.perf_counter() - t_start
+        results.write_json(out / "experiment.json", experiment)
+
+    save_experiment()
+    log(
+        f"{args.env}, preset {args.preset}, seeds {seeds[0]}..{seeds[-1]}, variants: {', '.join(variants)}; "
+        f"writing {out}"
+    )
+
+    t0 = time.perf_counter()
+    refs = reference_rows(args.env, seeds, first.eval_episodes)
+    experiment["timing"]["references_s"] = time.perf_counter() - t0
+    results.write_json(out / "runs" / "references.json", refs)
+    log(
+        f"references: random success {refs['random']['summary']['success_rate']['mean']:.3f}, oracle success "
+        f"{refs['oracle']['summary']['success_rate']['mean']:.3f} "
+        f"({experiment['timing']['references_s']:.1f} s)"
+    )
+
+    from shwm_jax.pipeline import NonFiniteError
+
+    main_variant = "shwm-nm" if "shwm-nm" in configs else variants[0]
+    for k, (v, cfg) in enumerate(configs.items()):
+        label = f"{v} ({k + 1}/{len(configs)})"
+        try:
+            tout, timing, wall = run_variant(cfg, seeds, label, args.quiet)
+        except NonFiniteError as e:
+            experiment["failed"][v] = str(e)
+            log(f"{label}: FAILED: {e}")
+            save_experiment()
+            continue
+        t_post = time.perf_counter()
+        d = out / "runs" / v
+        d.mkdir(parents=True, exist_ok=True)
+        per_seed = per_seed_rows(tout, seeds)
+        env_steps = len(seeds) * cfg.num_updates * cfg.rollout_steps * cfg.num_envs
+        mt = {**timing, "devices": _devices(), "total_s": wall, "env_steps": env_steps}
+        metrics = results.build_metrics(cfg, seeds, per_seed, mt, refs)
+        metrics["summary"].update(
+            results.to_jsonable(results.summarize_seeds(per_seed, EXTRA_CALIBRATION_KEYS))
+        )
+        results.validate_metrics(metrics)
+        results.write_json(d / "metrics.json", metrics)
+        results.write_json(d / "config.json", {"config": cfg.to_dict(), "seeds": seeds})
+        rows, cols = results.history_rows(seeds, _per_step(tout.wm_history), _per_step(tout.ppo_history))
+        results.write_history(d / "history.csv", rows, cols)
+        save_history(out / "artifacts" / f"history-{v}.npz", tout)
+        if v == main_variant and args.figures:
+            experiment["trajectory"] = save_episode_artifacts(
+                out / "artifacts",
+                tout,
+                cfg,
+                seeds[0],
+                args.trajectory_candidates,
+                per_seed[0]["eval"].get("variance_scale"),
+            )
+        del tout
+        experiment["timing"]["variants"][v] = {
+            "wall_s": wall,
+            **timing,
+            "post_s": time.perf_counter() - t_post,
+            "loadavg_end": _loadavg(),
+        }
+        s = metrics["summary"]
+        log(
+            f"{label}: done in {wall:.1f} s (compile {timing['compile_s']:.1f} s); success "
+            f"{s['success_rate']['mean']:.3f} ± {s['success_rate']['std']:.3f}, return "
+            f"{s['avg_reward']['mean']:.2f}"
+        )
+        save_experiment()
+
+    if args.figures:
+        t0 = time.perf_counter()
+        trained = [v for v in variants if v not in experiment["failed"]]
+        experiment["figure_errors"] = make_figures(out, trained, main_variant)
+        experiment["timing"]["figures_s"] = time.perf_counter() - t0
+    experiment["finished"] = _now()
+    experiment["timing"]["loadavg_end"] = _loadavg()
+    save_experiment()
+    path = report.write_report(out)
+    log(f"done in {experiment['timing']['total_s']:.1f} s: {path}")
+    return path
+
+
+def _loadavg() -> list[float] | None:
+    """1-, 5- and 15-minute load averages (the machine may be shared; timings depend on it)."""
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
+
+
+def _devices() -> int:
+    import jax
+
+    return jax.device_count()
+
+
+def _code_version() -> str | None:
+    try:
+        from shwm_jax import checkpoint
+
+        return checkpoint.code_version()
+    except Exception:  # noqa: BLE001 - provenance only
+        return None
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    path = run(args)
+    print(Path(path).read_text().split("## Headline", 1)[-1].split("\n## ", 1)[0].strip())
+    print(f"\nreport: {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,268 @@
+"""Seeds and sweep points sharded over devices: one mesh axis ``"seed"``, ``vmap`` inside each shard.
+
+A run is a list of *rows* (sweep point x seed).  ``SeedMesh`` lays the rows out on a 1-D device
+mesh (``jax.make_mesh((D,), ("seed",))``): the row count is padded up to a multiple of D by
+repeating the last row (its inputs, hence its whole computation: a padded row is an exact copy of
+the last real row and is dropped from every result), device d holds rows
+``[d*R'/D, (d+1)*R'/D)``, and every phase function runs as
+
+    jax.jit(jax.shard_map(jax.vmap(fn), mesh=mesh, in_specs=P("seed"), out_specs=P("seed")))
+
+so each device runs a ``vmap`` over its own rows and no data crosses devices.  One device is a
+1-device mesh: there is one code path.
+
+Devices.  On CPU, ``set_cpu_device_count(n)`` must run before JAX initialises its backends (before
+the first JAX operation); with jax 0.10 both ``JAX_NUM_CPU_DEVICES=n`` (the ``jax_num_cpu_devices``
+option) and ``XLA_FLAGS=--xla_force_host_platform_device_count=n`` work; we set the former (and
+the option itself if ``jax`` is already imported).  On accelerators ``--devices n`` selects the
+first n local devices of every process.
+
+Hosts.  ``initialize_distributed`` wraps ``jax.distributed.initialize``.  The mesh then spans the
+devices of all processes; inputs are built with ``jax.make_array_from_callback`` (every process
+computes the full, small, per-row inputs), outputs are read back per process from its addressable
+shards (``local_rows``): each process sees exactly the rows on its own devices, in order.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+SEED_AXIS = "seed"
+
+
+# --------------------------------------------------------------------------- device setup
+
+
+def set_cpu_device_count(n: int) -> None:
+    """Ask for ``n`` CPU devices; call before the first JAX operation.
+
+    Raises ``RuntimeError`` if JAX's backends are already initialised with another count.
+    """
+    n = int(n)
+    os.environ["JAX_NUM_CPU_DEVICES"] = str(n)
+    if "jax" in sys.modules:
+        import jax
+
+        try:
+            jax.config.update("jax_num_cpu_devices", n)
+        except RuntimeError:  # backends already up: fine if they already have enough devices
+            if jax.default_backend() == "cpu" and jax.local_device_count() < n:
+                raise RuntimeError(
+                    f"JAX is already initialised with {jax.local_device_count()} CPU device(s); "
+                    f"{n} were asked for (set JAX_NUM_CPU_DEVICES={n} before starting Python)"
+                ) from None
+
+
+def initialize_distributed(coordinator: str, num_processes: int, process_id: int) -> None:
+    """``jax.distributed.initialize`` for a multi-host run (a no-op for one process)."""
+    import jax
+
+    if num_processes <= 1:
+        return
+    jax.distributed.initialize(
+        coordinator_address=coordinator, num_processes=num_processes, process_id=process_id
+    )
+
+
+# --------------------------------------------------------------------------- the mesh
+
+
+class SeedMesh:
+    """A 1-D ``"seed"`` mesh over ``devices_per_process`` local devices of every process (default all)."""
+
+    def __init__(self, devices_per_process: int | None = None):
+        import jax
+        from jax.sharding import NamedSharding, PartitionSpec
+
+        procs = sorted({d.process_index for d in jax.devices()})
+        devices = []
+        for p in procs:
+            local = [d for d in jax.devices() if d.process_index == p]
+            n = len(local) if devices_per_process is None else int(devices_per_process)
+            if n < 1 or n > len(local):
+                raise ValueError(
+                    f"devices={n} is invalid; allowed: 1..{len(local)} (the devices of process {p})"
+                )
+            devices += local[:n]
+        self.devices = devices
+        self.size = len(devices)
+        self.mesh = jax.make_mesh((self.size,), (SEED_AXIS,), devices=devices)
+        self.spec = PartitionSpec(SEED_AXIS)
+        self.sharding = NamedSharding(self.mesh, self.spec)
+        self.process_index = jax.process_index()
+        self.process_count = jax.process_count()
+
+    # ------------------------------------------------------------- row layout
+    def padded(self, rows: int) -> int:
+        """The smallest multiple of the device count >= ``rows``."""
+        return int(math.ceil(rows / self.size) * self.size)
+
+    def block(self, padded_rows: int) -> int:
+        """Rows per device."""
+        return padded_rows // self.size
+
+    def local_row_ids(self, padded_rows: int) -> list[int]:
+        """Global row indices held by this process, ascending (padding rows included)."""
+        b = self.block(padded_rows)
+        out = []
+        for i, d in enumerate(self.devices):
+            if d.process_index == self.process_index:
+                out += list(range(i * b, (i + 1) * b))
+        return out
+
+    def layout(self, rows: int) -> dict:
+        """What a checkpoint of this process's rows depends on (compared on resume)."""
+        return {
+            "rows": rows,
+            "padded_rows": self.padded(rows),
+            "devices": self.size,
+            "processes": self.process_count,
+            "process_index": self.process_index,
+        }
+
+    # ------------------------------------------------------------- programs
+    def map(self, fn: Callable, num_args: int) -> Callable:
+        """``jit(shard_map(vmap(fn)))`` with every argument and output split along rows."""
+        import jax
+
+        specs = tuple(self.spec for _ in range(num_args))
+        # check_vma=False: the rows never communicate, and the model code (scans with constant initial
+        # carries) would otherwise need pcast annotations for shard_map's varying-axis type check.
+        return jax.jit(
+            jax.shard_map(jax.vmap(fn), mesh=self.mesh, in_specs=specs, out_specs=self.spec, check_vma=False)
+        )
+
+    # ------------------------------------------------------------- data movement
+    def put(self, host_tree: Any) -> Any:
+        """Global row-sharded arrays from full host arrays (leading axis = padded rows)."""
+        import jax
+
+        def one(x):
+            x = np.asarray(x)
+            return jax.make_array_from_callback(x.shape, self.sharding, lambda idx: x[idx])
+
+        return jax.tree.map(one, host_tree)
+
+    def local_rows(self, tree: Any) -> Any:
+        """Host numpy copies of this process's rows of every leaf (padding included), ascending."""
+        import jax
+
+        def one(x):
+            if not isinstance(x, jax.Array):
+                return np.asarray(x)
+            if x.ndim == 0:
+                return np.asarray(x.addressable_data(0))
+            shards = {}
+            for s in x.addressable_shards:
+                start = s.index[0].start or 0
+                shards.setdefault(start, s)  # replicas (none on this mesh) would repeat a start
+            return np.concatenate([np.asarray(shards[k].data) for k in sorted(shards)], axis=0)
+
+        return jax.tree.map(one, tree)
+
+
+def pad_rows(host_tree: Any, padded_rows: int) -> Any:
+    """Repeat the last row of every leaf up to ``padded_rows`` rows."""
+    import jax
+
+    def one(x):
+        x = np.asarray(x)
+        extra = padded_rows - x.shape[0]
+        if extra <= 0:
+            return x
+        return np.concatenate([x, np.repeat(x[-1:], extra, axis=0)], axis=0)
+
+    return jax.tree.map(one, host_tree)
+
+
+def all_finite(tree: Any):
+    """Jittable: True iff every floating leaf of ``tree`` is finite."""
+    import jax
+    import jax.numpy as jnp
+
+    flags = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.inexact)]
+    return jnp.all(jnp.stack(flags)) if flags else jnp.bool_(True)
+
+
+def barrier(name: str) -> None:
+    """Wait for every process (no-op for one process)."""
+    import jax
+
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+# --------------------------------------------------------------------------- per-process checkpoints
+
+
+class _LocalOcp:
+    """A stand-in for the ``orbax.checkpoint`` module whose ``CheckpointManagerOptions`` carry
+    process-local ``multiprocessing_options`` (this process is the primary and only active one)."""
+
+    def __init__(self, ocp, mp_options):
+        self._ocp, self._mp = ocp, mp_options
+
+    def __getattr__(self, name):
+        return getattr(self._ocp, name)
+
+    def CheckpointManagerOptions(self, **kw):  # noqa: N802 - mirrors orbax's name
+        return self._ocp.CheckpointManagerOptions(multiprocessing_options=self._mp, **kw)
+
+    def CheckpointManager(self, directory, *, options=None, item_names=None, **kw):  # noqa: N802
+        # The items' handlers must be process-local too (orbax's defaults write on process 0 only).
+        handlers = {
+            "state": self._ocp.StandardCheckpointHandler(multiprocessing_options=self._mp),
+            "meta": self._ocp.JsonCheckpointHandler(multiprocessing_options=self._mp),
+        }
+        assert set(item_names) == set(handlers), item_names
+        return self._ocp.CheckpointManager(directory, options=options, item_handlers=handlers, **kw)
+
+
+def checkpointer(directory, *, fingerprint: str, max_to_keep: int = 2):
+    """A ``shwm_jax.checkpoint.Checkpointer`` usable from every process of a multi-host run.
+
+    With one process it is the plain ``Checkpointer``.  With several, ``SeedRunner.run`` gathers all
+    rows onto every process and only process 0 calls ``save`` (orbax writes host numpy arrays from
+    process 0 only anyway); every process reads.  orbax's default multi-process mode would make all
+    processes meet at barriers inside ``save``, so the managers are opened with
+    ``MultiprocessingOptions(primary_host=<this process>, active_processes={<this process>})`` (and
+    item handlers with the same options) by handing ``Checkpointer`` a process-local view of the
+    orbax module while it builds them.  Everything else (atomic steps, fingerprints, checksums) is
+    unchanged.  The directory must be on a filesystem that every process can read.
+    """
+    import jax
+
+    from shwm_jax import checkpoint as ck
+
+    if jax.process_count() == 1:
+        return ck.Checkpointer(directory, fingerprint=fingerprint, max_to_keep=max_to_keep)
+
+    pid = jax.process_index()
+    mp = ck.ocp.options.MultiprocessingOptions(
+        primary_host=pid, active_processes={pid}, barrier_sync_key_prefix=f"shwm-process-{pid}"
+    )
+
+    class ProcessLocalCheckpointer(ck.Checkpointer):
+        def _local(self, build):
+            real = ck.ocp
+            ck.ocp = _LocalOcp(real, mp)
+            try:
+                return build()
+            finally:
+                ck.ocp = real
+
+        def _read_manager(self):
+            return self._local(super()._read_manager)
+
+        def _write_manager(self):
+            return self._local(super()._write_manager)
+
+    return ProcessLocalCheckpointer(directory, fingerprint=fingerprint, max_to_keep=max_to_keep)

@@ -1,0 +1,144 @@
+"""One greedy episode of a trained agent, recorded step by step (for the paper's Figs. 4-7).
+
+``record_episodes(key, agent_params, wm_params, config, num_episodes)`` plays ``num_episodes``
+independent greedy episodes (latent mean, argmax, no epsilon: the policy step of
+``evaluate.agent_act_fn``, i.e. ``ppo.agent_forward(..., greedy=True)``) for exactly
+``max_steps`` steps with ``env.reset`` + ``env.step_env`` (no auto-reset) and keeps, for every
+step ``t``:
+
+* ``pos`` [T + 1, 2]: the agent's cell before step t (row T: after the last step);
+* ``obs`` [T, N, N, C]: the observation the action of step t responds to;
+* ``action``, ``reward``, ``alive`` (the episode was still running at step t);
+* ``u_enc``, ``u_dyn``, ``u_map``, ``u_total``, ``map_norm``: the agent's uncertainty
+  components at step t (U_map is the read *before* the write of step t);
+* ``map_features`` [T, H, W, F], ``map_uncertainty`` [T, H, W]: the dense
+  ``neural_map.MapState`` right *after* the write of step t (start-relative frame, DESIGN §3:
+  ``map cell = grid cell + map_size // 2 - start``).
+
+After the episode ends nothing changes (the env state, observation and map are frozen), like
+``evaluate.run_episodes``; ``select_episode`` cuts one episode to its own length.  Everything
+is one jitted ``lax.scan`` vmapped over episodes.
+
+``reconstruct(wm_params, obs, config)`` is the world model's reconstruction of observations
+(encode with the latent mean, decode), for Fig. 7.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from shwm_jax import evaluate, world_model
+
+__all__ = ["record_episodes", "select_episode", "pick_episode", "reconstruct", "record_greedy_episode"]
+
+
+def _record(key, agent_params, wm_params, config, num_episodes: int):
+    env, params = envs.make(config.env_id)
+    act = evaluate.agent_act_fn(agent_params, wm_params, config)
+    carry0 = evaluate.agent_carry_init(config)
+
+    def one(key):
+        k_reset, k_run = jax.random.split(key)
+        obs, state = env.reset(k_reset, params)
+
+        def body(c, k):
+            obs, state, carry, alive, first = c
+            k_act, k_env = jax.random.split(k)
+            action, new_carry, aux = act(carry, k_act, obs, state, first)
+            obs2, state2, reward, term, trunc, _ = env.step_env(k_env, state, action, params)
+            map_after = new_carry[0]
+            rec = {
+                "pos": state.agent_pos, "obs": obs, "action": action,
+                "reward": jnp.where(alive, reward, 0.0), "terminated": term & alive, "alive": alive,
+                "map_features": map_after.features, "map_uncertainty": map_after.uncertainty, **aux,
+            }  # fmt: skip
+            keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(alive, a, b), new, old)
+            c = (
+                keep(obs2, obs),
+                keep(state2, state),
+                keep(new_carry, carry),
+                alive & ~(term | trunc),
+                jnp.bool_(False),
+            )
+            return c, rec
+
+        init = (obs, state, carry0, jnp.bool_(True), jnp.bool_(True))
+        (_, final, _, _, _), recs = jax.lax.scan(body, init, jax.random.split(k_run, params.max_steps))
+        recs["pos"] = jnp.concatenate([recs["pos"], final.agent_pos[None]], axis=0)
+        episode = {
+            "start": state.start_pos,
+            "goal": state.goal_pos,
+            "walls": state.walls,
+            "length": final.time,
+            "optimal_length": final.episode_optimal_steps,
+        }
+        return {**recs, **episode}
+
+    return jax.vmap(one)(jax.random.split(key, num_episodes))
+
+
+_record_jit = jax.jit(_record, static_argnames=("num_episodes",))  # config: a pytree argument
+
+
+def record_episodes(key, agent_params, wm_params, config, num_episodes: int = 4) -> dict[str, np.ndarray]:
+    """``num_episodes`` recorded greedy episodes; numpy arrays with a leading episode axis (module doc)."""
+    if not isinstance(num_episodes, int) or num_episodes < 1:
+        raise ValueError(f"num_episodes={num_episodes!r} is invalid; allowed: an integer >= 1")
+    out = _record_jit(key, agent_params, wm_params, config, num_episodes)
+    out = jax.tree.map(np.asarray, jax.device_get(out))
+    out["success"] = out["terminated"].any(axis=1)
+    return out
+
+
+def select_episode(rec: dict[str, np.ndarray], i: int) -> dict:
+    """Episode ``i`` of ``record_episodes``'s output, cut to its own length T (``pos`` has T + 1 rows)."""
+    t = int(rec["length"][i])
+    out = {}
+    for k, v in rec.items():
+        v = v[i]
+        if k == "pos":
+            v = v[: t + 1]
+        elif np.ndim(v) >= 1 and k not in ("start", "goal", "walls"):
+            v = v[:t]
+        out[k] = v
+    out["index"] = int(i)
+    out["success"] = bool(rec["success"][i])
+    out["length"] = t
+    out["optimal_length"] = int(rec["optimal_length"][i])
+    out["return"] = float(np.sum(out["reward"]))
+    return out
+
+
+def pick_episode(rec: dict[str, np.ndarray]) -> int:
+    """The first successful episode, else episode 0 (the choice is reported with the figures)."""
+    hits = np.nonzero(rec["success"])[0]
+    return int(hits[0]) if hits.size else 0
+
+
+def map_offset(episode: dict, map_size: int) -> np.ndarray:
+    """``(dr, dc)`` with ``map cell = grid cell + (dr, dc)`` (start-relative frame, DESIGN §3)."""
+    return np.asarray([map_size // 2, map_size // 2]) - np.asarray(episode["start"])
+
+
+@jax.jit
+def _reconstruct(wm_params, obs, config):
+    latent = world_model.encode(wm_params, obs, config)  # latent mean (no sampling)
+    return world_model.decode(wm_params, latent.z, obs.shape[-3:])
+
+
+def reconstruct(wm_params, obs, config) -> np.ndarray:
+    """Decoder(encode(obs)) with the latent mean z = [d; mu], for obs [K, N, N, C]."""
+    return np.asarray(_reconstruct(wm_params, jnp.asarray(obs), config))
+
+
+def record_greedy_episode(key, agent_params, wm_params, config, num_candidates: int = 4) -> dict:
+    """Record ``num_candidates`` greedy episodes and return the first successful one (else the first),
+    cut to its length, with ``"candidates"`` (how many were played) and ``"candidate_successes"``."""
+    rec = record_episodes(key, agent_params, wm_params, config, num_candidates)
+    ep = select_episode(rec, pick_episode(rec))
+    ep["candidates"] = num_candidates
+    ep["candidate_successes"] = int(np.sum(rec["success"]))
+    return ep

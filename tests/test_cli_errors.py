@@ -1,0 +1,60 @@
+"""Every bad command-line or config value exits with status 2 and one line naming the field, the value
+and what is allowed, before anything is written (no traceback)."""
+
+import pytest
+from train_runs import import_train, run_train
+
+CASES = [
+    (["--preset", "nope"], ["--preset", "'nope'", "allowed: paper, full, smoke"]),
+    (["--variant", "nope"], ["variant", "'nope'", "allowed"]),
+    (["--variant", "oracle"], ["variant", "reference policy"]),
+    (["--env", "GridNav-Nope"], ["env_id", "GridNav-Nope", "allowed"]),
+    (["--num-seeds", "0"], ["--num-seeds", "0", "allowed: an integer >= 1"]),
+    (["--seed", "-1"], ["--seed", "-1", "allowed"]),
+    (["--eval-episodes", "0"], ["eval_episodes", "0", "allowed"]),
+    (["--devices", "0"], ["--devices", "0", "allowed"]),
+    (["--set", "num_updates=0"], ["num_updates", "0", "allowed: an integer >= 1"]),
+    (["--set", "collect_episodes=-5"], ["collect_episodes", "-5", "allowed"]),
+    (["--set", "wm_epochs=0"], ["wm_epochs", "0", "allowed"]),
+    (["--set", "policy_lr=0"], ["policy_lr", "0.0", "allowed: a finite number > 0"]),
+    (["--set", "wm_lr=-1e-3"], ["wm_lr", "-0.001", "allowed: a finite number > 0"]),
+    (["--set", "ensemble_size=0"], ["ensemble_size", "0", "allowed: an integer >= 1"]),
+    (["--set", "map_size=9"], ["map_size", "9", ">= 15 for a 8x8 grid"]),
+    (["--set", "eps_min=0.5"], ["eps_min", "0.5", "eps_max", "allowed: eps_min <= eps_max"]),
+    (["--set", "wm_batch_size=100000"], ["wm_batch_size", "100000", "training split"]),
+    (["--set", "bogus=1"], ["--set", "'bogus'", "unknown", "allowed: Config field names"]),
+    (["--set", "ensemble_size=two"], ["ensemble_size", "'two'", "allowed: an integer"]),
+    (["--sweep", "bogus=1,2"], ["--sweep", "'bogus'", "unknown", "allowed: Config field names"]),
+    (["--sweep", "preset=smoke,paper"], ["--sweep", "'preset'", "--preset"]),
+    (["--sweep", "eta=0,-1"], ["eta", "-1.0", "allowed", "sweep point eta=-1"]),
+    (["--sweep", "ppo.lr=1e-4,0"], ["policy_lr", "0.0", "allowed", "sweep point policy_lr=0"]),
+    (["--num-processes", "2"], ["--coordinator", "allowed"]),
+    (["--process-id", "3"], ["--process-id", "3", "allowed: 0..0"]),
+    (["--resume", "/nonexistent/run"], ["--resume", "/nonexistent/run", "allowed"]),
+]
+
+
+@pytest.mark.parametrize("argv, needles", CASES, ids=[" ".join(c[0]) for c in CASES])
+def test_bad_value_exits_2_with_one_line_and_writes_nothing(tmp_path, monkeypatch, capsys, argv, needles):
+    train = import_train()
+    monkeypatch.chdir(tmp_path)  # the default run directory would be tmp_path/runs/...
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as e:
+        train.make_plan(train.parse_args(["--preset", "smoke", *argv, "--out", str(out)]))
+    err = capsys.readouterr().err
+    assert e.value.code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    for n in needles:
+        assert n in lines[0], (n, lines[0])
+    assert not out.exists() and not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize(
+    "argv, needle", [(["--set", "policy_lr=-1"], "policy_lr"), (["--sweep", "nope=1,2"], "nope")]
+)
+def test_bad_value_from_the_command_line(tmp_path, argv, needle):
+    p = run_train("--preset", "smoke", *argv, "--out", str(tmp_path / "x"), check=False)
+    assert p.returncode == 2 and needle in p.stderr and "Traceback" not in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "x").exists()

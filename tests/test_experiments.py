@@ -1,0 +1,212 @@
+"""``python -m shwm_jax.experiments`` end to end at the smoke budget (two variants + references), and its
+argument handling.
+
+One sweep per session (``smoke`` preset, 4 seeds, 16 evaluation episodes: the shapes the train.py tests use,
+so the persistent XLA cache of ``conftest.py`` serves both), restricted to ``shwm-nm`` and ``no-map``; the
+other table rows must then read "not run".
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shwm_jax import experiments, report, results
+
+ROOT = Path(__file__).resolve().parents[1]
+ARGS = (
+    "--preset",
+    "smoke",
+    "--num-seeds",
+    "4",
+    "--eval-episodes",
+    "16",
+    "--variants",
+    "shwm-nm",
+    "no-map",
+    "--trajectory-candidates",
+    "2",
+    "--quiet",
+)
+FIGURES = [name for name, _, _ in report.FIGURES]
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("experiments") / "smoke"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.run(
+        [sys.executable, "-m", "shwm_jax.experiments", *ARGS, "--out", str(out)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=1200,
+    )
+    assert proc.returncode == 0, f"experiments failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}"
+    return out, proc
+
+
+def load(path: Path) -> dict:
+    return json.loads(Path(path).read_text())
+
+
+def test_writes_the_whole_directory(sweep):
+    out, proc = sweep
+    for rel in (
+        "experiment.json",
+        "report.md",
+        "headline.md",
+        "runs/references.json",
+        "table5_variants.csv",
+        *(f"table{n}.{ext}" for n in (3, 4, 5) for ext in ("md", "csv")),
+        *(
+            f"runs/{v}/{f}"
+            for v in ("shwm-nm", "no-map")
+            for f in ("metrics.json", "history.csv", "config.json")
+        ),
+    ):
+        assert (out / rel).is_file() and (out / rel).stat().st_size > 0, rel
+    assert not (out / "runs" / "no-bonus").exists()
+    for name in FIGURES:
+        data = (out / "figures" / name).read_bytes()
+        assert data.startswith(b"\x89PNG\r\n\x1a\n") and len(data) > 5000, name
+    assert "report:" in proc.stdout and "SHWM-NM" in proc.stdout  # the headline is printed
+
+
+def test_metrics_follow_the_schema(sweep):
+    out, _ = sweep
+    for v in ("shwm-nm", "no-map"):
+        m = load(out / "runs" / v / "metrics.json")
+        results.validate_metrics(m)
+        assert m["variant"] == v and m["seeds"] == [0, 1, 2, 3] and m["config"]["eval_episodes"] == 16
+        for p in m["per_seed"]:
+            assert {"ece_scaled", "nll_scaled", "variance_scale"} <= set(p["eval"])
+        assert set(m["references"]) == {"random", "oracle"}
+        assert m["timing"]["total_s"] > 0 and m["timing"]["env_steps"] == 4 * 4 * 16 * 4
+    refs = load(out / "runs" / "references.json")
+    assert refs["oracle"]["summary"]["success_rate"]["mean"] == 1.0
+
+
+def test_experiment_json_records_provenance_and_timing(sweep):
+    out, _ = sweep
+    e = load(out / "experiment.json")
+    cmd = e["command"]
+    assert cmd.startswith("python -m shwm_jax.experiments --tables 3 4 5 --preset smoke")
+    assert "--env GridNav-Paper-8x8" in cmd
+    assert "--num-seeds 4 --seed 0 --eval-episodes 16 --variants shwm-nm no-map" in cmd
+    assert e["variants"] == ["shwm-nm", "no-map"] and e["failed"] == {} and e["figure_errors"] == {}
+    assert set(e["timing"]["variants"]) == {"shwm-nm", "no-map"}
+    assert all(t["wall_s"] > 0 for t in e["timing"]["variants"].values())
+    assert e["timing"]["total_s"] >= sum(t["wall_s"] for t in e["timing"]["variants"].values())
+    assert e["versions"]["jax"] and e["finished"]
+    assert e["trajectory"]["candidates"] == 2 and e["trajectory"]["seed"] == 0
+
+
+def test_tables_mark_rows_not_run_and_match_the_metrics(sweep):
+    out, _ = sweep
+    md3 = (out / "table3.md").read_text()
+    assert md3.count("not run") >= 2 * len(report.T3_METRICS)  # deterministic-latent and no-ensemble
+    m = load(out / "runs" / "shwm-nm" / "metrics.json")
+    rows = {r["row"]: r for r in report.table3(report.load_run(out))[1]}
+    assert rows["shwm-nm"]["success_rate_mean"] == pytest.approx(m["summary"]["success_rate"]["mean"])
+    assert rows["random"]["status"] == "ok" and rows["no-ensemble"]["status"] == "not run"
+    text = (out / "report.md").read_text()
+    assert e_cmd(out) in text and "Total wall-clock" in text and "## Table 5" in text
+    for name in FIGURES:
+        assert f"(figures/{name})" in text
+
+
+def e_cmd(out):
+    return load(out / "experiment.json")["command"]
+
+
+def test_report_rebuilds_identically_from_the_json(sweep, tmp_path):
+    out, _ = sweep
+    before = {n: (out / f"table{n}.csv").read_text() for n in (3, 4, 5)}
+    assert report.main([str(out)]) == 0
+    assert {n: (out / f"table{n}.csv").read_text() for n in (3, 4, 5)} == before
+
+
+def test_recorded_episode_is_consistent(sweep):
+    out, _ = sweep
+    ep = dict(np.load(out / "artifacts" / "episode.npz"))
+    pos, t = ep["pos"], len(ep["u_total"])
+    assert pos.shape == (t + 1, 2) and ep["map_uncertainty"].shape[0] == t
+    assert np.all(np.abs(np.diff(pos, axis=0)).sum(axis=1) <= 1)  # one move (or none) per step
+    assert not ep["walls"][pos[:, 0], pos[:, 1]].any()
+    info = load(out / "experiment.json")["trajectory"]
+    if info["success"]:
+        assert tuple(pos[-1]) == tuple(ep["goal"])
+    # the map's uncertainty fell below its initial 1 exactly at the visited cells (start-relative frame)
+    ms = ep["map_uncertainty"].shape[-1]
+    visited = np.zeros((ms, ms), bool)
+    cells = pos[:t] + (ms // 2 - ep["start"])
+    visited[cells[:, 0], cells[:, 1]] = True
+    u = ep["map_uncertainty"][-1]
+    assert np.all(u[visited] < 1.0) and np.all(u[~visited] == 1.0)
+    assert np.all((ep["u_total"] >= 0) & (ep["u_total"] <= 1))
+    assert ep["obs"].shape == ep["recon"].shape and ep["obs"].shape[0] == min(8, t)
+
+
+# ----------------------------------------------------------------------------- arguments (no training)
+def test_variants_for_tables():
+    assert experiments.variants_for([3]) == ["shwm-nm", "no-map", "no-ensemble", "deterministic-latent"]
+    assert experiments.variants_for([5]) == ["shwm-nm"]
+    assert len(experiments.variants_for([3, 4, 5])) == 6
+    assert experiments.variants_for([3, 4, 5], ["no-map", "shwm-nm"]) == ["shwm-nm", "no-map"]
+
+
+def test_canonical_command_round_trips():
+    args = experiments.parse_args(
+        [
+            "--preset",
+            "smoke",
+            "--tables",
+            "4",
+            "3",
+            "--variants",
+            "no-map",
+            "--set",
+            "eta=0.02",
+            "--out",
+            "/tmp/x y",
+        ]
+    )
+    cmd = experiments.canonical_command(args)
+    again = experiments.parse_args(shlex.split(cmd)[3:])
+    assert vars(again) == vars(args) and args.tables == [3, 4]
+    assert experiments.parse_args([]).out == "results/paper"
+    assert experiments.parse_args(["--env", "GridNav-PO-8x8"]).out == "results/paper-GridNav-PO-8x8"
+
+
+@pytest.mark.parametrize(
+    "argv, msg",
+    [
+        (["--variants", "random"], "is not a variant"),
+        (["--num-seeds", "0"], "--num-seeds 0"),
+        (["--env", "Nope"], "is not an environment"),
+        (["--eval-episodes", "0"], "--eval-episodes 0"),
+    ],
+)
+def test_bad_arguments_exit_2(argv, msg, capsys):
+    with pytest.raises(SystemExit) as e:
+        experiments.parse_args(argv)
+    assert e.value.code == 2 and msg in capsys.readouterr().err
+
+
+def test_existing_output_directory_needs_overwrite(tmp_path, capsys):
+    (tmp_path / "keep.txt").write_text("x")
+    args = experiments.parse_args(["--out", str(tmp_path)])
+    with pytest.raises(SystemExit) as e:
+        experiments.prepare_out(args)
+    assert e.value.code == 2 and "--overwrite" in capsys.readouterr().err
+    args.overwrite = True
+    assert experiments.prepare_out(args) == tmp_path and (tmp_path / "keep.txt").exists()

@@ -1,0 +1,250 @@
+"""Tests for shwm_jax.report on a synthetic experiment directory (fake metrics per variant, no training)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import zlib
+
+import numpy as np
+import pytest
+
+from shwm_jax import report, results, stats
+
+SEEDS = [0, 1, 2, 3]
+VARIANTS = (
+    "shwm-nm",
+    "no-map",
+    "no-uncertainty-propagation",
+    "no-ensemble",
+    "no-bonus",
+    "deterministic-latent",
+)
+# success rate per seed of every row (the numbers the tables must reproduce)
+SUCCESS = {
+    "shwm-nm": [0.60, 0.70, 0.65, 0.75],
+    "no-map": [0.50, 0.55, 0.45, 0.60],
+    "no-uncertainty-propagation": [0.60, 0.62, 0.58, 0.64],
+    "no-ensemble": [0.55, 0.65, 0.60, 0.50],
+    "no-bonus": [0.70, 0.60, 0.65, 0.68],
+    "deterministic-latent": [0.40, 0.45, 0.42, 0.47],
+    "random": [0.47, 0.50, 0.49, 0.48],
+    "oracle": [1.0, 1.0, 1.0, 1.0],
+}
+
+
+def fake_eval(row: str, i: int) -> dict:
+    rng = np.random.default_rng(zlib.crc32(f"{row}/{i}".encode()))
+    succ = SUCCESS[row][i]
+    length = 50 - 35 * succ
+    ev = {
+        "avg_reward": 10 * succ - 0.01 * length, "success_rate": succ, "trajectory_length": length,
+        "optimal_length": 5.0, "path_efficiency": 0.5 * succ,
+    }  # fmt: skip
+    if row in report.REFERENCES:
+        return ev
+    ev.update({k: float(rng.uniform(0.01, 0.2)) for k in results.EVAL_KEYS if k not in ev})
+    ev.update(
+        {
+            "ece_scaled": float(rng.uniform(0, 0.1)),
+            "nll_scaled": float(rng.uniform(-2, 0)),
+            "variance_scale": float(rng.uniform(1, 5)),
+        }
+    )
+    return ev
+
+
+def fake_metrics(variant: str) -> dict:
+    per_seed = [{"seed": s, "eval": fake_eval(variant, i)} for i, s in enumerate(SEEDS)]
+    summary = results.summarize_seeds(per_seed)
+    timing = {k: 1.0 for k in results.TIMING_KEYS}
+    return {
+        "config": {"env_id": "GridNav-Paper-8x8", "preset": "smoke", "variant": variant, "num_updates": 4},
+        "env": "GridNav-Paper-8x8",
+        "variant": variant,
+        "seeds": SEEDS,
+        "per_seed": per_seed,
+        "summary": summary,
+        "timing": timing,
+    }
+
+
+def write_fixture(root, variants=VARIANTS, failed=None, figures=()):
+    (root / "runs").mkdir(parents=True)
+    for v in variants:
+        m = fake_metrics(v)
+        results.validate_metrics(m)  # the fixture itself follows DESIGN §5
+        (root / "runs" / v).mkdir()
+        results.write_json(root / "runs" / v / "metrics.json", m)
+    refs = {}
+    for name in report.REFERENCES:
+        per_seed = [{"seed": s, "eval": fake_eval(name, i)} for i, s in enumerate(SEEDS)]
+        refs[name] = {"per_seed": per_seed, "summary": results.summarize_seeds(per_seed, results.TABLE_KEYS)}
+    results.write_json(root / "runs" / "references.json", refs)
+    exp = {
+        "command": "python -m shwm_jax.experiments --tables 3 4 5 --preset smoke --num-seeds 4 --out X",
+        "preset": "smoke", "env": "GridNav-Paper-8x8", "seeds": SEEDS, "tables": [3, 4, 5],
+        "variants": list(variants), "eval_episodes": 16, "versions": {"jax": "0.0-test"},
+        "environment": {"python": "3.11", "backend": "cpu", "devices": ["cpu:0"], "cpu_count": 2},
+        "git_commit": "abc123", "started": "then", "finished": "now",
+        "timing": {"variants": {v: {"wall_s": 10.0, "compile_s": 8.0} for v in variants},
+                   "references_s": 1.0, "figures_s": 2.0, "total_s": 75.0},
+        "failed": failed or {},
+        "trajectory": {"seed": 0, "index": 1, "candidates": 2, "candidate_successes": 1, "success": True,
+                       "length": 9, "optimal_length": 7, "return": 9.92},
+    }  # fmt: skip
+    results.write_json(root / "experiment.json", exp)
+    (root / "figures").mkdir()
+    for name in figures:
+        (root / "figures" / name).write_bytes(b"\x89PNG\r\n\x1a\n")
+    return root
+
+
+@pytest.fixture()
+def run_dir(tmp_path):
+    return write_fixture(tmp_path / "exp", figures=("fig2_uncertainty.png",))
+
+
+def read_csv(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_write_report_writes_every_file(run_dir):
+    path = report.write_report(run_dir)
+    assert path == run_dir / "report.md"
+    for n in (3, 4, 5):
+        assert (run_dir / f"table{n}.md").stat().st_size > 0
+        assert (run_dir / f"table{n}.csv").stat().st_size > 0
+    assert (run_dir / "table5_variants.csv").exists() and (run_dir / "headline.md").exists()
+
+
+def test_table3_rows_cells_and_paper_values(run_dir):
+    report.write_tables(run_dir)
+    rows = read_csv(run_dir / "table3.csv")
+    assert [r["row"] for r in rows] == [
+        "random",
+        "deterministic-latent",
+        "no-ensemble",
+        "no-map",
+        "shwm-nm",
+        "oracle",
+    ]
+    by = {r["row"]: r for r in rows}
+    # measured statistics = shwm_jax.stats of the per-seed values
+    s = stats.summarize(SUCCESS["no-map"])
+    assert float(by["no-map"]["success_rate_mean"]) == pytest.approx(s["mean"])
+    assert float(by["no-map"]["success_rate_std"]) == pytest.approx(s["std"])
+    assert float(by["no-map"]["success_rate_ci_lo"]) == pytest.approx(s["ci95"][0])
+    assert float(by["no-map"]["success_rate_iqm"]) == pytest.approx(s["iqm"])
+    # paper values beside the measured ones
+    assert float(by["shwm-nm"]["success_rate_paper"]) == pytest.approx(0.46)
+    assert float(by["shwm-nm"]["avg_reward_paper"]) == pytest.approx(4.61)
+    assert float(by["shwm-nm"]["avg_reward_paper_std"]) == pytest.approx(1.45)
+    assert float(by["random"]["trajectory_length_paper"]) == pytest.approx(50.0)
+    assert by["random"]["latent_mse_mean"] == "" and by["oracle"]["success_rate_paper"] == ""
+    # significance against shwm-nm
+    assert float(by["no-map"]["p_welch_success_rate"]) == pytest.approx(
+        stats.welch_t_test(SUCCESS["no-map"], SUCCESS["shwm-nm"])
+    )
+    assert float(by["random"]["p_perm_success_rate"]) == pytest.approx(
+        stats.permutation_test(SUCCESS["random"], SUCCESS["shwm-nm"])
+    )
+    assert by["shwm-nm"]["p_welch_success_rate"] == ""
+    md = (run_dir / "table3.md").read_text()
+    pct = {k: 100 * v for k, v in s.items() if k in ("mean", "std", "iqm")}
+    pct["ci95"] = [100 * c for c in s["ci95"]]
+    assert stats.format_mean_ci(pct, digits=1) in md
+    for paper in ("4.61 ± 1.45", "46%", "-0.50 ± 0.15", "0%", "0.152", "30.7"):
+        assert paper in md
+    assert "Oracle" in md and md.count("\n| ") == 7  # header + 6 rows
+
+
+def test_table4_and_table5(run_dir):
+    report.write_tables(run_dir)
+    rows = read_csv(run_dir / "table4.csv")
+    assert [r["row"] for r in rows] == list(VARIANTS)
+    by = {r["row"]: r for r in rows}
+    assert float(by["no-bonus"]["u_total_paper"]) == pytest.approx(0.122)
+    u = [fake_eval("no-bonus", i)["u_total"] for i in range(len(SEEDS))]
+    assert float(by["no-bonus"]["u_total_mean"]) == pytest.approx(np.mean(u))
+    t5 = {r["key"]: r for r in read_csv(run_dir / "table5.csv")}
+    ece = [fake_eval("shwm-nm", i)["ece"] for i in range(len(SEEDS))]
+    assert float(t5["ece"]["mean"]) == pytest.approx(np.mean(ece))
+    assert float(t5["ece"]["paper"]) == pytest.approx(2.649)
+    assert (
+        float(t5["u_total"]["paper"]) == pytest.approx(0.1255) and float(t5["u_total"]["paper_std"]) == 0.0171
+    )
+    assert t5["ece_scaled"]["mean"] != "" and t5[""]["metric"] == "Accuracy proxy"
+    md5 = (run_dir / "table5.md").read_text()
+    assert "not computed" in md5 and "equal-count" in md5 and "| 2.649 |" in md5 and "| 0.8910 |" in md5
+    assert "| 0.1255 ± 0.0171 |" in md5
+    assert len(read_csv(run_dir / "table5_variants.csv")) == len(VARIANTS)
+
+
+def test_report_text(run_dir):
+    text = report.build_report(run_dir)
+    assert "python -m shwm_jax.experiments --tables 3 4 5" in text
+    assert "## Table 3" in text and "## Table 4" in text and "## Table 5" in text
+    # the random policy's measured success is stated plainly next to the paper's 0%
+    r = 100 * np.mean(SUCCESS["random"])
+    assert f"reaches {r:.1f}% success" in text and "reports 0%" in text
+    assert "75.0 s" in text  # total wall-clock
+    assert "![Fig. 2](figures/fig2_uncertainty.png)" in text
+    assert "`figures/fig4_uncertainty_heatmap.png` is missing" in text
+    assert "episode 1 of 2" in text and "a success in 9 steps" in text
+    assert "abc123" in text and "0.0-test" in text
+
+
+def test_failed_and_missing_variants(tmp_path):
+    variants = [v for v in VARIANTS if v != "no-ensemble"]
+    root = write_fixture(tmp_path / "exp", variants=variants, failed={"no-bonus": "non-finite pg_loss"})
+    # a failed variant has no metrics.json
+    for p in (root / "runs" / "no-bonus").iterdir():
+        p.unlink()
+    report.write_report(root)
+    md4 = (root / "table4.md").read_text()
+    assert "failed: non-finite pg_loss" in md4 and "not run" in md4
+    by = {r["row"]: r for r in read_csv(root / "table4.csv")}
+    assert by["no-ensemble"]["status"] == "not run" and by["no-bonus"]["status"].startswith("failed")
+    assert "Failed variants" in (root / "report.md").read_text()
+
+
+def test_partial_sweep_is_flagged(tmp_path):
+    root = write_fixture(tmp_path / "exp", variants=("shwm-nm",))
+    exp = json.loads((root / "experiment.json").read_text())
+    exp["finished"], exp["variants"] = None, list(VARIANTS)
+    results.write_json(root / "experiment.json", exp)
+    text = report.build_report(root)
+    assert "**Partial sweep.**" in text and "1 of 6 trained variants" in text
+    assert "Partial sweep" not in report.build_report(write_fixture(tmp_path / "full"))
+
+
+def test_findings_are_computed_from_the_numbers(run_dir):
+    run = report.load_run(run_dir)
+    text = "\n".join(report.findings(run))
+    assert "`shwm-nm` reaches 67.5% success, above the random policy's 48.5%" in text
+    assert "Oracle" in text or "oracle" in text
+    ours = sorted(VARIANTS, key=lambda v: -np.mean(SUCCESS[v]))
+    assert "measured: " + " > ".join(f"`{v}` ({100 * np.mean(SUCCESS[v]):.1f}%)" for v in ours) in text
+    # paper: shwm-nm > no-bonus > no-uncertainty-propagation > no-map > no-ensemble > deterministic-latent
+    # measured no-ensemble > no-map reverses the paper's no-map > no-ensemble: one reversed pair
+    assert "(a different order: 1 of the paper's pairwise orderings are reversed)" in text
+
+
+def test_cli(run_dir, capsys):
+    assert report.main([str(run_dir)]) == 0
+    assert "report.md" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        report.main([str(run_dir / "nope")])
+    assert e.value.code == 2
+
+
+def test_values_skip_missing_and_nan(run_dir):
+    m = json.loads((run_dir / "runs" / "no-map" / "metrics.json").read_text())
+    m["per_seed"][0]["eval"]["ece"] = None
+    results.write_json(run_dir / "runs" / "no-map" / "metrics.json", m)
+    v = report.values(report.load_run(run_dir), "no-map", "ece")
+    assert v.shape == (len(SEEDS) - 1,) and not any(math.isnan(x) for x in v)
+    assert report.values(report.load_run(run_dir), "oracle", "latent_mse") is None

@@ -1,0 +1,115 @@
+"""Checkpoint/resume and failures: SIGKILL and Ctrl-C then --resume reproduce the uninterrupted
+metrics.json; corrupt or mismatching checkpoints are refused with the run directory untouched; a NaN
+injected into a loss stops the run naming the phase, update and loss terms."""
+
+import shutil
+import signal
+
+import pytest
+from train_runs import (
+    CODE_VERSION,
+    SMOKE,
+    import_train,
+    kill,
+    load,
+    run_train,
+    shared_run,
+    start_paused,
+    tree_state,
+    without_timing,
+)
+
+ARGS = (*SMOKE, "--num-seeds", "4", "--devices", "1")
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The uninterrupted run (shared with test_sharding)."""
+    return shared_run(tmp_path_factory, "d1-s4", *ARGS)
+
+
+def test_killed_and_interrupted_run_resumes_to_the_same_metrics(tmp_path, reference):
+    run = tmp_path / "run"
+    # 1. SIGKILL right after the first checkpoint (phase 1 done).
+    proc, _ = start_paused(*ARGS, "--out", str(run), pause_at=0)
+    rc, _, _ = kill(proc, signal.SIGKILL)
+    assert rc == -signal.SIGKILL
+    assert (run / "checkpoints" / "0").is_dir() and not (run / "metrics.json").exists()
+    # 2. Resume; Ctrl-C after the first phase-3 chunk's checkpoint (step 2): clean exit 130.
+    proc, _ = start_paused("--resume", str(run), pause_at=2)
+    rc, _, err = kill(proc, signal.SIGINT)
+    assert rc == 130, err
+    assert "--resume" in err and "Traceback" not in err
+    assert not (run / "metrics.json").exists()
+    # 3. Resume to the end.
+    p = run_train("--resume", str(run))
+    assert "resuming from checkpoint step 2 (policy, 2 updates done)" in p.stderr
+    got, want = load(run / "metrics.json"), load(reference / "metrics.json")
+    assert without_timing(got) == without_timing(want)
+    assert (run / "history.csv").read_bytes() == (reference / "history.csv").read_bytes()
+
+
+@pytest.fixture()
+def copy_of_reference(tmp_path, reference):
+    dst = tmp_path / "copy"
+    shutil.copytree(reference, dst)
+    return dst
+
+
+def test_truncated_checkpoint_is_refused_and_nothing_is_touched(copy_of_reference):
+    run = copy_of_reference
+    latest = max(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit())
+    files = sorted(
+        (p for p in (run / "checkpoints" / str(latest) / "state").rglob("*") if p.is_file()),
+        key=lambda p: p.stat().st_size,
+    )
+    big = files[-1]
+    big.write_bytes(big.read_bytes()[: big.stat().st_size // 2])
+    before = tree_state(run)
+    p = run_train("--resume", str(run), check=False)
+    assert p.returncode == 2, p.stderr
+    assert "cannot resume" in p.stderr and "corrupt" in p.stderr and "Traceback" not in p.stderr
+    assert tree_state(run) == before
+
+
+def test_checkpoint_of_another_config_is_refused(copy_of_reference, monkeypatch, capsys):
+    train = import_train()
+    run = copy_of_reference
+    before = tree_state(run)
+    monkeypatch.setenv("SHWM_CODE_VERSION", CODE_VERSION["SHWM_CODE_VERSION"])
+    monkeypatch.delenv("JAX_NUM_CPU_DEVICES", raising=False)  # train.main sets it; restored afterwards
+    with pytest.raises(SystemExit) as e:
+        train.main(train.parse_args(["--resume", str(run), "--set", "eta=0.5"]))
+    err = capsys.readouterr().err
+    assert e.value.code == 2
+    assert "another config or code version" in err and len(err.strip().splitlines()) == 1
+    assert tree_state(run) == before
+
+
+def test_checkpoint_of_another_code_version_is_refused(copy_of_reference, monkeypatch, capsys):
+    from shwm_jax import checkpoint
+
+    train = import_train()
+
+    run = copy_of_reference
+    before = tree_state(run)
+    monkeypatch.setenv("SHWM_CODE_VERSION", "")  # use the real code version, not the tests' pinned one
+    monkeypatch.delenv("JAX_NUM_CPU_DEVICES", raising=False)  # train.main sets it; restored afterwards
+    monkeypatch.setattr(checkpoint, "code_version", lambda: "0.0.0+src.other")
+    with pytest.raises(SystemExit) as e:
+        train.main(train.parse_args(["--resume", str(run)]))
+    assert e.value.code == 2
+    assert "another config or code version" in capsys.readouterr().err
+    assert tree_state(run) == before
+
+
+def test_nan_in_a_loss_stops_the_run_naming_phase_update_and_term(tmp_path):
+    run = tmp_path / "nan"
+    p = run_train(*ARGS, "--out", str(run), env={"SHWM_DEBUG_NAN": "policy:3"}, check=False)
+    assert p.returncode == 3, p.stderr
+    err = p.stderr.strip().splitlines()[-1]
+    assert err.startswith("error: non-finite") and "Traceback" not in p.stderr
+    assert "phase 3 (policy)" in err and "update 3 of 4" in err and "value_loss" in err
+    assert "last good checkpoint is step 2" in err
+    steps = sorted(int(x.name) for x in (run / "checkpoints").iterdir() if x.name.isdigit())
+    assert steps[-1] == 2 and not (run / "metrics.json").exists()

@@ -1,0 +1,81 @@
+"""Seeds sharded over devices: ``--devices 2`` equals ``--devices 1`` per seed; padding of 3 seeds on 2.
+
+Tolerance: XLA CPU does not give bit-identical results for a vmap over 4 rows (one device) and over
+2 rows (each of two devices): reductions and matmuls are tiled by the batch shape, so float32 values
+differ in the last bits (observed: world-model and calibration metrics up to ~3e-6 relative; the
+navigation metrics of the greedy evaluation identical).  Compared with rtol 1e-4.  Runs with the same
+rows per device (3 padded seeds vs 4 seeds on 2 devices) run the same program and agree bitwise.
+"""
+
+import math
+
+import numpy as np
+import pytest
+from train_runs import SMOKE, load, shared_run
+
+from shwm_jax import results
+
+NAV_KEYS = ("avg_reward", "success_rate", "trajectory_length", "optimal_length", "path_efficiency")
+
+
+@pytest.fixture(scope="module")
+def one_device(tmp_path_factory):
+    return load(
+        shared_run(tmp_path_factory, "d1-s4", *SMOKE, "--num-seeds", "4", "--devices", "1") / "metrics.json"
+    )
+
+
+@pytest.fixture(scope="module")
+def two_devices(tmp_path_factory):
+    return load(
+        shared_run(tmp_path_factory, "d2-s4", *SMOKE, "--num-seeds", "4", "--devices", "2") / "metrics.json"
+    )
+
+
+def close(a, b, rtol=1e-4, atol=1e-6):
+    if a is None or b is None:
+        return a is b
+    return math.isclose(a, b, rel_tol=rtol, abs_tol=atol)
+
+
+def test_two_devices_give_the_per_seed_results_of_one_device(one_device, two_devices):
+    results.validate_metrics(two_devices)
+    assert one_device["timing"]["devices"] == 1 and two_devices["timing"]["devices"] == 2
+    assert one_device["seeds"] == two_devices["seeds"] == [0, 1, 2, 3]
+    for a, b in zip(one_device["per_seed"], two_devices["per_seed"], strict=True):
+        assert a["seed"] == b["seed"]
+        bad = {k: (a["eval"][k], b["eval"][k]) for k in a["eval"] if not close(a["eval"][k], b["eval"][k])}
+        assert not bad, f"seed {a['seed']}: {bad}"
+        assert [a["eval"][k] for k in NAV_KEYS] == [b["eval"][k] for k in NAV_KEYS]
+    assert one_device["references"] == two_devices["references"]
+
+
+def test_three_seeds_on_two_devices_are_padded_and_the_padding_dropped(
+    tmp_path_factory, two_devices, one_device
+):
+    run = shared_run(tmp_path_factory, "d2-s3", *SMOKE, "--num-seeds", "3", "--devices", "2")
+    m = load(run / "metrics.json")
+    results.validate_metrics(m)
+    assert m["seeds"] == [0, 1, 2] and [e["seed"] for e in m["per_seed"]] == [0, 1, 2]
+    # Same rows per device as 4 seeds on 2 devices (row 3 is a copy of row 2): the same program, bitwise.
+    assert m["per_seed"] == two_devices["per_seed"][:3]
+    summary = results.summarize_seeds(m["per_seed"])
+    assert summary == m["summary"]
+    with open(run / "history.csv") as f:
+        seeds = {line.split(",")[1] for line in list(f)[1:]}
+    assert seeds == {"0", "1", "2"}
+    np.testing.assert_allclose(
+        [e["eval"]["success_rate"] for e in m["per_seed"]],
+        [e["eval"]["success_rate"] for e in one_device["per_seed"][:3]],
+    )
+
+
+def test_padding_layout_helpers():
+    from shwm_jax import sharding
+
+    mesh = sharding.SeedMesh(1)
+    assert mesh.padded(3) == 3 and mesh.local_row_ids(3) == [0, 1, 2]
+    x = {"a": np.arange(3)}
+    assert sharding.pad_rows(x, 4)["a"].tolist() == [0, 1, 2, 2]
+    arr = mesh.put(np.arange(6).reshape(3, 2))
+    assert mesh.local_rows(arr).tolist() == [[0, 1], [2, 3], [4, 5]]

@@ -1,0 +1,335 @@
+"""World model: losses, pre-training (jit/vmap/determinism), metrics, variants, Config.validate."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from shwm_jax import Config, data, get_preset, networks, uncertainty
+from shwm_jax import world_model as wm
+
+CFG = get_preset("smoke")  # 20 episodes (14 train), 2 epochs at batch 32
+KEY = jax.random.PRNGKey(0)
+
+
+def _seed_run(key, config):
+    """The lead's pattern: collect and pre-train from one key."""
+    k_c, k_p = jax.random.split(key)
+    ds = data.collect(k_c, config)
+    params, hist = wm.pretrain(k_p, ds, config)
+    return params, hist
+
+
+@pytest.fixture(scope="module")
+def dataset():
+    return data.collect(KEY, CFG)
+
+
+@pytest.fixture(scope="module")
+def seed_run():
+    return jax.jit(_seed_run)
+
+
+@pytest.fixture(scope="module")
+def runs(seed_run):
+    keys = jax.random.split(jax.random.PRNGKey(7), 2)
+    return [jax.block_until_ready(seed_run(k, CFG)) for k in keys], keys
+
+
+@pytest.fixture(scope="module")
+def batch(dataset):
+    """The first 32 valid training transitions and member batches built from their latents."""
+    flat = wm.training_transitions(dataset, CFG)
+    idx = jnp.asarray(np.flatnonzero(np.asarray(flat["mask"]))[:32])
+    b = {k: v[idx] for k, v in flat.items()}
+    b["mask"] = b["mask"].astype(jnp.float32)
+    return b
+
+
+def _member_batch(params, b, key):
+    d, mu, logvar = wm.encoder_outputs(params, b["obs"], CFG)
+    d1, mu1, _ = wm.encoder_outputs(params, b["next_obs"], CFG)
+    z = wm.make_latent(d, mu, logvar, CFG, key).z
+    m = CFG.ensemble_size
+    rep = lambda x: jnp.stack([jnp.roll(x, i, axis=0) for i in range(m)])  # a different order per member
+    return {"z": rep(z), "action": rep(b["action"]), "target": rep(jnp.concatenate([d1, mu1], -1)),
+            "mask": rep(b["mask"])}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def params0():
+    return jax.jit(lambda k: wm.init_world_model(k, CFG, (8, 8, 3)))(KEY)
+
+
+# ---------------------------------------------------------------------------------- shapes
+@pytest.mark.parametrize("env_id,obs_shape", [("GridNav-Paper-8x8", (8, 8, 3)), ("GridNav-Rooms-13x13", (13, 13, 4))])
+def test_world_model_shapes(env_id, obs_shape):
+    cfg = get_preset("smoke", env_id=env_id)
+
+    def run(key, obs, action, reward):
+        params = wm.init_world_model(key, cfg, obs_shape)
+        lat = wm.encode(params, obs, cfg, key)
+        members = wm.predict_next(params, lat.z, action, cfg)
+        batch = {"obs": obs, "next_obs": obs, "action": action, "reward": reward, "mask": jnp.ones_like(reward)}
+        loss, aux = wm.wm_loss(params, batch, key, cfg)
+        return lat, members, wm.predict_reward(params, lat.z), wm.decode(params, lat.z, obs_shape), loss, aux
+
+    spec = lambda shape, dt=jnp.float32: jax.ShapeDtypeStruct(shape, dt)
+    lat, members, r, o_hat, loss, aux = jax.eval_shape(run, KEY, spec((6,) + obs_shape), spec((6,), jnp.int32),
+                                                       spec((6,)))  # fmt: skip
+    assert lat.d.shape == lat.mu.shape == lat.logvar.shape == lat.s.shape == (6, 16)
+    assert lat.z.shape == (6, 32)
+    assert members.shape == (6, 5, 32)
+    assert r.shape == (6,)
+    assert o_hat.shape == (6,) + obs_shape
+    assert loss.shape == () and aux["dyn_members"].shape == (5,)
+
+
+def test_decode_default_shape_is_right_for_8x8(params0):
+    z = jnp.zeros((3, 32))
+    assert wm.decoder_shape(params0) == (8, 8, 3)
+    out = jax.jit(wm.decode)(params0, z)
+    assert out.shape == (3, 8, 8, 3) and bool(jnp.all((out > 0) & (out < 1)))
+
+
+# ------------------------------------------------------------------------------- the loss
+def test_one_step_lowers_the_loss_on_a_fixed_batch(params0, batch):
+    k_mb, k_loss = jax.random.split(jax.random.PRNGKey(3))
+    mb = _member_batch(params0, batch, k_mb)
+    opt_state = wm.optimizer(CFG).init(params0)
+
+    @jax.jit
+    def run(params, opt_state):
+        loss0, aux0 = wm.wm_loss(params, batch, k_loss, CFG, mb)
+        p1, _, _, _ = wm.train_step(params, opt_state, batch, mb, k_loss, CFG)
+        loss1, aux1 = wm.wm_loss(p1, batch, k_loss, CFG, mb)
+        return loss0, loss1, aux0, aux1
+
+    loss0, loss1, aux0, aux1 = run(params0, opt_state)
+    assert float(loss1) < float(loss0)
+    for k in ("recon", "dyn", "reward"):
+        assert float(aux1[k]) < float(aux0[k]), k
+    assert np.all(np.asarray(aux1["dyn_members"]) < np.asarray(aux0["dyn_members"]))  # every member learns
+
+
+def test_jit_equals_no_jit(params0, batch):
+    mb = _member_batch(params0, batch, KEY)
+    f = lambda p: wm.wm_loss(p, batch, KEY, CFG, mb)
+    eager_loss, eager_aux = f(params0)
+    jit_loss, jit_aux = jax.jit(f)(params0)
+    np.testing.assert_allclose(eager_loss, jit_loss, rtol=1e-5)
+    for k in eager_aux:
+        np.testing.assert_allclose(eager_aux[k], jit_aux[k], rtol=1e-5, atol=1e-7)
+    lat_e = wm.encode(params0, batch["obs"], CFG, KEY)
+    lat_j = jax.jit(lambda p, o, k: wm.encode(p, o, CFG, k))(params0, batch["obs"], KEY)
+    np.testing.assert_allclose(lat_e.z, lat_j.z, rtol=1e-5, atol=1e-6)
+
+
+def test_padding_contributes_nothing(params0, batch):
+    mb = _member_batch(params0, batch, KEY)
+    mask = jnp.arange(32) < 20
+    b1 = dict(batch, mask=mask.astype(jnp.float32))
+    garbage = {  # padded rows replaced by junk
+        "obs": jnp.where(mask[:, None, None, None], batch["obs"], 7.0),
+        "next_obs": jnp.where(mask[:, None, None, None], batch["next_obs"], -3.0),
+        "reward": jnp.where(mask, batch["reward"], 1e3),
+        "action": jnp.where(mask, batch["action"], 2),
+    }
+    b2 = dict(b1, **garbage)
+    mb1 = dict(mb, mask=jnp.broadcast_to(mask.astype(jnp.float32), (5, 32)))
+    mb2 = dict(mb1, target=jnp.where(mask[None, :, None], mb["target"], 50.0))
+    g = jax.jit(jax.value_and_grad(lambda p, b, m: wm.wm_loss(p, b, KEY, CFG, m)[0]))
+    (l1, g1), (l2, g2) = g(params0, b1, mb1), g(params0, b2, mb2)
+    np.testing.assert_allclose(l1, l2, rtol=1e-6)
+    for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-8)
+
+
+def test_gradient_routing(params0, batch):
+    """Recon trains the trunk; the KL reaches only the mu/logvar heads; the ensemble only via dyn."""
+    mb = _member_batch(params0, batch, KEY)
+
+    def term(name):
+        return jax.jit(jax.grad(lambda p: wm.wm_loss(p, batch, KEY, CFG, mb)[1][name]))(params0)
+
+    g_kl, g_dyn, g_rec = term("kl"), term("dyn"), term("recon")
+    norm = lambda t: float(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(t)))
+    assert norm(g_kl["encoder"]["conv0"]) == 0.0 and norm(g_kl["encoder"]["mu"]) > 0
+    assert norm(g_dyn["encoder"]) == 0.0 and norm(g_dyn["ensemble"]) > 0
+    assert norm(g_rec["encoder"]["conv0"]) > 0 and norm(g_rec["ensemble"]) == 0.0
+    # the reward's gradient reaches the encoder scaled by config.reward_encoder_grad
+    g_r = lambda c: jax.jit(jax.grad(lambda p: wm.wm_loss(p, batch, KEY, CFG.replace(reward_encoder_grad=c),
+                                                          mb)[1]["reward"]))(params0)  # fmt: skip
+    g1, g2 = g_r(1.0), g_r(0.25)
+    np.testing.assert_allclose(g2["encoder"]["d"]["kernel"], 0.25 * g1["encoder"]["d"]["kernel"], rtol=1e-4,
+                               atol=1e-9)  # fmt: skip
+    np.testing.assert_allclose(g2["reward"]["out"]["kernel"], g1["reward"]["out"]["kernel"], rtol=1e-6)
+
+
+def test_encoder_reparameterization_gradient(params0, batch):
+    """d s / d logvar != 0 through the encoder: the sample's noise depends on the logvar head."""
+    obs = batch["obs"]
+
+    def s_sum(p, key):
+        return jnp.sum(wm.encode(p, obs, CFG, key).s)
+
+    g = jax.jit(jax.grad(s_sum))(params0, KEY)
+    assert float(jnp.sum(jnp.abs(g["encoder"]["logvar"]["kernel"]))) > 0
+    assert float(jnp.sum(jnp.abs(g["encoder"]["mu"]["kernel"]))) > 0
+    g_mean = jax.jit(jax.grad(lambda p: jnp.sum(wm.encode(p, obs, CFG).s)))(params0)
+    assert float(jnp.sum(jnp.abs(g_mean["encoder"]["logvar"]["kernel"]))) == 0.0  # s = mu without a key
+
+
+# ---------------------------------------------------------------------------- pre-training
+def test_history_and_epochs(runs, dataset):
+    (params, hist), _ = runs[0][0], None
+    for k in wm.HISTORY_KEYS:
+        assert k in hist, k
+        assert hist[k].shape[0] == CFG.wm_epochs
+        assert bool(jnp.all(jnp.isfinite(hist[k])))
+    assert hist["member_seen"].shape == (CFG.wm_epochs, CFG.ensemble_size)
+    # every valid training transition once per epoch, for the world-model batch and each member
+    k_c, _ = jax.random.split(runs[1][0])
+    n_valid = int(jnp.sum(data.split_episodes(data.collect(k_c, CFG), "train", CFG).mask))
+    np.testing.assert_array_equal(np.asarray(hist["seen"]), n_valid)
+    np.testing.assert_array_equal(np.asarray(hist["member_seen"]), n_valid)
+    np.testing.assert_array_equal(np.asarray(hist["steps"]), math.ceil(n_valid / CFG.wm_batch_size))
+    assert float(hist["train_loss"][-1]) < float(hist["train_loss"][0])
+    assert float(hist["recon"][-1]) < float(hist["recon"][0])
+
+
+def test_same_key_gives_bitwise_identical_history(runs, seed_run):
+    (_, h0), _ = runs[0]
+    _, h0b = seed_run(runs[1][0], CFG)
+    for k in h0:
+        np.testing.assert_array_equal(np.asarray(h0[k]), np.asarray(h0b[k]), err_msg=k)
+    (_, h1) = runs[0][1]
+    assert not np.array_equal(np.asarray(h0["train_loss"]), np.asarray(h1["train_loss"]))
+
+
+def test_vmap_over_seeds_equals_seed_by_seed(runs):
+    (per_seed, keys) = runs
+    params_v, hist_v = jax.jit(jax.vmap(lambda k: _seed_run(k, CFG)))(keys)
+    for i, (p, h) in enumerate(per_seed):
+        for k in h:
+            np.testing.assert_allclose(np.asarray(hist_v[k][i]), np.asarray(h[k]), rtol=2e-3, atol=1e-5,
+                                       err_msg=k)  # fmt: skip
+        for a, b in zip(jax.tree.leaves(jax.tree.map(lambda x, i=i: x[i], params_v)), jax.tree.leaves(p),
+                        strict=True):  # fmt: skip
+            np.testing.assert_allclose(a, b, rtol=2e-3, atol=2e-5)
+
+
+def test_numeric_sweep_does_not_recompile(dataset):
+    f = jax.jit(wm.pretrain)
+    cfg2 = CFG.replace(wm_lr=1e-3, kl_weight=0.05, reward_encoder_grad=0.5, logvar_min=-8.0)
+    _, h1 = f(KEY, dataset, CFG)
+    _, h2 = f(KEY, dataset, cfg2)
+    assert f._cache_size() == 1
+    assert not np.allclose(np.asarray(h1["train_loss"]), np.asarray(h2["train_loss"]))
+
+
+# -------------------------------------------------------------------------------- metrics
+def test_metrics(runs):
+    (params, _), _ = runs[0]
+    k_c, _ = jax.random.split(runs[1][0])
+    ds = data.collect(k_c, CFG)
+    m = jax.jit(wm.world_model_metrics, static_argnums=3)(params, ds, CFG, "test")
+    for k in ("latent_mse", "reward_mse", "recon_mse", "u_enc", "u_dyn", "target_latent_var", "reward_var"):
+        assert m[k].shape == () and math.isfinite(float(m[k])), k
+    assert float(m["u_dyn"]) > 0 and float(m["u_enc"]) > 0
+    np.testing.assert_allclose(m["latent_sse"], 32 * m["latent_mse"], rtol=1e-5)
+    # recon_mse by hand (Eq. 35 per element) on the test split
+    te = data.split_episodes(ds, "test", CFG)
+    lat = wm.encode(params, te.obs, CFG)
+    err = jnp.mean(jnp.square(wm.decode(params, lat.mean) - te.obs), axis=(-3, -2, -1))
+    np.testing.assert_allclose(m["recon_mse"], jnp.sum(err * te.mask) / jnp.sum(te.mask), rtol=1e-4)
+    np.testing.assert_allclose(m["reward_var"], jnp.var(te.reward[te.mask]), rtol=1e-4)
+    assert int(m["n"]) == int(jnp.sum(te.mask))
+
+
+# ------------------------------------------------------------------------------- variants
+def test_deterministic_latent(params0, batch, dataset):
+    cfg = CFG.for_variant("deterministic-latent")
+    lat = jax.jit(lambda p, o, k: wm.encode(p, o, cfg, k))(params0, batch["obs"], KEY)
+    np.testing.assert_array_equal(lat.s, lat.mu)
+    assert np.all(np.asarray(wm.latent_u_enc(lat, cfg)) == 0.0)
+    _, aux = jax.jit(lambda p: wm.wm_loss(p, batch, KEY, cfg))(params0)
+    assert float(aux["kl"]) == 0.0
+    m = jax.jit(wm.world_model_metrics, static_argnums=3)(params0, dataset, cfg, "test")
+    assert float(m["u_enc"]) == 0.0 and float(m["kl"]) == 0.0
+    # the stochastic default samples: s != mu and U_enc > 0
+    lat_s = jax.jit(lambda p, o, k: wm.encode(p, o, CFG, k))(params0, batch["obs"], KEY)
+    assert not np.allclose(lat_s.s, lat_s.mu) and float(jnp.min(wm.latent_u_enc(lat_s, CFG))) > 0
+
+
+def test_no_ensemble_pretrains_with_u_dyn_exactly_zero(dataset):
+    cfg = CFG.for_variant("no-ensemble").replace(wm_epochs=1)
+    assert cfg.ensemble_size == 1 and wm.block_size(cfg) == 1
+    params, hist = jax.jit(wm.pretrain)(KEY, dataset, cfg)
+    assert jax.tree.leaves(params["ensemble"])[0].shape[0] == 1
+    assert np.all(np.asarray(hist["u_dyn"]) == 0.0)
+    z = jax.random.normal(KEY, (4, 32))
+    members = wm.predict_next(params, z, jnp.arange(4), cfg)
+    assert members.shape == (4, 1, 32)
+    assert np.all(np.asarray(uncertainty.u_dyn(members)) == 0.0)
+    n_valid = int(jnp.sum(data.split_episodes(dataset, "train", cfg).mask))
+    assert float(hist["member_seen"][0, 0]) == n_valid
+
+
+def test_members_differ_after_init(params0):
+    z = jax.random.normal(KEY, (16, 32))
+    members = jax.jit(lambda p, z: wm.predict_next(p, z, jnp.arange(16) % 4, CFG))(params0, z)
+    assert float(jnp.min(uncertainty.u_dyn(members))) > 0
+    k = params0["ensemble"]["members"]["fc1"]["kernel"]
+    assert not np.allclose(k[0], k[1])
+
+
+def test_kl_in_loss_matches_closed_form(params0, batch):
+    _, aux = jax.jit(lambda p: wm.wm_loss(p, batch, KEY, CFG))(params0)
+    _, mu, logvar = wm.encoder_outputs(params0, batch["next_obs"], CFG)
+    closed = 0.5 * jnp.sum(mu**2 + jnp.exp(logvar) - 1.0 - logvar, axis=-1)
+    np.testing.assert_allclose(aux["kl"], jnp.mean(closed), rtol=1e-4)
+    assert networks.kl_standard_normal(mu, logvar).shape == (32,)
+
+
+# ---------------------------------------------------------------------------- Config.validate
+BAD_FIELDS = [
+    ("env_id", "GridNav-Nope"), ("variant", "nope"), ("preset", "nope"), ("map_write_uncertainty", "nope"),
+    ("collect_episodes", 0), ("wm_epochs", 0), ("wm_batch_size", 0), ("det_dim", 0), ("sto_dim", 0),
+    ("ensemble_size", 0), ("feature_dim", 0), ("num_envs", 0), ("rollout_steps", 0), ("num_updates", 0),
+    ("ppo_epochs", 0), ("num_minibatches", 0), ("updates_per_chunk", 0), ("eval_episodes", 0),
+    ("wm_epochs", 2.5), ("ensemble_size", True), ("map_size", -1), ("map_size", 5),
+    ("train_frac", 0.0), ("train_frac", 1.0), ("val_frac", 0.0), ("val_frac", 0.3),
+    ("wm_lr", 0.0), ("wm_lr", float("inf")), ("policy_lr", -1e-4),
+    ("kl_weight", -0.01), ("map_smooth_weight", -1.0), ("u_enc_scale", -0.1), ("u_dyn_scale", float("nan")),
+    ("vf_coef", -0.5), ("ent_coef", -0.01), ("eta", -0.01), ("map_gamma", -2.0),
+    ("reward_encoder_grad", -0.1), ("reward_encoder_grad", 1.5),
+    ("max_grad_norm", 0.0), ("map_alpha", 1.5), ("map_beta", -0.1), ("discount", 1.01), ("gae_lambda", -0.1),
+    ("eps_max", 1.5), ("eps_min", -0.1), ("eps_decay", 1.1), ("clip_eps", 0.0), ("clip_eps", 1.0),
+    ("eps_min", 0.5), ("logvar_min", 5.0), ("num_minibatches", 3), ("collect_episodes", 1),
+    ("wm_batch_size", 20_000),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("field,value", BAD_FIELDS)
+def test_validate_rejects_each_bad_field(field, value):
+    cfg = get_preset("paper").replace(**{field: value})
+    with pytest.raises(ValueError, match=field):
+        cfg.validate()
+
+
+def test_validate_rejects_no_ensemble_with_five_members():
+    with pytest.raises(ValueError, match="ensemble_size"):
+        get_preset("paper").replace(variant="no-ensemble").validate()
+
+
+@pytest.mark.parametrize("preset", ["paper", "full", "smoke"])
+def test_presets_and_variants_validate(preset):
+    from shwm_jax.config import VARIANTS
+
+    for v in VARIANTS:
+        assert isinstance(get_preset(preset).for_variant(v).validate(), Config)
