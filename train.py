@@ -501,6 +501,19 @@ def execute(plan: Plan) -> dict:
     return write_results(plan, all_rows, timing, shards, results)
 
 
+def scalar_columns(hist: dict) -> dict:
+    """History arrays [seeds, steps, ...] -> one [seeds, steps] column per element (``key_0``, ...)."""
+    out = {}
+    for k, v in hist.items():
+        v = np.asarray(v)
+        if v.ndim <= 2:
+            out[k] = v
+        else:
+            flat = v.reshape(*v.shape[:2], -1)
+            out.update({f"{k}_{j}": flat[:, :, j] for j in range(flat.shape[-1])})
+    return out
+
+
 def row_results(plan: Plan, group: list[int], runner, tout, calibration, results) -> list[dict]:
     """One dict per local real row: point, seed, eval block, history rows."""
     calib = calibration.calibration_metrics(tout.wm_metrics)
@@ -508,8 +521,8 @@ def row_results(plan: Plan, group: list[int], runner, tout, calibration, results
     for i, r in enumerate(runner.local_real):
         p_local, seed = runner.rows[r]
         ev = results.per_seed_eval(i, tout.eval, tout.wm_metrics, calib)
-        wm_h = {k: v[i : i + 1] for k, v in tout.wm_history.items()}
-        ppo_h = {k: v[i : i + 1] for k, v in tout.ppo_history.items()}
+        wm_h = scalar_columns({k: v[i : i + 1] for k, v in tout.wm_history.items()})
+        ppo_h = scalar_columns({k: v[i : i + 1] for k, v in tout.ppo_history.items()})
         hist_rows, cols = results.history_rows([seed], wm_h, ppo_h)
         out.append({"point": group[p_local], "seed": seed, "eval": ev, "history": hist_rows, "columns": cols})
     return out

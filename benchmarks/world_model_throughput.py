@@ -68,8 +68,10 @@ def step_flops(config, obs_shape) -> dict[str, int]:
     """
     b, m_ens = config.wm_batch_size, config.ensemble_size
     n, _, c = obs_shape
-    out = {"encoder": _encoder_flops(config, obs_shape, b, True),
-           "encoder_block": _encoder_flops(config, obs_shape, 2 * b, False)}
+    out = {
+        "encoder": _encoder_flops(config, obs_shape, b, True),
+        "encoder_block": _encoder_flops(config, obs_shape, 2 * b, False),
+    }
     h3 = networks.encoder_spatial(n)
     fw, bw = _mm(b, config.latent_dim, h3 * h3 * networks.ENCODER_CHANNELS[-1])
     h, cin = h3, networks.ENCODER_CHANNELS[-1]
@@ -108,8 +110,10 @@ def _time(fn, *args, repeats: int) -> float:
 def matmul_ceiling(repeats: int) -> dict[str, float]:
     """GFLOP/s of a 2048^3 float32 matmul and of a [50] x [32, 256] @ [256, 256] batched matmul."""
     res = {}
-    for name, (bb, m, k, n, iters) in {"matmul_2048": (1, 2048, 2048, 2048, 4),
-                                       "batched_50x32x256x256": (50, 32, 256, 256, 200)}.items():
+    for name, (bb, m, k, n, iters) in {
+        "matmul_2048": (1, 2048, 2048, 2048, 4),
+        "batched_50x32x256x256": (50, 32, 256, 256, 200),
+    }.items():
         a = jnp.full((bb, m, k), 1e-3, jnp.float32)
         w = jnp.full((bb, k, n), 1e-3, jnp.float32)
 
@@ -130,7 +134,9 @@ def bench_steps(config, seeds: int, blocks: int, repeats: int) -> dict[str, floa
 
     def setup(key, ds):
         flat = wm.training_transitions(ds, config)
-        params = wm.init_output_bias(wm.init_world_model(key, config, ds.obs_shape), flat["next_obs"], flat["mask"])
+        params = wm.init_output_bias(
+            wm.init_world_model(key, config, ds.obs_shape), flat["next_obs"], flat["mask"]
+        )
         opt_state = wm.optimizer(config).init(params)
         order = data.epoch_orders(key, flat["mask"], 1, nb * config.wm_batch_size)[0]
         return params, opt_state, flat, order
@@ -142,6 +148,7 @@ def bench_steps(config, seeds: int, blocks: int, repeats: int) -> dict[str, floa
             p, o, acc = c
             p, o, a = wm.train_block(b, p, o, flat, order, jnp.int32(steps), key, config, masked=False)
             return p, o, acc + a[1]
+
         return jax.lax.fori_loop(0, blocks, body, (params, opt_state, jnp.float32(0)))
 
     f = jax.jit(jax.vmap(run))
@@ -153,17 +160,36 @@ def bench_steps(config, seeds: int, blocks: int, repeats: int) -> dict[str, floa
 
 
 def bench_epoch(config, seeds: int) -> dict[str, float]:
-    """One whole epoch of ``pretrain`` (snapshot, steps, validation) per step, vmapped over seeds."""
+    """Phase 1 (collect) and one whole epoch of ``pretrain`` (steps + validation), vmapped over seeds.
+
+    ``pretrain_50_epochs_s_estimate`` = compile + 50 x (the epoch's run time): the paper budget.
+    """
     cfg = config.replace(wm_epochs=1)
     keys = jax.random.split(jax.random.PRNGKey(1), seeds)
-    ds = jax.jit(jax.vmap(data.collect, in_axes=(0, None)))(keys, cfg)
+    t = time.perf_counter()
+    col = jax.jit(jax.vmap(data.collect, in_axes=(0, None))).lower(keys, cfg).compile()
+    collect_compile_s = time.perf_counter() - t
+    t = time.perf_counter()
+    ds = jax.block_until_ready(col(keys, cfg))
+    collect_s = time.perf_counter() - t
+    t = time.perf_counter()
     f = jax.jit(jax.vmap(wm.pretrain, in_axes=(0, 0, None))).lower(keys, ds, cfg).compile()
+    compile_s = time.perf_counter() - t
     jax.block_until_ready(f(keys, ds, cfg))
     t = time.perf_counter()
     _, hist = jax.block_until_ready(f(keys, ds, cfg))
     dt = time.perf_counter() - t
     steps = int(jnp.max(hist["steps"]))
-    return {"seeds": seeds, "epoch_s": dt, "steps": steps, "ms_per_step_incl_epoch_overheads": 1e3 * dt / steps}
+    return {
+        "seeds": seeds,
+        "collect_compile_s": collect_compile_s,
+        "collect_s": collect_s,
+        "pretrain_compile_s": compile_s,
+        "epoch_s": dt,
+        "steps": steps,
+        "ms_per_step_incl_epoch_overheads": 1e3 * dt / steps,
+        "pretrain_50_epochs_s_estimate": compile_s + config.wm_epochs * dt,
+    }
 
 
 def config_steps_per_block() -> int:
@@ -177,8 +203,9 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--repeats", type=int, default=None)
     ap.add_argument("--no-epoch", action="store_true", help="skip the whole-epoch timing")
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
-                                                  "world_model_throughput.json"))
+    ap.add_argument(
+        "--out", default=os.path.join(os.path.dirname(__file__), "results", "world_model_throughput.json")
+    )
     args = ap.parse_args(argv)
     seeds = args.seeds or ([1, 10] if args.quick else [1, 4, 10])
     blocks = max(1, (args.steps or (30 if args.quick else 100)) // config_steps_per_block())
@@ -196,21 +223,38 @@ def main(argv=None):
     epoch_rows = [] if args.no_epoch else [bench_epoch(config, max(seeds))]
     load1 = os.getloadavg()[0]
 
-    print(f"FLOPs per seed-step (fwd+bwd): {flops['total'] / 1e6:.1f} M "
-          + ", ".join(f"{k} {v / 1e6:.1f} M" for k, v in flops.items() if k != "total"))
-    print(f"ceiling: 2048^3 matmul {ceiling['matmul_2048']:.1f} GFLOP/s, "
-          f"batched 50x[32x256x256] {ceiling['batched_50x32x256x256']:.1f} GFLOP/s")
+    print(
+        f"FLOPs per seed-step (fwd+bwd): {flops['total'] / 1e6:.1f} M "
+        + ", ".join(f"{k} {v / 1e6:.1f} M" for k, v in flops.items() if k != "total")
+    )
+    print(
+        f"ceiling: 2048^3 matmul {ceiling['matmul_2048']:.1f} GFLOP/s, "
+        f"batched 50x[32x256x256] {ceiling['batched_50x32x256x256']:.1f} GFLOP/s"
+    )
     print(f"{'seeds':>5} {'ms/step':>9} {'GFLOP/s':>9} {'compile s':>10}")
     for r in rows:
         print(f"{r['seeds']:>5} {r['ms_per_step']:>9.2f} {r['gflops_per_s']:>9.1f} {r['compile_s']:>10.1f}")
     for r in epoch_rows:
-        print(f"whole epoch, {r['seeds']} seeds: {r['epoch_s']:.1f} s for {r['steps']} steps = "
-              f"{r['ms_per_step_incl_epoch_overheads']:.2f} ms/step incl. snapshot + validation")
+        print(
+            f"{r['seeds']} seeds: phase 1 {r['collect_compile_s']:.1f} s compile + {r['collect_s']:.2f} s; "
+            f"one epoch {r['epoch_s']:.1f} s for {r['steps']} steps = "
+            f"{r['ms_per_step_incl_epoch_overheads']:.2f} ms/step incl. block encodings + validation; "
+            f"phase 2 at {config.wm_epochs} epochs ~ {r['pretrain_50_epochs_s_estimate']:.0f} s "
+            f"(compile {r['pretrain_compile_s']:.1f} s + {config.wm_epochs} epochs)"
+        )
     print(f"load average {load0:.2f} -> {load1:.2f} (2 cores; other processes share them)")
-    out = {"flops_per_seed_step": flops, "ceiling_gflops": ceiling, "steps": rows, "epoch": epoch_rows,
-           "batch_size": config.wm_batch_size, "ensemble_size": config.ensemble_size,
-           "loadavg_before_after": [load0, load1], "devices": [str(d) for d in jax.devices()],
-           "cpu_count": os.cpu_count(), "quick": args.quick}
+    out = {
+        "flops_per_seed_step": flops,
+        "ceiling_gflops": ceiling,
+        "steps": rows,
+        "epoch": epoch_rows,
+        "batch_size": config.wm_batch_size,
+        "ensemble_size": config.ensemble_size,
+        "loadavg_before_after": [load0, load1],
+        "devices": [str(d) for d in jax.devices()],
+        "cpu_count": os.cpu_count(),
+        "quick": args.quick,
+    }
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump(out, f, indent=2)

@@ -16,12 +16,14 @@ and no episode is shared between splits.  ``split_episodes`` gathers one split i
 ``Dataset`` with a static episode count (jit/vmap friendly: which episodes is traced, how many is
 not).
 
-Minibatches without a host round-trip (used by ``world_model.pretrain``): ``epoch_orders`` draws
-one random order of a split's transitions per consumer (the world-model batch and each ensemble
-member) with the valid transitions first; step k of an epoch takes positions
-``[k*B, (k+1)*B)`` of every order (``take``), for k < ``num_batches(n_valid, B)`` =
-ceil(n_valid / B).  So an epoch visits each valid transition exactly once per order, only the
-last batch can be partial (its padding has mask 0), and no fully padded batch is ever computed.
+Minibatches without a host round-trip: ``epoch_orders`` draws random orders of a split's
+transitions with the valid ones first (one per consumer); step k of an epoch takes positions
+``[k*B, (k+1)*B)`` of an order (``take``, a ``dynamic_slice``), for k < ``num_batches(n_valid,
+B)`` = ceil(n_valid / B).  So an epoch visits each valid transition exactly once per order, only
+the last batch can be partial (its padding has mask 0), and no fully padded batch is computed.
+``minibatches`` runs a function over one such epoch inside ``lax.while_loop``;
+``world_model.pretrain`` uses the same pieces, with a further per-member permutation inside each
+block of M batches.
 """
 
 from __future__ import annotations
@@ -101,7 +103,11 @@ def _episode(key, env, params):
     _, traj = jax.lax.scan(step, (obs0, state0, jnp.bool_(True)), (actions, jax.random.split(k_steps, t_max)))
     mask = traj["mask"]
     traj = {
-        k: (v if k == "mask" else jnp.where(mask.reshape(mask.shape + (1,) * (v.ndim - 1)), v, jnp.zeros_like(v)))
+        k: (
+            v
+            if k == "mask"
+            else jnp.where(mask.reshape(mask.shape + (1,) * (v.ndim - 1)), v, jnp.zeros_like(v))
+        )
         for k, v in traj.items()
     }
     traj["start_pos"], traj["goal_pos"] = state0.start_pos, state0.goal_pos

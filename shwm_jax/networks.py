@@ -3,7 +3,9 @@
 * ``Encoder`` (Eq. 8-10): 3 x Conv(3x3, stride 2, padding 1) with 32/64/128 channels and ReLU,
   flatten, three Dense(16) heads ``d``, ``mu`` and ``log sigma^2`` (clipped to
   ``[logvar_min, logvar_max]``).  The hybrid latent is z = [d; s] with
-  s ~ N(mu, diag(sigma^2)) (``sample_stochastic``, a ``distrax.Normal``).
+  s ~ N(mu, diag(sigma^2)) (``sample_stochastic``, a ``distrax.Normal``).  d is layer-normalised
+  over its 16 dims without a learned scale or shift (``normalize_d``): nothing else fixes its
+  scale, which otherwise grows without bound under reconstruction training (``world_model``).
 * ``Decoder``: Dense(32 -> h3*w3*128) -> 3 x ConvTranspose(3x3, stride 2) with 64/32/C channels
   (ReLU between) -> sigmoid, cropped to exactly ``out_shape`` = (N, N, C).  h3 = ceil(N/8) is
   the encoder's last spatial size, so the decoder mirrors the encoder for any grid size:
@@ -31,6 +33,12 @@ written here as small linen modules with the parameter layout of ``nn.Conv`` (``
   and a reshape: even outputs 2i take tap 1 of pixel i, odd outputs 2i+1 take tap 2 of pixel i
   plus tap 0 of pixel i+1.  Identical to ``lax.conv_general_dilated`` of the 2x-dilated input
   with the spatially flipped kernel and padding ((1, 2), (1, 2)).
+
+Taps that only ever read the zero padding (e.g. 5 of the 9 taps of the encoder's last conv on a
+2x2 map, and of the first transposed conv on a 1x1 map) are left out of the matmul
+(``live_taps``): they add exact zeros, so the outputs and gradients are unchanged, and it saves
+~30% of the encoder's and decoder's FLOPs on 8x8.  Convolutions use He-normal init (they all feed
+a ReLU); with LeCun init the autoencoder sat about twice as long on the mean-image plateau.
 
 All leading axes are batch axes: every module reshapes ``[..., N, N, C]`` to ``[B, N, N, C]``
 and back, so the same module serves one observation, a batch and a [E, T] episode array.
@@ -77,7 +85,7 @@ def live_taps(n: int, kernel: int, stride: int, padding: int) -> tuple[int, ...]
 
 
 def im2col(x: jax.Array, kernel: int, stride: int, padding: int, taps=None) -> jax.Array:
-    """[B, H, W, C] -> [B, Ho, Wo, T*C] for the (row, col) taps ``taps`` (default: all k*k), order (ti, tj, c)."""
+    """[B, H, W, C] -> [B, Ho, Wo, T*C] for the (rows, cols) ``taps`` (default all k*k), order (ti, tj, c)."""
     b, h, w, c = x.shape
     ho, wo = conv_out_size(h, kernel, stride, padding), conv_out_size(w, kernel, stride, padding)
     rows, cols = taps if taps is not None else (range(kernel), range(kernel))
@@ -276,9 +284,16 @@ def stochastic_distribution(mu: jax.Array, logvar: jax.Array) -> distrax.Normal:
     return distrax.Normal(loc=mu, scale=jnp.exp(0.5 * logvar))
 
 
-def sample_stochastic(key: jax.Array, mu: jax.Array, logvar: jax.Array) -> jax.Array:
-    """s = mu + sigma * eps with eps ~ N(0, I): the reparameterised sample (gradients reach mu, logvar)."""
-    return stochastic_distribution(mu, logvar).sample(seed=key)
+def sample_stochastic(key: jax.Array | None, mu: jax.Array, logvar: jax.Array, eps: jax.Array | None = None):
+    """s = mu + sigma * eps with eps ~ N(0, I): the reparameterised sample (gradients reach mu, logvar).
+
+    Draws eps from ``key`` via ``distrax.Normal.sample``, or uses the given standard-normal ``eps``
+    (so a training loop can draw the noise of many steps in one call).
+    """
+    q = stochastic_distribution(mu, logvar)
+    if eps is None:
+        return q.sample(seed=key)
+    return q.loc + q.scale * eps
 
 
 def kl_standard_normal(mu: jax.Array, logvar: jax.Array) -> jax.Array:

@@ -710,11 +710,17 @@ def _timing_section(run: dict) -> str:
     seeds = len(e.get("seeds") or [])
     tables = set(_tables_of(run))
     if preset == "paper" and seeds == 10 and {3, 4} <= tables and total is not None:
-        met = "met" if sweep <= 1800 else "not met"
-        lines.append(
-            f"\nTarget (Tables 3 + 4 at the `paper` preset, 10 seeds per row, ≤ 30 min on this CPU): "
-            f"measured {sweep / 60:.1f} min for the trained variants — **{met}**."
-        )
+        goal = "Target (Tables 3 + 4 at the `paper` preset, 10 seeds per row, ≤ 30 min on this CPU): "
+        planned = e.get("variants") or []
+        if e.get("finished") and all(v in per or v in (e.get("failed") or {}) for v in planned):
+            met = "met" if sweep <= 1800 else "not met"
+            lines.append(f"\n{goal}measured {sweep / 60:.1f} min for the trained variants — **{met}**.")
+        else:
+            lines.append(
+                f"\n{goal}not measured, the sweep did not finish; its {len(per)} finished variant(s) "
+                f"took {sweep / 60:.1f} min ({sweep / max(len(per), 1) / 60:.1f} min each), against "
+                f"{30 / max(len(planned), 1):.1f} min per variant that the target allows."
+            )
     return "\n".join(lines) if lines else "No timing recorded."
 
 
@@ -810,12 +816,14 @@ def build_report(run_dir) -> str:
     sections.append(
         "Produced by\n\n```bash\n" + e.get("command", "python -m shwm_jax.experiments") + "\n```\n\n"
         f"{_context(run)} (seeds {_seed_text(e.get('seeds') or [])}); started {e.get('started', '?')}, "
-        f"finished {e.get('finished', '?')}. Rebuild this report from the JSON files with "
+        f"finished {e.get('finished') or 'never (see below)'}. Rebuild this report from the JSON files with "
         f"`python -m shwm_jax.report {run_dir}`."
     )
     failed = e.get("failed") or {}
     if failed:
         sections.append("**Failed variants:** " + "; ".join(f"`{k}`: {v}" for k, v in failed.items()))
+    if e.get("note"):
+        sections.append(f"**Note.** {e['note']}")
     if e and not e.get("finished"):
         planned = e.get("variants") or []
         done = [v for v in planned if v in run["metrics"]]

@@ -6,47 +6,68 @@ parameter trees; every function here is pure, and ``pretrain(key, dataset, confi
 jittable function of (key, data) that ``jax.vmap`` maps over seeds unchanged.
 
 Loss (Eq. 28 without the map and policy terms; per minibatch, ``mask``-weighted means over the
-valid transitions only, so padding contributes nothing):
+valid transitions only, so padding contributes nothing).  The world-model terms use the latent
+z_{t+1} = [d_{t+1}; s_{t+1}] of each sampled transition's next observation o_{t+1}, so one
+encoder pass serves all three (over an epoch every observation of the training split but the
+episodes' first ones is reconstructed; o_t would skip the goal-reaching final observations):
 
-* ``recon`` (Eq. 29): mean over the N*N*C pixels of (Decoder(z_t) - o_t)^2, z_t = [d_t; s_t]
-  with s_t the reparameterised sample (s_t = mu_t for ``deterministic-latent``);
-* ``kl`` (Eq. 30): KL(q(s_t|o_t) || N(0, I)) summed over the 16 stochastic dims (closed form,
+* ``recon`` (Eq. 29): mean over the N*N*C pixels of (Decoder(z_{t+1}) - o_{t+1})^2, with s the
+  reparameterised sample (s = mu for ``deterministic-latent``);
+* ``kl`` (Eq. 30): KL(q(s|o) || N(0, I)) summed over the 16 stochastic dims (closed form,
   ``distrax``), weighted by ``config.kl_weight``; 0 for ``deterministic-latent``;
 * ``dyn`` (Eq. 31 per member): member m's mean of ||z^(m)_{t+1} - sg([d_{t+1}; mu_{t+1}])||^2 (a
-  squared norm over the 32 dims) on *its own* minibatch, averaged over the M members;
-* ``reward`` (Eq. 32): (head(z_{t+1}) - r_t)^2 with z_{t+1} the encoded next observation.
+  squared norm over the 32 dims) on *its own* minibatch, averaged over the M members; Eq. 31 on
+  the ensemble mean is the reported ``latent_mse``;
+* ``reward`` (Eq. 32): (head(z_{t+1}) - r_t)^2.
 
-Design choices (not fixed by the paper):
+Gradient routing (the loss *values* are Eq. 28's; which parameters each term trains is a choice,
+made from measurements on the ``paper`` data, quoted below):
 
-* **Gradient flow.** The dynamics loss trains the ensemble only: its input z_t and its target
-  [d_{t+1}; mu_{t+1}] are both stop-gradiented.  The encoder is shaped by reconstruction, KL and
-  the reward loss (whose gradient flows through z_{t+1} into the encoder).  Reasons: every member
-  has its own minibatch, so letting the dynamics shape the encoder would need M more encoder
-  passes (forward and backward) per step, about +50% of a step's FLOPs; reconstruction already
-  forces a complete code of the agent and goal cells; and a frozen-target regression keeps the
-  members' errors and disagreement (U_dyn) on the scale of the latents rather than on a scale
-  the encoder could move.
-* **Per-member minibatches from a per-epoch latent snapshot.**  At the start of every epoch the
-  current encoder encodes every training observation once (big-batch forward pass; o_{t+1} of a
-  step is o_t of the next, ``data.next_step_values``) into a snapshot of (d, mu, log sigma^2).
-  Member m then draws its own random order of the training transitions and, at step k, regresses
-  [d; s] -> [d'; mu'] on its k-th minibatch of the snapshot (s = mu + sigma*eps, fresh eps).  The
-  encoder, decoder and reward head take a further order of their own and see fresh encodings.
-  So each member has its own loss and minibatch order (DESIGN §3) at the cost of one forward
-  encoding of the training split per epoch (~8% of an epoch's FLOPs) instead of M extra encoder
-  passes per step.  The snapshot is at most one epoch old; the final metrics are computed with the
-  final encoder for both input and target.
-* **Fixed-shape epochs.**  An epoch is a ``lax.while_loop`` of ceil(n_valid / B) steps (n_valid =
-  valid training transitions, traced); every order puts the valid transitions first, so an epoch
-  visits each valid transition exactly once per order, only the last batch is partial (masked) and
-  no fully padded batch is ever computed.  Under ``vmap`` over seeds the loop runs the largest
-  count and JAX's batching rule freezes a seed's carry once its own count is reached (no update,
-  no optimizer step), so results equal the per-seed runs.  Epochs are a ``lax.scan``.
-* **Evaluation latents.**  Validation losses, the history and ``world_model_metrics`` use the
-  latent mean z = [d; mu] (no sampling), as DESIGN §5 prescribes for evaluation.
+* reconstruction trains the decoder and the whole encoder (conv trunk and the d, mu, logvar
+  heads);
+* the KL reaches only the mu/logvar heads (it is evaluated on the stop-gradiented trunk
+  features).  With the paper's weighting (recon averaged over 192 pixels, 0.01 x KL summed over
+  16 dims) the KL's gradient otherwise dominates the trunk's Adam-normalised updates, the
+  stochastic half collapses to the prior anyway, and reconstruction stalled on the "mean image"
+  plateau (test recon 0.003-0.006 after 20k steps instead of 0.0007);
+* the reward trains the reward head, and reaches the encoder scaled by
+  ``config.reward_encoder_grad`` (0.01): at full weight its MSE (rewards of 10) dominates the
+  encoder and recon stayed at 0.005; at 0 the head, on latents not shaped for it, stayed near
+  the reward variance;
+* the dynamics loss trains the ensemble only: its inputs z_t and targets [d_{t+1}; mu_{t+1}]
+  are stop-gradiented (the members have their own minibatches, and a representation that a
+  regression could move would move U_dyn's scale with it).
 
-Everything is float32; numeric hyperparameters (``wm_lr``, ``kl_weight``, ``logvar_min/max``) are
-read from the traced config inside the function, so a sweep over them compiles once.
+Latent scale: d is layer-normalised over its 16 dims (no affine; ``networks.Encoder``).
+Reconstruction alone leaves d's scale free, and with the sampled s beside it in z the decoder
+gains signal-to-noise from a larger d, so d grew without bound (std ~5 per dim after 12 epochs,
+U_dyn > 8, U_total saturated).  With the norm the latent has the scale of s (~1 per dim).
+
+Per-member minibatches (block-shuffled orders).  An epoch is the world-model order of the
+valid training transitions (a random permutation, valid first) cut into blocks of M batches.
+At the start of a block its M*B transitions are encoded once, forward only (the members' inputs
+[d; mu + sigma*eps] and targets [d'; mu']); during the block's M steps the world-model batch is
+batch j of the block (fresh encodings, with gradients), and member m takes batch j of *its own*
+random permutation of the block.  So every member sees each valid transition exactly once per
+epoch in its own order, the members' batches differ at every step, their latents are at most
+M-1 steps old, and the cost is 2B forward encodings per step (~11% of a step's FLOPs) instead of
+2MB.  (A per-epoch snapshot of the latents was tried first: the encoder drifts within an epoch,
+and the stale ensemble's latent MSE was half the target variance.)
+
+Fixed-shape epochs.  An epoch takes ceil(n_valid / B) steps (n_valid traced): a
+``lax.while_loop`` over the full blocks (no per-step masking) and then one block whose steps
+past the count leave parameters and optimizer state unchanged.  Only the last batch is partial
+(masked) and no fully padded batch is computed.  Under ``vmap`` over seeds the loop runs the
+largest count and JAX's batching rule freezes a seed's carry once its own count is reached, so
+results equal the per-seed runs.  Epochs are a ``lax.scan``.
+
+Initialisation: He-normal convolutions (``networks``), and the decoder's output bias set to the
+logit of the training data's mean pixel per channel (``init_output_bias``, data-dependent):
+both shorten the plateau on which the decoder outputs the mean image.
+
+Evaluation (validation history, ``world_model_metrics``) uses the latent mean z = [d; mu].
+Everything is float32; numeric hyperparameters (``wm_lr``, ``kl_weight``, ``logvar_min/max``,
+``reward_encoder_grad``) are read from the traced config, so a sweep over them compiles once.
 """
 
 from __future__ import annotations
@@ -64,7 +85,7 @@ WMParams = dict  # {"encoder": ..., "decoder": ..., "ensemble": ..., "reward": .
 HISTORY_KEYS = (
     "train_loss", "recon", "kl", "dyn", "reward",
     "val_loss", "val_recon", "val_kl", "val_dyn", "val_reward", "val_latent_mse",
-    "u_enc", "u_dyn", "steps", "seen", "member_seen",
+    "u_enc", "u_dyn", "val_target_var", "steps", "seen", "member_seen",
 )  # fmt: skip
 
 
@@ -116,7 +137,9 @@ def init_output_bias(params: WMParams, obs: jax.Array, mask: jax.Array) -> WMPar
     of every channel instead of 0.5 everywhere, which skips the first phase of learning.
     """
     w = mask.astype(jnp.float32).reshape(mask.shape + (1, 1, 1))
-    mean = jnp.sum(w * obs, axis=tuple(range(obs.ndim - 1))) / jnp.maximum(jnp.sum(w) * obs.shape[-3] * obs.shape[-2], 1)
+    mean = jnp.sum(w * obs, axis=tuple(range(obs.ndim - 1))) / jnp.maximum(
+        jnp.sum(w) * obs.shape[-3] * obs.shape[-2], 1
+    )
     mean = jnp.clip(mean, 1e-3, 1.0 - 1e-3)
     dec = dict(params["decoder"])
     last = f"deconv{len(networks.DECODER_CHANNELS)}"
@@ -126,15 +149,14 @@ def init_output_bias(params: WMParams, obs: jax.Array, mask: jax.Array) -> WMPar
 
 def encoder_outputs(params: WMParams, obs: jax.Array, config) -> tuple[jax.Array, jax.Array, jax.Array]:
     """(d, mu, logvar) of Eq. 8-10 for obs [..., N, N, C]; logvar clipped to the config's range."""
-    return _encoder(config).apply(
-        {"params": params["encoder"]}, obs, config.logvar_min, config.logvar_max
-    )
+    return _encoder(config).apply({"params": params["encoder"]}, obs, config.logvar_min, config.logvar_max)
 
 
-def make_latent(d, mu, logvar, config, key=None) -> Latent:
-    """z = [d; s]: s ~ N(mu, sigma^2) when ``key`` is given and the latent is stochastic, else mu."""
-    if key is not None and config.stochastic_latent:
-        s = networks.sample_stochastic(key, mu, logvar)
+def make_latent(d, mu, logvar, config, key=None, eps=None) -> Latent:
+    """z = [d; s]: s ~ N(mu, sigma^2) when ``key`` (or standard-normal ``eps``) is given and the
+    latent is stochastic, else s = mu."""
+    if (key is not None or eps is not None) and config.stochastic_latent:
+        s = networks.sample_stochastic(key, mu, logvar, eps)
     else:
         s = mu
     return Latent(d=d, mu=mu, logvar=logvar, s=s, z=jnp.concatenate([d, s], axis=-1))
@@ -204,17 +226,25 @@ def _masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
     return jnp.sum(mask * x) / jnp.maximum(jnp.sum(mask), 1.0)
 
 
-def wm_loss(params: WMParams, batch: dict, key: jax.Array, config, member_batch: dict | None = None):
+def wm_loss(
+    params: WMParams,
+    batch: dict,
+    key: jax.Array | None,
+    config,
+    member_batch: dict | None = None,
+    eps: jax.Array | None = None,
+):
     """Eq. 28 without the map and policy terms, on one minibatch; returns (total, components).
 
     ``batch``: ``obs``/``next_obs`` [B, N, N, C], ``action`` int [B], ``reward`` [B], ``mask`` [B]
     (1 valid, 0 padding).  Reconstruction (Eq. 29), KL (Eq. 30) and the reward (Eq. 32) all use the
     encoding z_{t+1} of the transition's next observation o_{t+1} (one encoder pass serves all
     three; ``obs`` is only read when ``member_batch`` is None).  ``member_batch`` (optional):
-    member m's own minibatch of snapshot latents, ``z`` [M, B, 32] (inputs), ``action`` int
+    member m's own minibatch of (block-cached) latents, ``z`` [M, B, 32] (inputs), ``action`` int
     [M, B], ``target`` [M, B, 32] and ``mask`` [M, B].  Without it every member regresses
     sg(z_t) -> sg([d_{t+1}; mu_{t+1}]) on ``batch`` (e.g. joint training on rollout data).
     Components: recon, kl, dyn (mean over members of their own losses), reward, ``dyn_members`` [M].
+    ``eps`` [B, sto_dim] (optional) replaces the draw of the sample's noise from ``key``.
     """
     next_obs = batch["next_obs"]
     mask = batch["mask"].astype(jnp.float32)
@@ -222,7 +252,7 @@ def wm_loss(params: WMParams, batch: dict, key: jax.Array, config, member_batch:
     h = enc.apply({"params": params["encoder"]}, next_obs, method="features")
     d, mu, logvar = enc.apply({"params": params["encoder"]}, h, config.logvar_min, config.logvar_max,
                               method="heads")  # fmt: skip
-    lat = make_latent(d, mu, logvar, config, key)  # z_{t+1}
+    lat = make_latent(d, mu, logvar, config, key, eps)  # z_{t+1}
 
     recon_per = jnp.mean(jnp.square(decode(params, lat.z, next_obs.shape[-3:]) - next_obs), axis=(-3, -2, -1))
     recon = _masked_mean(recon_per, mask)
@@ -261,9 +291,10 @@ def optimizer(config) -> optax.GradientTransformation:
     return optax.adam(config.wm_lr)
 
 
-def train_step(params, opt_state, batch, member_batch, key, config):
+def train_step(params, opt_state, batch, member_batch, key, config, eps=None):
     """One Adam step on ``wm_loss``; returns (params, opt_state, total, components)."""
-    (loss, aux), grads = jax.value_and_grad(wm_loss, has_aux=True)(params, batch, key, config, member_batch)
+    (loss, aux), grads = jax.value_and_grad(wm_loss, has_aux=True)(params, batch, key, config, member_batch,
+                                                                   eps)  # fmt: skip
     updates, opt_state = optimizer(config).update(grads, opt_state, params)
     return optax.apply_updates(params, updates), opt_state, loss, aux
 
@@ -361,6 +392,7 @@ def train_block(b, params, opt_state, flat, order, steps, key, config, masked: b
     """
     bsz, nb = config.wm_batch_size, block_size(config)
     k_perm, k_in, k_steps = jax.random.split(jax.random.fold_in(key, b), 3)
+    step_eps = jax.random.normal(k_steps, (nb, bsz, config.sto_dim), jnp.float32)  # the block's sample noise
     blk = jax.lax.dynamic_slice_in_dim(order, b * nb * bsz, nb * bsz)  # [nb * B] transition indices
     bt = data.gather(flat, blk)
     bt["mask"] = bt["mask"].astype(jnp.float32)
@@ -368,7 +400,7 @@ def train_block(b, params, opt_state, flat, order, steps, key, config, masked: b
         encoder_outputs(params, jnp.concatenate([bt["obs"], bt["next_obs"]], axis=0), config)
     )
     n = nb * bsz
-    cache_z = make_latent(d[:n], mu[:n], logvar[:n], config, k_in).z  # s = mu + sigma * eps
+    cache_z = make_latent(d[:n], mu[:n], logvar[:n], config, eps=jax.random.normal(k_in, mu[:n].shape)).z
     cache_target = jnp.concatenate([d[n:], mu[n:]], axis=-1)  # sg([d_{t+1}; mu_{t+1}])
     perms = data.epoch_orders(k_perm, bt["mask"] > 0, config.ensemble_size, bsz)[:, :n]  # [M, nb * B]
 
@@ -380,8 +412,9 @@ def train_block(b, params, opt_state, flat, order, steps, key, config, masked: b
         midx = jax.lax.dynamic_slice_in_dim(perms, j * bsz, bsz, axis=1)  # [M, B] block positions
         member_batch = {"z": cache_z[midx], "action": bt["action"][midx], "target": cache_target[midx],
                         "mask": bt["mask"][midx]}  # fmt: skip
-        new_p, new_o, loss, aux = train_step(params, opt_state, batch, member_batch,
-                                             jax.random.fold_in(k_steps, j), config)  # fmt: skip
+        new_p, new_o, loss, aux = train_step(
+            params, opt_state, batch, member_batch, None, config, step_eps[j]
+        )
         if masked:
             params, opt_state = jax.tree.map(lambda a, o: jnp.where(active, a, o), (new_p, new_o),
                                              (params, opt_state))  # fmt: skip
@@ -406,7 +439,8 @@ def pretrain(key: jax.Array, dataset: data.Dataset, config) -> tuple[WMParams, d
     * ``train_loss``, ``recon``, ``kl``, ``dyn``, ``reward``: per-transition means over the epoch's
       training minibatches (the components of the training objective, sampled latents);
     * ``val_loss``, ``val_recon``, ``val_kl``, ``val_dyn``, ``val_reward``, ``val_latent_mse``,
-      ``u_enc``, ``u_dyn``: ``evaluate_split`` on the validation split after the epoch;
+      ``u_enc``, ``u_dyn``, ``val_target_var`` (E||z' - E z'||^2, the scale U_dyn is compared
+      with): ``evaluate_split`` on the validation split after the epoch;
     * ``steps``: minibatch steps taken in the epoch (ceil(n_valid / B)); ``seen`` [wm_epochs] and
       ``member_seen`` [wm_epochs, M]: valid transitions visited by the world-model batches and by
       each member (each equals n_valid: every valid transition once per epoch).
@@ -414,7 +448,9 @@ def pretrain(key: jax.Array, dataset: data.Dataset, config) -> tuple[WMParams, d
     bsz, nb, m = config.wm_batch_size, block_size(config), config.ensemble_size
     k_init, k_train = jax.random.split(key)
     flat = training_transitions(dataset, config)
-    params = init_output_bias(init_world_model(k_init, config, dataset.obs_shape), flat["next_obs"], flat["mask"])
+    params = init_output_bias(
+        init_world_model(k_init, config, dataset.obs_shape), flat["next_obs"], flat["mask"]
+    )
     opt_state = optimizer(config).init(params)
     val = data.split_episodes(dataset, data.VAL, config)
     n_valid = jnp.sum(flat["mask"], dtype=jnp.int32)
@@ -444,7 +480,7 @@ def pretrain(key: jax.Array, dataset: data.Dataset, config) -> tuple[WMParams, d
             "val_loss": ev["loss"], "val_recon": ev["recon"], "val_kl": ev["kl"], "val_dyn": ev["dyn"],
             "val_reward": ev["reward_mse"], "val_latent_mse": ev["latent_mse"],
             "u_enc": ev["u_enc"], "u_dyn": ev["u_dyn"], "steps": steps,
-            "seen": acc[0], "member_seen": acc[6:],
+            "val_target_var": ev["target_latent_total_var"], "seen": acc[0], "member_seen": acc[6:],
         }  # fmt: skip
         return (params, opt_state), row
 

@@ -37,9 +37,17 @@ def test_split_by_episode(ds):
         assert part.mask.shape[0] == data.split_sizes(CFG)[data.SPLITS[name]]
         assert np.all(np.asarray(part.split) == data.SPLITS[name])
         # identify episodes by their (start, goal, first observation)
-        seen.append({(tuple(s), tuple(g), o.tobytes()) for s, g, o in
-                     zip(np.asarray(part.start_pos), np.asarray(part.goal_pos), np.asarray(part.obs[:, 0]),
-                         strict=True)})
+        seen.append(
+            {
+                (tuple(s), tuple(g), o.tobytes())
+                for s, g, o in zip(
+                    np.asarray(part.start_pos),
+                    np.asarray(part.goal_pos),
+                    np.asarray(part.obs[:, 0]),
+                    strict=True,
+                )
+            }
+        )
     assert sum(len(s) for s in seen) == 40
     assert not (seen[0] & seen[1]) and not (seen[0] & seen[2]) and not (seen[1] & seen[2])
     # a different key permutes the assignment
@@ -112,7 +120,9 @@ def test_epoch_orders_put_each_valid_transition_first_once():
     assert int(data.num_batches(jnp.int32(n_valid), 32)) == -(-n_valid // 32)
     # the minibatches of an epoch: every valid index once, padding masked
     steps = -(-n_valid // 32)
-    seen = np.concatenate([np.asarray(data.take(jnp.asarray(orders[0]), jnp.int32(k), 32)) for k in range(steps)])
+    seen = np.concatenate(
+        [np.asarray(data.take(jnp.asarray(orders[0]), jnp.int32(k), 32)) for k in range(steps)]
+    )
     valid = np.asarray(mask)[seen]
     assert valid.sum() == n_valid and sorted(seen[valid].tolist()) == sorted(orders[0][:n_valid].tolist())
 

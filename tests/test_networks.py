@@ -49,7 +49,9 @@ def test_conv_transpose_im2col_equals_dilated_conv(n):
     np.testing.assert_allclose(y, jax.jit(_conv_transpose_reference)(x, p["kernel"], p["bias"]), atol=2e-6)
     # gradient with respect to the input agrees too (the im2col backward is a col2im)
     gx = jax.jit(jax.grad(lambda x: jnp.sum(jnp.sin(mod.apply(params, x)))))(x)
-    gr = jax.jit(jax.grad(lambda x: jnp.sum(jnp.sin(_conv_transpose_reference(x, p["kernel"], p["bias"])))))(x)
+    gr = jax.jit(jax.grad(lambda x: jnp.sum(jnp.sin(_conv_transpose_reference(x, p["kernel"], p["bias"])))))(
+        x
+    )
     np.testing.assert_allclose(gx, gr, atol=1e-5)
 
 
@@ -86,8 +88,9 @@ def test_module_shapes(obs_shape):
         return pe, (d, mu, logvar), o_hat, ens.apply(pt, z, a), ens.apply(pt, zm, am, per_member=True), r
 
     # shapes only (no compilation); the values are checked in the tests below and in test_world_model
-    pe, (d, mu, logvar), o_hat, pred, per, r = jax.eval_shape(run, jax.ShapeDtypeStruct(lead + obs_shape,
-                                                                                        jnp.float32))
+    pe, (d, mu, logvar), o_hat, pred, per, r = jax.eval_shape(
+        run, jax.ShapeDtypeStruct(lead + obs_shape, jnp.float32)
+    )
     assert d.shape == mu.shape == logvar.shape == lead + (16,)
     assert o_hat.shape == lead + obs_shape and o_hat.dtype == jnp.float32
     assert pred.shape == lead + (5, 32)
@@ -182,7 +185,9 @@ def test_uncertainty_functions():
     np.testing.assert_allclose(uncertainty.u_dyn(jnp.moveaxis(z, 1, 0), axis=0), naive, rtol=1e-5)
     u_e, u_d = jnp.array([1.0, 5.0, 20.0]), jnp.array([2.0, 4.0, 0.0])
     np.testing.assert_allclose(uncertainty.u_local(u_e, u_d, cfg), [0.3, 0.9, 1.0], rtol=1e-6)
-    np.testing.assert_allclose(uncertainty.u_total(u_e, u_d, jnp.array([0.5, 0.5, 0.0]), cfg), [0.8, 1.0, 1.0])
+    np.testing.assert_allclose(
+        uncertainty.u_total(u_e, u_d, jnp.array([0.5, 0.5, 0.0]), cfg), [0.8, 1.0, 1.0]
+    )
     eps = uncertainty.exploration_epsilon(jnp.array([0.0, 1.0, 0.5]), 10, cfg)
     e10 = 0.3 * 0.995**10
     np.testing.assert_allclose(eps, [0.01, e10, 0.01 + 0.5 * (e10 - 0.01)], rtol=1e-5)

@@ -2,9 +2,11 @@
 
 Tolerance: XLA CPU does not give bit-identical results for a vmap over 4 rows (one device) and over
 2 rows (each of two devices): reductions and matmuls are tiled by the batch shape, so float32 values
-differ in the last bits (observed: world-model and calibration metrics up to ~3e-6 relative; the
-navigation metrics of the greedy evaluation identical).  Compared with rtol 1e-4.  Runs with the same
-rows per device (3 padded seeds vs 4 seeds on 2 devices) run the same program and agree bitwise.
+differ in the last bits (observed: world-model and calibration metrics up to ~3e-6 relative, the
+rank correlation ``unc_err_spearman`` up to ~3e-4 absolute (near-ties swap ranks); the navigation
+metrics of the greedy evaluation identical).  Compared with rtol 1e-4 (correlations: atol 2e-3).
+Runs with the same rows per device (3 padded seeds vs 4 seeds on 2 devices) run the same program
+and agree bitwise.
 """
 
 import math
@@ -32,10 +34,13 @@ def two_devices(tmp_path_factory):
     )
 
 
-def close(a, b, rtol=1e-4, atol=1e-6):
+CORRELATIONS = ("unc_err_pearson", "unc_err_spearman")
+
+
+def close(key, a, b):
     if a is None or b is None:
         return a is b
-    return math.isclose(a, b, rel_tol=rtol, abs_tol=atol)
+    return math.isclose(a, b, rel_tol=1e-4, abs_tol=2e-3 if key in CORRELATIONS else 1e-6)
 
 
 def test_two_devices_give_the_per_seed_results_of_one_device(one_device, two_devices):
@@ -44,7 +49,7 @@ def test_two_devices_give_the_per_seed_results_of_one_device(one_device, two_dev
     assert one_device["seeds"] == two_devices["seeds"] == [0, 1, 2, 3]
     for a, b in zip(one_device["per_seed"], two_devices["per_seed"], strict=True):
         assert a["seed"] == b["seed"]
-        bad = {k: (a["eval"][k], b["eval"][k]) for k in a["eval"] if not close(a["eval"][k], b["eval"][k])}
+        bad = {k: (a["eval"][k], b["eval"][k]) for k in a["eval"] if not close(k, a["eval"][k], b["eval"][k])}
         assert not bad, f"seed {a['seed']}: {bad}"
         assert [a["eval"][k] for k in NAV_KEYS] == [b["eval"][k] for k in NAV_KEYS]
     assert one_device["references"] == two_devices["references"]

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from shwm_jax import Config, data, get_preset, networks, uncertainty
+from shwm_jax import Config, data, get_preset, uncertainty
 from shwm_jax import world_model as wm
 
 CFG = get_preset("smoke")  # 20 episodes (14 train), 2 epochs at batch 32
@@ -25,24 +25,36 @@ def _seed_run(key, config):
 
 
 @pytest.fixture(scope="module")
-def dataset():
-    return data.collect(KEY, CFG)
+def pretrain_jit():
+    return jax.jit(wm.pretrain)  # one compilation shared by every test below
 
 
 @pytest.fixture(scope="module")
-def seed_run():
-    return jax.jit(_seed_run)
-
-
-@pytest.fixture(scope="module")
-def runs(seed_run):
+def runs(pretrain_jit):
+    """Two seeds run one by one (same computation as ``_seed_run``): [(params, hist, ds, k_p)], keys."""
     keys = jax.random.split(jax.random.PRNGKey(7), 2)
-    return [jax.block_until_ready(seed_run(k, CFG)) for k in keys], keys
+    out = []
+    for k in keys:
+        k_c, k_p = jax.random.split(k)
+        ds = data.collect(k_c, CFG)
+        params, hist = jax.block_until_ready(pretrain_jit(k_p, ds, CFG))
+        out.append((params, hist, ds, k_p))
+    return out, keys
+
+
+@pytest.fixture(scope="module")
+def dataset(runs):
+    return runs[0][0][2]
+
+
+@pytest.fixture(scope="module")
+def params0(runs):
+    return runs[0][0][0]  # trained parameters of seed 0
 
 
 @pytest.fixture(scope="module")
 def batch(dataset):
-    """The first 32 valid training transitions and member batches built from their latents."""
+    """The first 32 valid training transitions."""
     flat = wm.training_transitions(dataset, CFG)
     idx = jnp.asarray(np.flatnonzero(np.asarray(flat["mask"]))[:32])
     b = {k: v[idx] for k, v in flat.items()}
@@ -60,13 +72,10 @@ def _member_batch(params, b, key):
             "mask": rep(b["mask"])}  # fmt: skip
 
 
-@pytest.fixture(scope="module")
-def params0():
-    return jax.jit(lambda k: wm.init_world_model(k, CFG, (8, 8, 3)))(KEY)
-
-
 # ---------------------------------------------------------------------------------- shapes
-@pytest.mark.parametrize("env_id,obs_shape", [("GridNav-Paper-8x8", (8, 8, 3)), ("GridNav-Rooms-13x13", (13, 13, 4))])
+@pytest.mark.parametrize(
+    "env_id,obs_shape", [("GridNav-Paper-8x8", (8, 8, 3)), ("GridNav-Rooms-13x13", (13, 13, 4))]
+)
 def test_world_model_shapes(env_id, obs_shape):
     cfg = get_preset("smoke", env_id=env_id)
 
@@ -74,13 +83,19 @@ def test_world_model_shapes(env_id, obs_shape):
         params = wm.init_world_model(key, cfg, obs_shape)
         lat = wm.encode(params, obs, cfg, key)
         members = wm.predict_next(params, lat.z, action, cfg)
-        batch = {"obs": obs, "next_obs": obs, "action": action, "reward": reward, "mask": jnp.ones_like(reward)}
+        batch = {
+            "obs": obs,
+            "next_obs": obs,
+            "action": action,
+            "reward": reward,
+            "mask": jnp.ones_like(reward),
+        }
         loss, aux = wm.wm_loss(params, batch, key, cfg)
         return lat, members, wm.predict_reward(params, lat.z), wm.decode(params, lat.z, obs_shape), loss, aux
 
     spec = lambda shape, dt=jnp.float32: jax.ShapeDtypeStruct(shape, dt)
-    lat, members, r, o_hat, loss, aux = jax.eval_shape(run, KEY, spec((6,) + obs_shape), spec((6,), jnp.int32),
-                                                       spec((6,)))  # fmt: skip
+    args = (KEY, spec((6,) + obs_shape), spec((6,), jnp.int32), spec((6,)))
+    lat, members, r, o_hat, loss, aux = jax.eval_shape(run, *args)
     assert lat.d.shape == lat.mu.shape == lat.logvar.shape == lat.s.shape == (6, 16)
     assert lat.z.shape == (6, 32)
     assert members.shape == (6, 5, 32)
@@ -90,7 +105,7 @@ def test_world_model_shapes(env_id, obs_shape):
 
 
 def test_decode_default_shape_is_right_for_8x8(params0):
-    z = jnp.zeros((3, 32))
+    z = jax.random.normal(KEY, (3, 32))
     assert wm.decoder_shape(params0) == (8, 8, 3)
     out = jax.jit(wm.decode)(params0, z)
     assert out.shape == (3, 8, 8, 3) and bool(jnp.all((out > 0) & (out < 1)))
@@ -153,21 +168,25 @@ def test_gradient_routing(params0, batch):
     """Recon trains the trunk; the KL reaches only the mu/logvar heads; the ensemble only via dyn."""
     mb = _member_batch(params0, batch, KEY)
 
-    def term(name):
-        return jax.jit(jax.grad(lambda p: wm.wm_loss(p, batch, KEY, CFG, mb)[1][name]))(params0)
+    @jax.jit
+    def grads(p, cfg):
+        return {name: jax.grad(lambda p, n=name: wm.wm_loss(p, batch, KEY, cfg, mb)[1][n])(p)
+                for name in ("kl", "dyn", "recon", "reward")}  # fmt: skip
 
-    g_kl, g_dyn, g_rec = term("kl"), term("dyn"), term("recon")
+    g = grads(params0, CFG.replace(reward_encoder_grad=1.0))
     norm = lambda t: float(sum(jnp.sum(jnp.square(x)) for x in jax.tree.leaves(t)))
-    assert norm(g_kl["encoder"]["conv0"]) == 0.0 and norm(g_kl["encoder"]["mu"]) > 0
-    assert norm(g_dyn["encoder"]) == 0.0 and norm(g_dyn["ensemble"]) > 0
-    assert norm(g_rec["encoder"]["conv0"]) > 0 and norm(g_rec["ensemble"]) == 0.0
-    # the reward's gradient reaches the encoder scaled by config.reward_encoder_grad
-    g_r = lambda c: jax.jit(jax.grad(lambda p: wm.wm_loss(p, batch, KEY, CFG.replace(reward_encoder_grad=c),
-                                                          mb)[1]["reward"]))(params0)  # fmt: skip
-    g1, g2 = g_r(1.0), g_r(0.25)
-    np.testing.assert_allclose(g2["encoder"]["d"]["kernel"], 0.25 * g1["encoder"]["d"]["kernel"], rtol=1e-4,
-                               atol=1e-9)  # fmt: skip
-    np.testing.assert_allclose(g2["reward"]["out"]["kernel"], g1["reward"]["out"]["kernel"], rtol=1e-6)
+    assert norm(g["kl"]["encoder"]["conv0"]) == 0.0 and norm(g["kl"]["encoder"]["mu"]) > 0
+    assert norm(g["dyn"]["encoder"]) == 0.0 and norm(g["dyn"]["ensemble"]) > 0
+    assert norm(g["recon"]["encoder"]["conv0"]) > 0 and norm(g["recon"]["ensemble"]) == 0.0
+    # the reward's gradient reaches the encoder scaled by config.reward_encoder_grad (traced)
+    g2 = grads(params0, CFG.replace(reward_encoder_grad=0.25))
+    assert grads._cache_size() == 1
+    r1, r2 = g["reward"], g2["reward"]
+    np.testing.assert_allclose(
+        r2["encoder"]["d"]["kernel"], 0.25 * r1["encoder"]["d"]["kernel"], rtol=1e-4, atol=1e-9
+    )
+    np.testing.assert_allclose(r2["reward"]["out"]["kernel"], r1["reward"]["out"]["kernel"], rtol=1e-6)
+    assert norm(g2["reward"]["encoder"]) > 0
 
 
 def test_encoder_reparameterization_gradient(params0, batch):
@@ -185,16 +204,15 @@ def test_encoder_reparameterization_gradient(params0, batch):
 
 
 # ---------------------------------------------------------------------------- pre-training
-def test_history_and_epochs(runs, dataset):
-    (params, hist), _ = runs[0][0], None
+def test_history_and_epochs(runs):
+    params, hist, ds, _ = runs[0][0]
     for k in wm.HISTORY_KEYS:
         assert k in hist, k
         assert hist[k].shape[0] == CFG.wm_epochs
         assert bool(jnp.all(jnp.isfinite(hist[k])))
     assert hist["member_seen"].shape == (CFG.wm_epochs, CFG.ensemble_size)
     # every valid training transition once per epoch, for the world-model batch and each member
-    k_c, _ = jax.random.split(runs[1][0])
-    n_valid = int(jnp.sum(data.split_episodes(data.collect(k_c, CFG), "train", CFG).mask))
+    n_valid = int(jnp.sum(data.split_episodes(ds, "train", CFG).mask))
     np.testing.assert_array_equal(np.asarray(hist["seen"]), n_valid)
     np.testing.assert_array_equal(np.asarray(hist["member_seen"]), n_valid)
     np.testing.assert_array_equal(np.asarray(hist["steps"]), math.ceil(n_valid / CFG.wm_batch_size))
@@ -202,19 +220,19 @@ def test_history_and_epochs(runs, dataset):
     assert float(hist["recon"][-1]) < float(hist["recon"][0])
 
 
-def test_same_key_gives_bitwise_identical_history(runs, seed_run):
-    (_, h0), _ = runs[0]
-    _, h0b = seed_run(runs[1][0], CFG)
+def test_same_key_gives_bitwise_identical_history(runs, pretrain_jit):
+    _, h0, ds0, k_p0 = runs[0][0]
+    _, h0b = pretrain_jit(k_p0, ds0, CFG)
     for k in h0:
         np.testing.assert_array_equal(np.asarray(h0[k]), np.asarray(h0b[k]), err_msg=k)
-    (_, h1) = runs[0][1]
+    h1 = runs[0][1][1]
     assert not np.array_equal(np.asarray(h0["train_loss"]), np.asarray(h1["train_loss"]))
 
 
 def test_vmap_over_seeds_equals_seed_by_seed(runs):
-    (per_seed, keys) = runs
+    per_seed, keys = runs
     params_v, hist_v = jax.jit(jax.vmap(lambda k: _seed_run(k, CFG)))(keys)
-    for i, (p, h) in enumerate(per_seed):
+    for i, (p, h, _, _) in enumerate(per_seed):
         for k in h:
             np.testing.assert_allclose(np.asarray(hist_v[k][i]), np.asarray(h[k]), rtol=2e-3, atol=1e-5,
                                        err_msg=k)  # fmt: skip
@@ -223,47 +241,61 @@ def test_vmap_over_seeds_equals_seed_by_seed(runs):
             np.testing.assert_allclose(a, b, rtol=2e-3, atol=2e-5)
 
 
-def test_numeric_sweep_does_not_recompile(dataset):
-    f = jax.jit(wm.pretrain)
+def test_numeric_sweep_does_not_recompile(runs, pretrain_jit):
+    _, h1, ds0, k_p0 = runs[0][0]
     cfg2 = CFG.replace(wm_lr=1e-3, kl_weight=0.05, reward_encoder_grad=0.5, logvar_min=-8.0)
-    _, h1 = f(KEY, dataset, CFG)
-    _, h2 = f(KEY, dataset, cfg2)
-    assert f._cache_size() == 1
+    _, h2 = pretrain_jit(k_p0, ds0, cfg2)
+    assert pretrain_jit._cache_size() == 1
     assert not np.allclose(np.asarray(h1["train_loss"]), np.asarray(h2["train_loss"]))
 
 
 # -------------------------------------------------------------------------------- metrics
 def test_metrics(runs):
-    (params, _), _ = runs[0]
-    k_c, _ = jax.random.split(runs[1][0])
-    ds = data.collect(k_c, CFG)
+    params, _, ds, _ = runs[0][0]
     m = jax.jit(wm.world_model_metrics, static_argnums=3)(params, ds, CFG, "test")
     for k in ("latent_mse", "reward_mse", "recon_mse", "u_enc", "u_dyn", "target_latent_var", "reward_var"):
         assert m[k].shape == () and math.isfinite(float(m[k])), k
     assert float(m["u_dyn"]) > 0 and float(m["u_enc"]) > 0
     np.testing.assert_allclose(m["latent_sse"], 32 * m["latent_mse"], rtol=1e-5)
-    # recon_mse by hand (Eq. 35 per element) on the test split
+    # recon_mse and latent_mse by hand (Eq. 35 / Eq. 33 per element) on the test split
     te = data.split_episodes(ds, "test", CFG)
+    mask = np.asarray(te.mask)
     lat = wm.encode(params, te.obs, CFG)
     err = jnp.mean(jnp.square(wm.decode(params, lat.mean) - te.obs), axis=(-3, -2, -1))
-    np.testing.assert_allclose(m["recon_mse"], jnp.sum(err * te.mask) / jnp.sum(te.mask), rtol=1e-4)
-    np.testing.assert_allclose(m["reward_var"], jnp.var(te.reward[te.mask]), rtol=1e-4)
-    assert int(m["n"]) == int(jnp.sum(te.mask))
+    np.testing.assert_allclose(m["recon_mse"], np.asarray(err)[mask].mean(), rtol=1e-4)
+    zbar = uncertainty.ensemble_mean(wm.predict_next(params, lat.mean, te.action, CFG))
+    target = wm.encode(params, te.next_obs, CFG).mean
+    np.testing.assert_allclose(m["latent_mse"], np.asarray(jnp.mean((zbar - target) ** 2, -1))[mask].mean(),
+                               rtol=1e-4)  # fmt: skip
+    np.testing.assert_allclose(m["reward_var"], np.asarray(te.reward)[mask].var(), rtol=1e-4)
+    assert int(m["n"]) == int(mask.sum())
 
 
 # ------------------------------------------------------------------------------- variants
 def test_deterministic_latent(params0, batch, dataset):
     cfg = CFG.for_variant("deterministic-latent")
-    lat = jax.jit(lambda p, o, k: wm.encode(p, o, cfg, k))(params0, batch["obs"], KEY)
+
+    @jax.jit
+    def run(p, obs, key):
+        lat = wm.encode(p, obs, cfg, key)
+        lat_s = wm.encode(p, obs, CFG, key)
+        _, aux = wm.wm_loss(p, batch, key, cfg)
+        _, aux_sto = wm.wm_loss(p, batch, key, CFG)  # also the member_batch=None path
+        return lat, lat_s, wm.latent_u_enc(lat, cfg), wm.latent_u_enc(lat_s, CFG), aux, aux_sto
+
+    lat, lat_s, u_det, u_sto, aux, aux_sto = run(params0, batch["obs"], KEY)
     np.testing.assert_array_equal(lat.s, lat.mu)
-    assert np.all(np.asarray(wm.latent_u_enc(lat, cfg)) == 0.0)
-    _, aux = jax.jit(lambda p: wm.wm_loss(p, batch, KEY, cfg))(params0)
+    assert np.all(np.asarray(u_det) == 0.0)
     assert float(aux["kl"]) == 0.0
+    # the stochastic default samples: s != mu and U_enc > 0
+    assert not np.allclose(lat_s.s, lat_s.mu) and float(jnp.min(u_sto)) > 0
     m = jax.jit(wm.world_model_metrics, static_argnums=3)(params0, dataset, cfg, "test")
     assert float(m["u_enc"]) == 0.0 and float(m["kl"]) == 0.0
-    # the stochastic default samples: s != mu and U_enc > 0
-    lat_s = jax.jit(lambda p, o, k: wm.encode(p, o, CFG, k))(params0, batch["obs"], KEY)
-    assert not np.allclose(lat_s.s, lat_s.mu) and float(jnp.min(wm.latent_u_enc(lat_s, CFG))) > 0
+    # the KL term of the stochastic loss against the closed form (Eq. 30)
+    _, mu, logvar = wm.encoder_outputs(params0, batch["next_obs"], CFG)
+    closed = 0.5 * jnp.sum(mu**2 + jnp.exp(logvar) - 1.0 - logvar, axis=-1)
+    np.testing.assert_allclose(aux_sto["kl"], jnp.mean(closed), rtol=1e-4)
+    assert float(aux_sto["dyn"]) > 0
 
 
 def test_no_ensemble_pretrains_with_u_dyn_exactly_zero(dataset):
@@ -280,20 +312,12 @@ def test_no_ensemble_pretrains_with_u_dyn_exactly_zero(dataset):
     assert float(hist["member_seen"][0, 0]) == n_valid
 
 
-def test_members_differ_after_init(params0):
+def test_trained_members_differ(params0):
     z = jax.random.normal(KEY, (16, 32))
     members = jax.jit(lambda p, z: wm.predict_next(p, z, jnp.arange(16) % 4, CFG))(params0, z)
     assert float(jnp.min(uncertainty.u_dyn(members))) > 0
     k = params0["ensemble"]["members"]["fc1"]["kernel"]
     assert not np.allclose(k[0], k[1])
-
-
-def test_kl_in_loss_matches_closed_form(params0, batch):
-    _, aux = jax.jit(lambda p: wm.wm_loss(p, batch, KEY, CFG))(params0)
-    _, mu, logvar = wm.encoder_outputs(params0, batch["next_obs"], CFG)
-    closed = 0.5 * jnp.sum(mu**2 + jnp.exp(logvar) - 1.0 - logvar, axis=-1)
-    np.testing.assert_allclose(aux["kl"], jnp.mean(closed), rtol=1e-4)
-    assert networks.kl_standard_normal(mu, logvar).shape == (32,)
 
 
 # ---------------------------------------------------------------------------- Config.validate
