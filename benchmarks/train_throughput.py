@@ -70,8 +70,9 @@ def random_steps_per_s(num_envs: int, steps: int, repeats: int) -> float:
             st, acc = carry
             ka, ks = jax.random.split(k)
             a = jax.random.randint(ka, (num_envs,), 0, 4)
-            obs, st, r, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(jax.random.split(ks, num_envs), st, a,
-                                                                          params)
+            obs, st, r, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+                jax.random.split(ks, num_envs), st, a, params
+            )
             return (st, acc + obs.sum() + r.sum()), None
 
         return jax.lax.scan(body, (state, jnp.float32(0)), jax.random.split(key, steps))[0][1]
@@ -82,8 +83,17 @@ def random_steps_per_s(num_envs: int, steps: int, repeats: int) -> float:
 
 def paper_run(num_seeds: int) -> dict:
     out = Path("/tmp") / f"shwm-bench-paper-{os.getpid()}"
-    cmd = [sys.executable, str(ROOT / "train.py"), "--preset", "paper", "--num-seeds", str(num_seeds),
-           "--out", str(out), "--quiet"]
+    cmd = [
+        sys.executable,
+        str(ROOT / "train.py"),
+        "--preset",
+        "paper",
+        "--num-seeds",
+        str(num_seeds),
+        "--out",
+        str(out),
+        "--quiet",
+    ]
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True, cwd=ROOT, capture_output=True)
     wall = time.perf_counter() - t0
@@ -104,8 +114,12 @@ def main():
     if a.quick:
         a.updates, a.repeats = 1, 2
     res = {
-        "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "jax": jax.__version__,
-                    "backend": jax.default_backend()},
+        "machine": {
+            "platform": platform.platform(),
+            "cpu_count": os.cpu_count(),
+            "jax": jax.__version__,
+            "backend": jax.default_backend(),
+        },
         "num_envs": a.num_envs,
         "updates_per_run": a.updates,
         "repeats": a.repeats,
@@ -119,13 +133,19 @@ def main():
         targets[f"paper run, {a.paper_seeds} seeds, <= 360 s"] = res["paper_run"]["wall_s"] <= 360
     res["targets"] = targets
     print("| measurement | value |\n|---|---|")
-    print(f"| phase-3 env steps/s, shwm-nm, {a.num_envs} envs (rollout + update) | {res['phase3_steps_per_s']:,.0f} |")
-    print(f"| random-policy env steps/s, {a.num_envs} envs, same process | {res['random_policy_steps_per_s']:,.0f} |")
+    print(
+        f"| phase-3 env steps/s, shwm-nm, {a.num_envs} envs (rollout + update) | {res['phase3_steps_per_s']:,.0f} |"
+    )
+    print(
+        f"| random-policy env steps/s, {a.num_envs} envs, same process | {res['random_policy_steps_per_s']:,.0f} |"
+    )
     if a.paper_run:
         p = res["paper_run"]
-        print(f"| paper run wall-clock, {a.paper_seeds} seeds | {p['wall_s']:.1f} s (compile {p['compile_s']:.1f}, "
-              f"collect {p['collect_s']:.1f}, pretrain {p['pretrain_s']:.1f}, policy {p['policy_s']:.1f}, "
-              f"eval {p['eval_s']:.1f}) |")
+        print(
+            f"| paper run wall-clock, {a.paper_seeds} seeds | {p['wall_s']:.1f} s (compile {p['compile_s']:.1f}, "
+            f"collect {p['collect_s']:.1f}, pretrain {p['pretrain_s']:.1f}, policy {p['policy_s']:.1f}, "
+            f"eval {p['eval_s']:.1f}) |"
+        )
     for k, v in targets.items():
         print(f"target {k}: {'PASS' if v else 'FAIL'}")
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)

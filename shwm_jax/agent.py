@@ -69,7 +69,9 @@ class AgentNets(NamedTuple):
 
 def make_nets(config: Config) -> AgentNets:
     return AgentNets(
-        PolicyNet(), ValueNet(), neural_map.MapProjection(config.feature_dim),
+        PolicyNet(),
+        ValueNet(),
+        neural_map.MapProjection(config.feature_dim),
         neural_map.QueryMLP(feature_dim=config.feature_dim),
     )
 
@@ -109,7 +111,7 @@ def write_uncertainty(u_enc, u_dyn, u_total, config: Config):
 def epsilon(u_total, updates_done, config: Config):
     """Eq. 25 (DESIGN §3); the un-modulated schedule without uncertainty propagation."""
     if not config.propagate_uncertainty:
-        return jnp.maximum(config.eps_min, config.eps_max * config.eps_decay ** updates_done)
+        return jnp.maximum(config.eps_min, config.eps_max * config.eps_decay**updates_done)
     return uncertainty.exploration_epsilon(u_total, updates_done, config)
 
 
@@ -136,7 +138,9 @@ def map_step(
     if config.use_map:
         value_feature = nets.proj.apply({"params": params["proj"]}, z)
         u_write = write_uncertainty(u_enc, u_dyn, u_tot, config)
-        map_state = neural_map.write(map_state, cell, value_feature, u_write, config.map_alpha, config.map_beta)
+        map_state = neural_map.write(
+            map_state, cell, value_feature, u_write, config.map_alpha, config.map_beta
+        )
     u_in = u_tot if config.propagate_uncertainty else jnp.zeros_like(u_tot)
     x = jnp.concatenate([z, context, u_in[None]])
     logits = nets.policy.apply({"params": params["policy"]}, x)
@@ -187,8 +191,9 @@ def sequential_writes(config: Config) -> bool:
     return config.use_map and config.propagate_uncertainty and config.map_write_uncertainty == "total"
 
 
-def replay_segment(params: dict, nets: AgentNets, z, u_enc, u_dyn, cells, first, map_size: int,
-                   config: Config):
+def replay_segment(
+    params: dict, nets: AgentNets, z, u_enc, u_dyn, cells, first, map_size: int, config: Config
+):
     """Steps 3-6 for a whole segment [T] of one agent at once (``neural_map.segment_replay``).
 
     Same numbers as running ``map_step`` over the segment from a fresh map, for every
@@ -196,7 +201,9 @@ def replay_segment(params: dict, nets: AgentNets, z, u_enc, u_dyn, cells, first,
     (logits [T, A], values [T], smooth [T]).
     """
     if sequential_writes(config):
-        raise ValueError("replay_segment needs map_write_uncertainty='local' (the 'total' write is sequential)")
+        raise ValueError(
+            "replay_segment needs map_write_uncertainty='local' (the 'total' write is sequential)"
+        )
     if config.use_map:
         q = nets.query.apply({"params": params["query"]}, z)
         gamma = config.map_gamma if config.propagate_uncertainty else 0.0

@@ -91,7 +91,11 @@ def calibration_metrics(wm_metrics: dict) -> dict:
     for i in range(seeds):
         args = [wm_metrics["calib_var"][i], wm_metrics["calib_err"][i], wm_metrics["calib_mask"][i]]
         if "calib_val_var" in wm_metrics:
-            args += [wm_metrics["calib_val_var"][i], wm_metrics["calib_val_err"][i], wm_metrics["calib_val_mask"][i]]
+            args += [
+                wm_metrics["calib_val_var"][i],
+                wm_metrics["calib_val_err"][i],
+                wm_metrics["calib_val_mask"][i],
+            ]
         rows.append(calibration_for_seed(*args))
     return {k: np.array([r[k] for r in rows]) for k in rows[0]}
 

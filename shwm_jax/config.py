@@ -156,7 +156,9 @@ class Config:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - names
         if unknown:
-            raise ValueError(f"unknown Config field(s) {sorted(unknown)}; allowed: {', '.join(sorted(names))}")
+            raise ValueError(
+                f"unknown Config field(s) {sorted(unknown)}; allowed: {', '.join(sorted(names))}"
+            )
         return cls(**d)
 
     def validate(self, grid_size: int | None = None) -> Config:
@@ -193,8 +195,16 @@ class Config:
             v = _num(getattr(self, name))
             if not (v > 0 and math.isfinite(v)):
                 bad(name, "a finite number > 0")
-        for name in ("kl_weight", "map_smooth_weight", "u_enc_scale", "u_dyn_scale", "vf_coef", "ent_coef",
-                     "eta", "map_gamma"):
+        for name in (
+            "kl_weight",
+            "map_smooth_weight",
+            "u_enc_scale",
+            "u_dyn_scale",
+            "vf_coef",
+            "ent_coef",
+            "eta",
+            "map_gamma",
+        ):
             v = _num(getattr(self, name))
             if not (v >= 0 and math.isfinite(v)):
                 bad(name, "a finite number >= 0")
@@ -222,7 +232,10 @@ class Config:
             grid_size = envs.PRESETS[self.env_id].size
         need = 2 * grid_size - 1  # any offset pos - start in [-(N-3), N-3] must fit; 2N+1 by default
         if self.map_size and self.map_size < need:
-            bad("map_size", f"0 (= 2N+1 = {2 * grid_size + 1}) or an integer >= {need} for a {grid_size}x{grid_size} grid")
+            bad(
+                "map_size",
+                f"0 (= 2N+1 = {2 * grid_size + 1}) or an integer >= {need} for a {grid_size}x{grid_size} grid",
+            )
         # The batch must fit the training split (each episode has at least one transition).
         n_train = int(self.collect_episodes * self.train_frac)
         if n_train < 1:

@@ -246,7 +246,9 @@ def segment_replay(values, u_write, cells, first, queries, gamma, alpha, beta, m
     chain = same & (steps[None, :] <= steps[:, None])
     power = jnp.where(chain, rank[:, None] - rank[None, :], 0).astype(values.dtype)
     r = (jnp.where(chain, alpha**power, 0.0)) @ values  # [T, F] value after write s
-    ur = beta ** (rank + 1).astype(values.dtype) + (1.0 - beta) * (jnp.where(chain, beta**power, 0.0) @ u_write)
+    ur = beta ** (rank + 1).astype(values.dtype) + (1.0 - beta) * (
+        jnp.where(chain, beta**power, 0.0) @ u_write
+    )
     # next write to the same cell (T if none): s is the latest write of its cell for t in (s, next_s].
     later = same & (steps[None, :] > steps[:, None])
     next_s = jnp.min(jnp.where(later, steps[None, :], t_len), axis=1)
@@ -266,7 +268,7 @@ def segment_replay(values, u_write, cells, first, queries, gamma, alpha, beta, m
     # Eq. 23 after the write at t: the latest writes s <= t < next_s of the episode.
     held = (steps[None, :] <= steps[:, None]) & (steps[:, None] < next_s[None, :]) & same_ep  # [t, s]
     i, j = cells[:, 0], cells[:, 1]
-    deg = ((i > 0).astype(values.dtype) + (i < map_size - 1) + (j > 0) + (j < map_size - 1))
+    deg = (i > 0).astype(values.dtype) + (i < map_size - 1) + (j > 0) + (j < map_size - 1)
     adj = (jnp.abs(i[:, None] - i[None, :]) + jnp.abs(j[:, None] - j[None, :])) == 1
     gram = jnp.einsum("sf,uf->su", r, r, precision=_HIGHEST)
     sq = jnp.diagonal(gram)

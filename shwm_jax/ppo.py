@@ -129,8 +129,16 @@ def init_ppo(key: jax.Array, wm_params: dict, config: Config) -> PPOState:
     )
 
 
-def agent_forward(agent_params, wm_params, c: ActorCarry, key, updates_done, config: Config,
-                  greedy: bool = False, known_u_dyn: bool = False):
+def agent_forward(
+    agent_params,
+    wm_params,
+    c: ActorCarry,
+    key,
+    updates_done,
+    config: Config,
+    greedy: bool = False,
+    known_u_dyn: bool = False,
+):
     """One agent's steps 1-6 (unbatched ``c``).
 
     With ``known_u_dyn`` the carry's ``u_dyn`` (computed by the rollout right after the
@@ -148,7 +156,9 @@ def agent_forward(agent_params, wm_params, c: ActorCarry, key, updates_done, con
     m = map_size_for(config)
     map_state = neural_map.reset_where(c.map_state, c.first, m, config.feature_dim)
     cell = neural_map.cell_index(c.env_state.agent_pos, c.env_state.start_pos, m)
-    map_state, out = agent.map_step(agent_params, nets, map_state, cell, z, u_enc, u_dyn, updates_done, config)
+    map_state, out = agent.map_step(
+        agent_params, nets, map_state, cell, z, u_enc, u_dyn, updates_done, config
+    )
     return z, u_enc, u_dyn, cell, map_state, out
 
 
@@ -171,19 +181,42 @@ def rollout(state: PPOState, config: Config) -> tuple[PPOState, Transition, jax.
         # Value of the pre-reset observation, for bootstrapping a truncated episode.  When
         # truncation can only fall on the segment's last step (segments start fresh episodes
         # and are at most max_steps long) it is the segment's bootstrap value, computed once.
-        fc = c.replace(obs=info["final_obs"], map_state=map_after, prev_z=z, prev_action=action,
-                       first=jnp.bool_(False), u_dyn=u_dyn_next)
+        fc = c.replace(
+            obs=info["final_obs"],
+            map_state=map_after,
+            prev_z=z,
+            prev_action=action,
+            first=jnp.bool_(False),
+            u_dyn=u_dyn_next,
+        )
         if mid_truncation:
-            final_value = agent_forward(state.agent_params, state.wm_params, fc, k_final, state.updates_done,
-                                        config, known_u_dyn=True)[-1].value
+            final_value = agent_forward(
+                state.agent_params, state.wm_params, fc, k_final, state.updates_done, config, known_u_dyn=True
+            )[-1].value
         else:
             final_value = jnp.zeros_like(out.value)
         done = term | trunc
         new_c = ActorCarry(env_state2, obs2, map_after, z, action, done, u_dyn_next, info["final_obs"])
         tr = Transition(
-            z, u_enc, u_dyn, cell, c.first, action, blp, out.eps, out.value, reward, term, trunc,
-            final_value, out.u_map, out.u_total, out.map_norm, info["episode_return"],
-            info["episode_length"], info["optimal_steps"],
+            z,
+            u_enc,
+            u_dyn,
+            cell,
+            c.first,
+            action,
+            blp,
+            out.eps,
+            out.value,
+            reward,
+            term,
+            trunc,
+            final_value,
+            out.u_map,
+            out.u_total,
+            out.map_norm,
+            info["episode_return"],
+            info["episode_length"],
+            info["optimal_steps"],
         )
         return new_c, tr
 
@@ -199,8 +232,11 @@ def rollout(state: PPOState, config: Config) -> tuple[PPOState, Transition, jax.
     # episode goes on; ignored by GAE after a termination).
     boot = actor.replace(obs=actor.final_obs, first=jnp.zeros_like(actor.first))
     last = jax.vmap(
-        lambda c, k: agent_forward(state.agent_params, state.wm_params, c, k, state.updates_done, config,
-                                   known_u_dyn=True)[-1].value
+        lambda c, k: (
+            agent_forward(
+                state.agent_params, state.wm_params, c, k, state.updates_done, config, known_u_dyn=True
+            )[-1].value
+        )
     )(boot, jax.random.split(k_last, config.num_envs))
     if not mid_truncation:
         traj = traj._replace(final_value=traj.final_value.at[-1].set(last))
@@ -226,7 +262,9 @@ def gae(rewards, values, final_values, last_value, terminated, truncated, discou
         acc = delta + discount * lam * (1.0 - d) * acc
         return acc, acc
 
-    _, adv = jax.lax.scan(back, jnp.zeros_like(last_value), (deltas, done.astype(rewards.dtype)), reverse=True)
+    _, adv = jax.lax.scan(
+        back, jnp.zeros_like(last_value), (deltas, done.astype(rewards.dtype)), reverse=True
+    )
     return adv, adv + values
 
 
@@ -241,7 +279,9 @@ def replay(agent_params, init_map, traj: Transition, updates_done, config: Confi
     nets = agent.make_nets(config)
     m = map_size_for(config)
     if not agent.sequential_writes(config):
-        fn = lambda x: agent.replay_segment(agent_params, nets, x.z, x.u_enc, x.u_dyn, x.cell, x.first, m, config)
+        fn = lambda x: agent.replay_segment(
+            agent_params, nets, x.z, x.u_enc, x.u_dyn, x.cell, x.first, m, config
+        )
         return jax.vmap(fn, in_axes=1, out_axes=1)(traj)
 
     def one(map_state, x):
@@ -268,8 +308,13 @@ def ppo_loss(agent_params, init_map, traj: Transition, adv, targets, updates_don
     entropy = jnp.mean(distrax.Categorical(logits=logits).entropy())
     smooth = jnp.mean(smooth)
     total = pg + config.vf_coef * v_loss - config.ent_coef * entropy + config.map_smooth_weight * smooth
-    aux = {"pg_loss": pg, "value_loss": v_loss, "entropy": entropy, "smooth_loss": smooth,
-           "approx_kl": jnp.mean(traj.behav_logp - new_logp)}
+    aux = {
+        "pg_loss": pg,
+        "value_loss": v_loss,
+        "entropy": entropy,
+        "smooth_loss": smooth,
+        "approx_kl": jnp.mean(traj.behav_logp - new_logp),
+    }
     return total, aux
 
 
@@ -278,8 +323,16 @@ def update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
     state, traj, last_value = rollout(state, config)
     init_map = fresh_maps(config, config.num_envs)
     rewards = traj.reward + config.eta * traj.u_total
-    adv, targets = gae(rewards, traj.value, traj.final_value, last_value, traj.terminated, traj.truncated,
-                       config.discount, config.gae_lambda)
+    adv, targets = gae(
+        rewards,
+        traj.value,
+        traj.final_value,
+        last_value,
+        traj.terminated,
+        traj.truncated,
+        config.discount,
+        config.gae_lambda,
+    )
     opt = make_optimizer(config)
     mb = config.num_envs // config.num_minibatches
 
@@ -326,7 +379,9 @@ def update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
             "value": traj.value.mean(),
         }
     )
-    state = state.replace(agent_params=params, opt_state=opt_state, key=key, updates_done=state.updates_done + 1)
+    state = state.replace(
+        agent_params=params, opt_state=opt_state, key=key, updates_done=state.updates_done + 1
+    )
     return state, metrics
 
 

@@ -22,11 +22,33 @@ from shwm_jax import stats
 from shwm_jax.config import Config
 
 EVAL_KEYS = (
-    "avg_reward", "success_rate", "trajectory_length", "optimal_length", "path_efficiency",
-    "latent_mse", "recon_mse", "reward_mse", "u_enc", "u_dyn", "u_map", "u_total",
-    "ece", "unc_err_pearson", "unc_err_spearman", "nll",
+    "avg_reward",
+    "success_rate",
+    "trajectory_length",
+    "optimal_length",
+    "path_efficiency",
+    "latent_mse",
+    "recon_mse",
+    "reward_mse",
+    "u_enc",
+    "u_dyn",
+    "u_map",
+    "u_total",
+    "ece",
+    "unc_err_pearson",
+    "unc_err_spearman",
+    "nll",
 )
-TIMING_KEYS = ("devices", "compile_s", "collect_s", "pretrain_s", "policy_s", "eval_s", "total_s", "env_steps")
+TIMING_KEYS = (
+    "devices",
+    "compile_s",
+    "collect_s",
+    "pretrain_s",
+    "policy_s",
+    "eval_s",
+    "total_s",
+    "env_steps",
+)
 TABLE_KEYS = ("avg_reward", "success_rate", "trajectory_length", "optimal_length", "path_efficiency")
 
 
@@ -69,8 +91,9 @@ def summarize_seeds(per_seed: Sequence[dict], keys: Sequence[str] = EVAL_KEYS) -
     return summary
 
 
-def build_metrics(config: Config, seeds: Sequence[int], per_seed: list[dict], timing: dict,
-                  references: dict | None = None) -> dict:
+def build_metrics(
+    config: Config, seeds: Sequence[int], per_seed: list[dict], timing: dict, references: dict | None = None
+) -> dict:
     metrics = {
         "config": config.to_dict(),
         "env": config.env_id,
@@ -151,8 +174,15 @@ def validate_metrics(metrics: dict) -> None:
         if not cond:
             raise ValueError(f"metrics.json: {msg}")
 
-    for key, typ in (("config", dict), ("env", str), ("variant", str), ("seeds", list), ("per_seed", list),
-                     ("summary", dict), ("timing", dict)):
+    for key, typ in (
+        ("config", dict),
+        ("env", str),
+        ("variant", str),
+        ("seeds", list),
+        ("per_seed", list),
+        ("summary", dict),
+        ("timing", dict),
+    ):
         need(isinstance(metrics.get(key), typ), f"'{key}' must be a {typ.__name__}")
     need(len(metrics["per_seed"]) == len(metrics["seeds"]), "one per_seed entry per seed")
     for entry, seed in zip(metrics["per_seed"], metrics["seeds"], strict=True):
@@ -164,8 +194,10 @@ def validate_metrics(metrics: dict) -> None:
         for k in EVAL_KEYS:
             need(ev[k] is None or isinstance(ev[k], int | float), f"eval.{k} must be a number or null")
         need(0.0 <= ev["success_rate"] <= 1.0, f"success_rate {ev['success_rate']} not in [0, 1]")
-        need(ev["trajectory_length"] >= ev["optimal_length"] * ev["success_rate"] - 1e-6,
-             "trajectory_length shorter than optimal")
+        need(
+            ev["trajectory_length"] >= ev["optimal_length"] * ev["success_rate"] - 1e-6,
+            "trajectory_length shorter than optimal",
+        )
     for k, s in metrics["summary"].items():
         need(set(s) >= {"mean", "std", "ci95", "iqm"}, f"summary.{k} needs mean, std, ci95, iqm")
         need(len(s["ci95"]) == 2, f"summary.{k}.ci95 must be [lo, hi]")
