@@ -125,8 +125,12 @@ def matmul_ceiling(repeats: int) -> dict[str, float]:
     return res
 
 
-def bench_steps(config, seeds: int, blocks: int, repeats: int) -> dict[str, float]:
-    """``blocks`` blocks of ``world_model.train_block`` (M steps each) per seed, vmapped over seeds."""
+def bench_steps(config, seeds: int, blocks: int, repeats: int, group: int = 0) -> dict[str, float]:
+    """``blocks`` blocks of ``world_model.train_block`` (M steps each) per seed, vmapped over seeds.
+
+    ``group`` > 0: ``lax.map`` over ``seeds // group`` groups of ``group`` vmapped seeds instead
+    (the seeds' parameters and Adam state then stream through the cache group by group).
+    """
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     ds = jax.jit(jax.vmap(data.collect, in_axes=(0, None)))(keys, config)
     nb = wm.block_size(config)
@@ -151,12 +155,22 @@ def bench_steps(config, seeds: int, blocks: int, repeats: int) -> dict[str, floa
 
         return jax.lax.fori_loop(0, blocks, body, (params, opt_state, jnp.float32(0)))
 
-    f = jax.jit(jax.vmap(run))
+    if group:
+        regroup = lambda x: x.reshape((seeds // group, group) + x.shape[1:])
+        f = jax.jit(lambda *a: jax.lax.map(lambda b: jax.vmap(run)(*b), jax.tree.map(regroup, a)))
+    else:
+        f = jax.jit(jax.vmap(run))
     t0 = time.perf_counter()
     f = f.lower(keys, *state).compile()
     compile_s = time.perf_counter() - t0
     dt = _time(f, keys, *state, repeats=repeats) / steps
-    return {"seeds": seeds, "ms_per_step": 1e3 * dt, "compile_s": compile_s, "steps_timed": steps}
+    return {
+        "seeds": seeds,
+        "group": group,
+        "ms_per_step": 1e3 * dt,
+        "compile_s": compile_s,
+        "steps_timed": steps,
+    }
 
 
 def bench_epoch(config, seeds: int) -> dict[str, float]:
@@ -204,6 +218,13 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=None)
     ap.add_argument("--no-epoch", action="store_true", help="skip the whole-epoch timing")
     ap.add_argument(
+        "--groups",
+        type=int,
+        nargs="*",
+        default=[1, 2],
+        help="also time the largest seed count as lax.map over groups of this many vmapped seeds",
+    )
+    ap.add_argument(
         "--out", default=os.path.join(os.path.dirname(__file__), "results", "world_model_throughput.json")
     )
     args = ap.parse_args(argv)
@@ -216,8 +237,9 @@ def main(argv=None):
     load0 = os.getloadavg()[0]
     ceiling = matmul_ceiling(repeats)
     rows = []
-    for s in seeds:
-        r = bench_steps(config, s, blocks, repeats)
+    runs = [(s, 0) for s in seeds] + [(max(seeds), g) for g in args.groups if max(seeds) % g == 0]
+    for s, g in runs:
+        r = bench_steps(config, s, blocks, repeats, g)
         r["gflops_per_s"] = s * flops["total"] / (r["ms_per_step"] * 1e-3) / 1e9
         rows.append(r)
     epoch_rows = [] if args.no_epoch else [bench_epoch(config, max(seeds))]
@@ -231,9 +253,11 @@ def main(argv=None):
         f"ceiling: 2048^3 matmul {ceiling['matmul_2048']:.1f} GFLOP/s, "
         f"batched 50x[32x256x256] {ceiling['batched_50x32x256x256']:.1f} GFLOP/s"
     )
-    print(f"{'seeds':>5} {'ms/step':>9} {'GFLOP/s':>9} {'compile s':>10}")
+    print(f"{'seeds':>5} {'layout':>22} {'ms/step':>9} {'GFLOP/s':>9} {'compile s':>10}")
     for r in rows:
-        print(f"{r['seeds']:>5} {r['ms_per_step']:>9.2f} {r['gflops_per_s']:>9.1f} {r['compile_s']:>10.1f}")
+        lay = "vmap" if not r["group"] else f"lax.map of vmap({r['group']})"
+        ms, gf, cs = r["ms_per_step"], r["gflops_per_s"], r["compile_s"]
+        print(f"{r['seeds']:>5} {lay:>22} {ms:>9.2f} {gf:>9.1f} {cs:>10.1f}")
     for r in epoch_rows:
         print(
             f"{r['seeds']} seeds: phase 1 {r['collect_compile_s']:.1f} s compile + {r['collect_s']:.2f} s; "
