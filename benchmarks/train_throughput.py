@@ -134,15 +134,18 @@ def main():
     res["targets"] = targets
     print("| measurement | value |\n|---|---|")
     print(
-        f"| phase-3 env steps/s, shwm-nm, {a.num_envs} envs (rollout + update) | {res['phase3_steps_per_s']:,.0f} |"
+        f"| phase-3 env steps/s, shwm-nm, {a.num_envs} envs (rollout + update) "
+        f"| {res['phase3_steps_per_s']:,.0f} |"
     )
     print(
-        f"| random-policy env steps/s, {a.num_envs} envs, same process | {res['random_policy_steps_per_s']:,.0f} |"
+        f"| random-policy env steps/s, {a.num_envs} envs, same process "
+        f"| {res['random_policy_steps_per_s']:,.0f} |"
     )
     if a.paper_run:
         p = res["paper_run"]
         print(
-            f"| paper run wall-clock, {a.paper_seeds} seeds | {p['wall_s']:.1f} s (compile {p['compile_s']:.1f}, "
+            f"| paper run wall-clock, {a.paper_seeds} seeds | {p['wall_s']:.1f} s "
+            f"(compile {p['compile_s']:.1f}, "
             f"collect {p['collect_s']:.1f}, pretrain {p['pretrain_s']:.1f}, policy {p['policy_s']:.1f}, "
             f"eval {p['eval_s']:.1f}) |"
         )

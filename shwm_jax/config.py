@@ -219,7 +219,8 @@ class Config:
             bad("clip_eps", "(0, 1)")
         if _num(self.eps_min) > _num(self.eps_max):
             raise ValueError(
-                f"Config.eps_min={_num(self.eps_min)!r} is larger than Config.eps_max={_num(self.eps_max)!r}; "
+                f"Config.eps_min={_num(self.eps_min)!r} is larger than "
+                f"Config.eps_max={_num(self.eps_max)!r}; "
                 "allowed: eps_min <= eps_max"
             )
         if _num(self.logvar_min) >= _num(self.logvar_max):
@@ -234,7 +235,8 @@ class Config:
         if self.map_size and self.map_size < need:
             bad(
                 "map_size",
-                f"0 (= 2N+1 = {2 * grid_size + 1}) or an integer >= {need} for a {grid_size}x{grid_size} grid",
+                f"0 (= 2N+1 = {2 * grid_size + 1}) or an integer >= {need} "
+                f"for a {grid_size}x{grid_size} grid",
             )
         # The batch must fit the training split (each episode has at least one transition).
         n_train = int(self.collect_episodes * self.train_frac)
