@@ -39,6 +39,7 @@ import shutil
 import signal
 import sys
 import time
+import typing
 from pathlib import Path
 from typing import Annotated, NamedTuple
 
@@ -73,7 +74,8 @@ class Args:
     sweep: tuple[str, ...] = ()
     """Sweep axes KEY=V1,V2 ... (one quoted string or several words); runs the Cartesian product x seeds."""
     devices: int | None = None
-    """Devices per process for the seed mesh (default: all; on CPU sets JAX_NUM_CPU_DEVICES)."""
+    """Devices per process for the seed mesh; on CPU sets JAX_NUM_CPU_DEVICES (default: one CPU device per
+    core, at most --num-seeds, unless JAX_NUM_CPU_DEVICES is set; on accelerators all devices)."""
     resume: str | None = None
     """Continue the run in this directory from its latest checkpoint (its saved arguments)."""
     checkpoints: bool = True
@@ -92,8 +94,49 @@ def fail(msg: str, code: int = 2):
 
 
 # --------------------------------------------------------------------------- parsing
+def _flags() -> dict[str, type]:
+    """``--flag`` -> the type its value must parse as (bool flags: ``bool``, no value)."""
+    hints = typing.get_type_hints(Args)
+    out = {}
+    for f in dataclasses.fields(Args):
+        flag = "--" + ("set" if f.name == "overrides" else f.name).replace("_", "-")
+        typ = hints[f.name]
+        args = [a for a in typing.get_args(typ) if a is not type(None)]
+        base = typ if not args or typing.get_origin(typ) is tuple else args[0]
+        out[flag] = tuple if typing.get_origin(typ) is tuple else base
+        if base is bool:
+            out["--no-" + flag[2:]] = bool
+    return out
+
+
+def precheck_argv(argv: list[str]) -> None:
+    """One-line errors (exit 2) for an unknown option or a value of the wrong type, before tyro
+    (whose own messages are multi-line boxes)."""
+    flags = _flags()
+    for i, tok in enumerate(argv):
+        if tok in ("-h", "--help"):
+            return
+        if not tok.startswith("--"):
+            continue
+        key, eq, inline = tok.partition("=")
+        key = "--" + key[2:].replace("_", "-")  # tyro accepts --num_seeds too
+        if key not in flags:
+            fail(f"unknown option {key!r}; allowed: {', '.join(sorted(flags))} (see --help)")
+        typ = flags[key]
+        if typ in (int, float):
+            nxt = argv[i + 1] if i + 1 < len(argv) else None
+            value = inline if eq else (None if nxt is None or nxt.startswith("--") else nxt)
+            if value is None:
+                fail(f"{key} needs a value; allowed: {'an integer' if typ is int else 'a number'}")
+            try:
+                typ(value)
+            except ValueError:
+                fail(f"{key} {value!r} is invalid; allowed: {'an integer' if typ is int else 'a number'}")
+
+
 def parse_args(argv: list[str] | None = None) -> Args:
     """tyro parse; with ``--resume DIR`` the saved arguments of DIR are the defaults."""
+    precheck_argv(list(sys.argv[1:] if argv is None else argv))
     args = tyro.cli(Args, args=argv, description=__doc__)
     if args.resume is None:
         return args
@@ -145,9 +188,9 @@ def setup_jax(args: Args) -> None:
 
     from shwm_jax import sharding
 
-    if args.devices is not None:
+    if args.devices is not None or args.num_processes <= 1:  # multi-process default: all devices
         try:
-            sharding.set_cpu_device_count(args.devices)
+            sharding.configure_cpu_devices(args.devices, args.num_seeds)
         except RuntimeError as e:
             fail(str(e))
     if args.num_processes > 1:

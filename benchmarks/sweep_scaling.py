@@ -7,9 +7,11 @@ and 16 seeds on one device and for 16 seeds on 2 devices, compile time separatel
 Every setting is a fresh ``SeedRunner`` (its own compilation: the shapes depend on the seed count) and
 runs all phases once; ``run_s`` is the sum of the phases' run times (compilation excluded),
 ``compile_s`` the lowering + compilation time, ``s_per_seed = run_s / seeds``.  On CPU the devices are
-virtual (``JAX_NUM_CPU_DEVICES``, set before JAX starts) and share the machine's cores, so 2 devices
-show sharding overhead rather than speed-up there.  The persistent compilation cache is switched off
-(unless ``--keep-cache``) so that compile times are real.
+virtual (``JAX_NUM_CPU_DEVICES``, set before JAX starts) and share the machine's cores; XLA:CPU runs
+a batched matmul on one thread, so on a 2-core machine one device uses about one core and 2 devices
+about two (``train.py`` defaults to one device per core).  ``--set KEY=VALUE`` overrides config fields
+(e.g. ``wm_epochs=10`` for a cheaper paper-shaped run; recorded in the JSON).  The persistent
+compilation cache is switched off (unless ``--keep-cache``) so that compile times are real.
 
 Target: seconds per seed at 16 seeds <= half of that at 1 seed (``targets`` in the JSON; with
 ``--quick`` the largest seed count stands in for 16).  Writes ``benchmarks/results/sweep_scaling.json``
@@ -41,6 +43,7 @@ def parse() -> argparse.Namespace:
     p.add_argument(
         "--eval-episodes", type=int, default=None, help="override the preset's evaluation episodes"
     )
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides")
     p.add_argument("--keep-cache", action="store_true", help="keep the persistent compilation cache if set")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT)
     return p.parse_args()
@@ -65,11 +68,13 @@ def main() -> dict:
         jax.config.update("jax_compilation_cache_dir", None)
         jax.config.update("jax_enable_compilation_cache", False)
 
+    from shwm_jax import sweep
     from shwm_jax.config import get_preset
     from shwm_jax.pipeline import SeedRunner
     from shwm_jax.sharding import SeedMesh
 
     over = {} if args.eval_episodes is None else {"eval_episodes": args.eval_episodes}
+    over.update(sweep.parse_set(args.set))
     cfg = get_preset(args.preset, **over).validate()
     if jax.local_device_count() < max_dev:
         raise SystemExit(f"need {max_dev} devices, have {jax.local_device_count()}")
@@ -103,9 +108,12 @@ def main() -> dict:
     one = next(r for r in rows if r["seeds"] == min(single) and r["devices"] == 1)
     big = max((r for r in rows if r["devices"] == 1), key=lambda r: r["seeds"])
     ratio = big["s_per_seed"] / one["s_per_seed"]
+    best = min((r for r in rows if r["seeds"] == big["seeds"]), key=lambda r: r["s_per_seed"])
+    best_ratio = best["s_per_seed"] / one["s_per_seed"]
     result = {
         "benchmark": "sweep_scaling",
         "preset": args.preset,
+        "overrides": list(args.set),
         "quick": args.quick,
         "config": cfg.to_dict(),
         "settings": rows,
@@ -115,7 +123,13 @@ def main() -> dict:
                 "target": "<= 0.5",
                 "pass": bool(ratio <= 0.5),
                 "note": "quick run: the largest seed count stands in for 16" if args.quick else "",
-            }
+            },
+            f"best_s_per_seed_{big['seeds']}_over_{one['seeds']}": {
+                "value": best_ratio,
+                "devices": best["devices"],
+                "target": "<= 0.5",
+                "pass": bool(best_ratio <= 0.5),
+            },
         },
         "machine": {
             "python": platform.python_version(),
@@ -130,7 +144,8 @@ def main() -> dict:
     }
     print(
         f"s/seed at {big['seeds']} seeds / s/seed at {one['seeds']} seed: {ratio:.3f} (target <= 0.5: "
-        f"{'pass' if ratio <= 0.5 else 'FAIL'})"
+        f"{'pass' if ratio <= 0.5 else 'FAIL'}); best layout at {big['seeds']} seeds ({best['devices']} "
+        f"device(s)): {best_ratio:.3f} ({'pass' if best_ratio <= 0.5 else 'FAIL'})"
     )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")

@@ -1,14 +1,18 @@
 """World-model pre-training throughput: ms per step at batch 32 for 1, 4 and 10 vmapped seeds.
 
-    python benchmarks/world_model_throughput.py [--quick] [--seeds 1 4 10] [--steps 100]
+    python benchmarks/world_model_throughput.py [--quick] [--seeds 1 4 10] [--steps 100] [--devices N]
 
 Measures ``world_model.train_block`` (what ``pretrain`` runs: per block of M steps one forward
 encoding of the block's transitions for the members, then per step the world-model minibatch
 and each member's own minibatch, loss, gradient, Adam) for ``--steps`` steps inside one jitted
 ``lax.fori_loop`` per seed count, ``jax.vmap``ped over seeds, on real phase-1 data of the
-``paper`` preset, and reports the best of ``--repeats`` timings.  It also times one whole epoch of
-``pretrain`` (snapshot + steps + validation) divided by its steps, and a large float32 matmul
-(and an ensemble-shaped batched matmul) as this machine's ceiling in the same run.
+``paper`` preset, and reports the median of ``--repeats`` timings (after a warm-up call).  Every
+seed count is timed on one CPU device and, when it divides, sharded over all of them
+(``--devices``, default one per usable core, set before JAX starts): XLA:CPU runs a batched
+matmul on one thread, so one device uses about one core (``train.py`` shards the same way).  It
+also times one whole epoch of ``pretrain`` (snapshot + steps + validation) divided by its steps,
+and a large float32 matmul (and an ensemble-shaped batched matmul) as this machine's ceiling in
+the same run.
 
 FLOPs are counted analytically (``step_flops``): for every matmul of the step, 2*M*K*N for the
 forward product, the same for the weight gradient and again for the input gradient where one is
@@ -30,8 +34,23 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
+
+def _cpu_devices_from_argv(argv) -> None:
+    """``--devices N`` (default: one per usable core) must reach XLA before JAX starts."""
+    n = argv[argv.index("--devices") + 1] if "--devices" in argv[:-1] else None
+    if n is None and not os.environ.get("JAX_NUM_CPU_DEVICES"):
+        n = str(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+    if n is not None:
+        os.environ["JAX_NUM_CPU_DEVICES"] = n
+
+
+_cpu_devices_from_argv(sys.argv)
+
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.sharding import NamedSharding  # noqa: E402
+from jax.sharding import PartitionSpec as P  # noqa: E402
 
 from shwm_jax import data, get_preset, networks  # noqa: E402
 from shwm_jax import world_model as wm  # noqa: E402
@@ -98,13 +117,14 @@ def step_flops(config, obs_shape) -> dict[str, int]:
 
 
 def _time(fn, *args, repeats: int) -> float:
+    """Median wall-clock of ``repeats`` calls after one warm-up call (compile time excluded)."""
     jax.block_until_ready(fn(*args))
-    best = float("inf")
+    times = []
     for _ in range(repeats):
         t = time.perf_counter()
         jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t)
-    return best
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
 
 
 def matmul_ceiling(repeats: int) -> dict[str, float]:
@@ -125,11 +145,13 @@ def matmul_ceiling(repeats: int) -> dict[str, float]:
     return res
 
 
-def bench_steps(config, seeds: int, blocks: int, repeats: int, group: int = 0) -> dict[str, float]:
+def bench_steps(config, seeds: int, blocks: int, repeats: int, group: int = 0, devices: int = 1) -> dict:
     """``blocks`` blocks of ``world_model.train_block`` (M steps each) per seed, vmapped over seeds.
 
     ``group`` > 0: ``lax.map`` over ``seeds // group`` groups of ``group`` vmapped seeds instead
     (the seeds' parameters and Adam state then stream through the cache group by group).
+    ``devices`` > 1: the seeds are split over that many CPU devices with ``jax.shard_map`` (as
+    ``train.py`` does), each device running its own ``vmap`` (``seeds`` must be a multiple).
     """
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     ds = jax.jit(jax.vmap(data.collect, in_axes=(0, None)))(keys, config)
@@ -156,10 +178,20 @@ def bench_steps(config, seeds: int, blocks: int, repeats: int, group: int = 0) -
         return jax.lax.fori_loop(0, blocks, body, (params, opt_state, jnp.float32(0)))
 
     if group:
-        regroup = lambda x: x.reshape((seeds // group, group) + x.shape[1:])
-        f = jax.jit(lambda *a: jax.lax.map(lambda b: jax.vmap(run)(*b), jax.tree.map(regroup, a)))
+        per = seeds // devices
+        regroup = lambda x: x.reshape((per // group, group) + x.shape[1:])
+        merge = lambda x: x.reshape((per,) + x.shape[2:])
+        inner = lambda *a: jax.tree.map(
+            merge, jax.lax.map(lambda b: jax.vmap(run)(*b), jax.tree.map(regroup, a))
+        )
     else:
-        f = jax.jit(jax.vmap(run))
+        inner = jax.vmap(run)
+    if devices > 1:
+        mesh = jax.make_mesh((devices,), ("seed",), devices=jax.devices()[:devices])
+        f = jax.jit(jax.shard_map(inner, mesh=mesh, in_specs=P("seed"), out_specs=P("seed"), check_vma=False))
+        keys, state = jax.device_put((keys, state), NamedSharding(mesh, P("seed")))
+    else:
+        f = jax.jit(inner)
     t0 = time.perf_counter()
     f = f.lower(keys, *state).compile()
     compile_s = time.perf_counter() - t0
@@ -167,13 +199,14 @@ def bench_steps(config, seeds: int, blocks: int, repeats: int, group: int = 0) -
     return {
         "seeds": seeds,
         "group": group,
+        "devices": devices,
         "ms_per_step": 1e3 * dt,
         "compile_s": compile_s,
         "steps_timed": steps,
     }
 
 
-def bench_epoch(config, seeds: int) -> dict[str, float]:
+def bench_epoch(config, seeds: int, devices: int = 1) -> dict[str, float]:
     """Phase 1 (collect) and one whole epoch of ``pretrain`` (steps + validation), vmapped over seeds.
 
     ``pretrain_50_epochs_s_estimate`` = compile + 50 x (the epoch's run time): the paper budget.
@@ -187,15 +220,21 @@ def bench_epoch(config, seeds: int) -> dict[str, float]:
     ds = jax.block_until_ready(col(keys, cfg))
     collect_s = time.perf_counter() - t
     t = time.perf_counter()
-    f = jax.jit(jax.vmap(wm.pretrain, in_axes=(0, 0, None))).lower(keys, ds, cfg).compile()
+    fn = jax.vmap(lambda k, d: wm.pretrain(k, d, cfg))
+    if devices > 1:
+        mesh = jax.make_mesh((devices,), ("seed",), devices=jax.devices()[:devices])
+        fn = jax.shard_map(fn, mesh=mesh, in_specs=P("seed"), out_specs=P("seed"), check_vma=False)
+        keys, ds = jax.device_put((keys, ds), NamedSharding(mesh, P("seed")))
+    f = jax.jit(fn).lower(keys, ds).compile()
     compile_s = time.perf_counter() - t
-    jax.block_until_ready(f(keys, ds, cfg))
+    jax.block_until_ready(f(keys, ds))
     t = time.perf_counter()
-    _, hist = jax.block_until_ready(f(keys, ds, cfg))
+    _, hist = jax.block_until_ready(f(keys, ds))
     dt = time.perf_counter() - t
     steps = int(jnp.max(hist["steps"]))
     return {
         "seeds": seeds,
+        "devices": devices,
         "collect_compile_s": collect_compile_s,
         "collect_s": collect_s,
         "pretrain_compile_s": compile_s,
@@ -225,6 +264,13 @@ def main(argv=None):
         help="also time the largest seed count as lax.map over groups of this many vmapped seeds",
     )
     ap.add_argument(
+        "--devices",
+        type=int,
+        default=None,
+        help="CPU devices (default: one per usable core); every seed count that divides is also timed "
+        "sharded over all of them",
+    )
+    ap.add_argument(
         "--out", default=os.path.join(os.path.dirname(__file__), "results", "world_model_throughput.json")
     )
     args = ap.parse_args(argv)
@@ -237,12 +283,18 @@ def main(argv=None):
     load0 = os.getloadavg()[0]
     ceiling = matmul_ceiling(repeats)
     rows = []
-    runs = [(s, 0) for s in seeds] + [(max(seeds), g) for g in args.groups if max(seeds) % g == 0]
-    for s, g in runs:
-        r = bench_steps(config, s, blocks, repeats, g)
+    ndev = jax.device_count()
+    top = max(seeds)
+    runs = [(s, 0, 1) for s in seeds]
+    runs += [(s, 0, ndev) for s in seeds if ndev > 1 and s % ndev == 0]
+    runs += [(top, g, 1) for g in args.groups if top % g == 0]
+    runs += [(top, g, ndev) for g in args.groups if ndev > 1 and top % (g * ndev) == 0]
+    for s, g, nd in runs:
+        r = bench_steps(config, s, blocks, repeats, g, nd)
         r["gflops_per_s"] = s * flops["total"] / (r["ms_per_step"] * 1e-3) / 1e9
         rows.append(r)
-    epoch_rows = [] if args.no_epoch else [bench_epoch(config, max(seeds))]
+    epoch_devices = [] if args.no_epoch else [nd for nd in sorted({1, ndev}) if top % nd == 0]
+    epoch_rows = [bench_epoch(config, top, nd) for nd in epoch_devices]
     load1 = os.getloadavg()[0]
 
     print(
@@ -253,14 +305,22 @@ def main(argv=None):
         f"ceiling: 2048^3 matmul {ceiling['matmul_2048']:.1f} GFLOP/s, "
         f"batched 50x[32x256x256] {ceiling['batched_50x32x256x256']:.1f} GFLOP/s"
     )
-    print(f"{'seeds':>5} {'layout':>22} {'ms/step':>9} {'GFLOP/s':>9} {'compile s':>10}")
+    print(f"{'seeds':>5} {'devices':>7} {'layout':>22} {'ms/step':>9} {'GFLOP/s':>9} {'compile s':>10}")
     for r in rows:
         lay = "vmap" if not r["group"] else f"lax.map of vmap({r['group']})"
         ms, gf, cs = r["ms_per_step"], r["gflops_per_s"], r["compile_s"]
-        print(f"{r['seeds']:>5} {lay:>22} {ms:>9.2f} {gf:>9.1f} {cs:>10.1f}")
+        print(f"{r['seeds']:>5} {r['devices']:>7} {lay:>22} {ms:>9.2f} {gf:>9.1f} {cs:>10.1f}")
+    best = max((r for r in rows if r["seeds"] == top), key=lambda r: r["gflops_per_s"])
+    target = {"value": best["gflops_per_s"], "target": 100.0, "pass": best["gflops_per_s"] >= 100.0,
+              "seeds": top, "devices": best["devices"], "group": best["group"]}  # fmt: skip
+    print(
+        f"target: >= 100 GFLOP/s at {top} seeds; best {best['gflops_per_s']:.1f} GFLOP/s "
+        f"({best['devices']} device(s)) -> {'PASS' if target['pass'] else 'FAIL'}"
+    )
     for r in epoch_rows:
         print(
-            f"{r['seeds']} seeds: phase 1 {r['collect_compile_s']:.1f} s compile + {r['collect_s']:.2f} s; "
+            f"{r['seeds']} seeds on {r['devices']} device(s): "
+            f"phase 1 {r['collect_compile_s']:.1f} s compile + {r['collect_s']:.2f} s; "
             f"one epoch {r['epoch_s']:.1f} s for {r['steps']} steps = "
             f"{r['ms_per_step_incl_epoch_overheads']:.2f} ms/step incl. block encodings + validation; "
             f"phase 2 at {config.wm_epochs} epochs ~ {r['pretrain_50_epochs_s_estimate']:.0f} s "
@@ -270,6 +330,7 @@ def main(argv=None):
     out = {
         "flops_per_seed_step": flops,
         "ceiling_gflops": ceiling,
+        "target_gflops_at_top_seeds": target,
         "steps": rows,
         "epoch": epoch_rows,
         "batch_size": config.wm_batch_size,

@@ -330,9 +330,22 @@ class Checkpointer:
             a checkpoint with another fingerprint is refused.
         max_to_keep: how many of the most recent steps orbax keeps (older ones are deleted on save).
         quiet: silence orbax's absl logging below ERROR (see :func:`quiet_orbax_logging`).
+        process_local: for multi-process runs (``sharding.checkpointer``): orbax's managers and item
+            handlers treat this process as the primary and only active one
+            (``MultiprocessingOptions(primary_host=<this process>, active_processes={<this
+            process>})``), so ``save`` on process 0 alone meets no cross-process barrier and every
+            process may read.  The caller makes sure only one process writes.
     """
 
-    def __init__(self, directory, *, fingerprint: str, max_to_keep: int = 2, quiet: bool = True):
+    def __init__(
+        self,
+        directory,
+        *,
+        fingerprint: str,
+        max_to_keep: int = 2,
+        quiet: bool = True,
+        process_local: bool = False,
+    ):
         if not isinstance(fingerprint, str) or not fingerprint:
             raise CheckpointError(f"fingerprint must be a non-empty str, got {fingerprint!r}")
         if max_to_keep < 1:
@@ -344,8 +357,29 @@ class Checkpointer:
         self.max_to_keep = int(max_to_keep)
         self._reader: ocp.CheckpointManager | None = None
         self._writer: ocp.CheckpointManager | None = None
+        self._mp = None
+        if process_local:
+            import jax
+
+            pid = jax.process_index()
+            self._mp = ocp.options.MultiprocessingOptions(
+                primary_host=pid, active_processes={pid}, barrier_sync_key_prefix=f"shwm-process-{pid}"
+            )
 
     # ------------------------------------------------------------------ managers
+
+    def _manager(self, **options) -> ocp.CheckpointManager:
+        """An orbax manager of the two items (process-local ones with ``process_local``)."""
+        if self._mp is None:
+            return ocp.CheckpointManager(
+                self.directory, options=ocp.CheckpointManagerOptions(**options), item_names=_ITEMS
+            )
+        handlers = {
+            _STATE: ocp.StandardCheckpointHandler(multiprocessing_options=self._mp),
+            _META: ocp.JsonCheckpointHandler(multiprocessing_options=self._mp),
+        }
+        opts = ocp.CheckpointManagerOptions(multiprocessing_options=self._mp, **options)
+        return ocp.CheckpointManager(self.directory, options=opts, item_handlers=handlers)
 
     def _read_manager(self) -> ocp.CheckpointManager | None:
         """A read-only manager (writes, deletes, cleans up nothing), or None if the directory is absent."""
@@ -355,16 +389,15 @@ class Checkpointer:
             self._writer.reload()  # pick up step directories deleted by hand since the last call
             return self._writer
         if self._reader is None:
-            options = ocp.CheckpointManagerOptions(
-                read_only=True,
-                create=False,
-                save_interval_steps=0,
-                max_to_keep=None,
-                enable_async_checkpointing=False,
-                save_root_metadata=False,
-            )
             try:
-                self._reader = ocp.CheckpointManager(self.directory, options=options, item_names=_ITEMS)
+                self._reader = self._manager(
+                    read_only=True,
+                    create=False,
+                    save_interval_steps=0,
+                    max_to_keep=None,
+                    enable_async_checkpointing=False,
+                    save_root_metadata=False,
+                )
             except Exception as e:  # noqa: BLE001 - orbax raises many types
                 raise CheckpointError(
                     f"cannot open checkpoint directory {self.directory} ({_one_line(e)}); "
@@ -379,17 +412,16 @@ class Checkpointer:
             if self.directory.exists() and not self.directory.is_dir():
                 raise CheckpointError(f"checkpoint path {self.directory} exists and is not a directory")
             self._check_dir_fingerprint()
-            options = ocp.CheckpointManagerOptions(
-                max_to_keep=self.max_to_keep,
-                enable_async_checkpointing=False,
-                cleanup_tmp_directories=True,
-                create=True,
-            )
             if self._reader is not None:
                 self._reader.close()
                 self._reader = None
             try:
-                self._writer = ocp.CheckpointManager(self.directory, options=options, item_names=_ITEMS)
+                self._writer = self._manager(
+                    max_to_keep=self.max_to_keep,
+                    enable_async_checkpointing=False,
+                    cleanup_tmp_directories=True,
+                    create=True,
+                )
             except Exception as e:  # noqa: BLE001
                 raise CheckpointError(
                     f"cannot open checkpoint directory {self.directory} for writing ({_one_line(e)}); "

@@ -36,6 +36,7 @@ VARIANTS = (
 )
 REFERENCE_POLICIES = ("random", "oracle")
 MAP_WRITE_UNCERTAINTY = ("local", "total")
+POLICY_LATENT = ("mean", "sample")
 PRESETS = ("paper", "full", "smoke")
 
 
@@ -81,6 +82,10 @@ class Config:
     u_dyn_scale: float = 0.1  # Eq. 15: U_dyn / 10
 
     # -------------------------------------------------------- phase 3: PPO (Eq. 24-27)
+    # The z of the policy input [z; c; U_total] and of the map (Eq. 24), in training and in
+    # evaluation alike: "mean" = [d; mu], "sample" = [d; mu + sigma*eps] (Eq. 10).  A policy
+    # trained on samples and evaluated on means sees another input distribution (see README).
+    policy_latent: str = static("mean")
     num_envs: int = static(1)
     rollout_steps: int = static(50)  # steps per env per update (one episode at the paper's budget)
     num_updates: int = static(100)  # Alg. 1: 100 episodes, one update each
@@ -176,6 +181,8 @@ class Config:
             bad("preset", ", ".join(PRESETS) + ", custom")
         if self.map_write_uncertainty not in MAP_WRITE_UNCERTAINTY:
             bad("map_write_uncertainty", ", ".join(MAP_WRITE_UNCERTAINTY))
+        if self.policy_latent not in POLICY_LATENT:
+            bad("policy_latent", ", ".join(POLICY_LATENT))
         positive_ints = (
             "collect_episodes wm_epochs wm_batch_size det_dim sto_dim ensemble_size feature_dim "
             "num_envs rollout_steps num_updates ppo_epochs num_minibatches updates_per_chunk eval_episodes"
@@ -267,10 +274,10 @@ def get_preset(name: str, **overrides) -> Config:
             wm_batch_size=256,
             num_envs=64,
             rollout_steps=50,
-            num_updates=200,
-            num_minibatches=4,
-            updates_per_chunk=20,
-            policy_lr=3e-4,
+            num_updates=150,
+            num_minibatches=2,
+            updates_per_chunk=25,
+            policy_lr=5e-4,
         )
     elif name == "smoke":
         cfg = Config(

@@ -197,7 +197,8 @@ __all__ = [
 
 # --------------------------------------------------------------------- the agent
 def agent_act_fn(agent_params, wm_params, config):
-    """Greedy SHWM-NM policy step for ``run_episodes``: latent mean, argmax, no epsilon.
+    """Greedy SHWM-NM policy step for ``run_episodes``: argmax, no epsilon, the latent of
+    ``config.policy_latent`` (the mean by default, as in training).
 
     The carry is (map state, previous latent, previous action); aux holds the
     uncertainty components of each step and the map's mean feature norm.
@@ -208,7 +209,7 @@ def agent_act_fn(agent_params, wm_params, config):
         map_state, prev_z, prev_action = carry
         c = ppo.ActorCarry(env_state, obs, map_state, prev_z, prev_action, first, jnp.float32(0), obs)
         z, u_enc, u_dyn, _, map_after, out = ppo.agent_forward(
-            agent_params, wm_params, c, key, jnp.int32(0), config, greedy=True
+            agent_params, wm_params, c, key, jnp.int32(0), config
         )
         action = jnp.argmax(out.logits).astype(jnp.int32)
         aux = {

@@ -144,6 +144,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="greedy episodes played for Figs. 4-7; the first success is drawn (default: 4)",
     )
     p.add_argument("--quiet", action="store_true", help="one log line per variant and phase only")
+    p.add_argument(
+        "--devices",
+        type=int,
+        default=None,
+        help="CPU devices for the seed mesh (default: one per core, at most --num-seeds; "
+        "JAX_NUM_CPU_DEVICES wins if set)",
+    )
     return p
 
 
@@ -160,6 +167,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         fail(f"--seed {args.seed} is invalid; allowed: an integer >= 0")
     if args.eval_episodes is not None and args.eval_episodes < 1:
         fail(f"--eval-episodes {args.eval_episodes} is invalid; allowed: an integer >= 1")
+    if args.devices is not None and args.devices < 1:
+        fail(f"--devices {args.devices} is invalid; allowed: an integer >= 1")
     if args.trajectory_candidates < 1:
         fail(f"--trajectory-candidates {args.trajectory_candidates} is invalid; allowed: an integer >= 1")
     for v in args.variants or []:
@@ -207,6 +216,8 @@ def canonical_command(args: argparse.Namespace) -> str:
         parts += ["--trajectory-candidates", str(args.trajectory_candidates)]
     if args.quiet:
         parts.append("--quiet")
+    if args.devices is not None:
+        parts += ["--devices", str(args.devices)]
     return " ".join(shlex.quote(p) for p in parts)
 
 
@@ -269,8 +280,12 @@ def _now() -> str:
 
 
 # ----------------------------------------------------------------------------- one variant
-def run_variant(cfg, seeds: Sequence[int], label: str, quiet: bool):
-    """Train ``cfg`` for every seed (one SeedRunner); returns (TrainOutput, runner.timing, wall seconds)."""
+def run_variant(cfg, seeds: Sequence[int], label: str, quiet: bool, pretrained: dict | None = None):
+    """Train ``cfg`` for every seed (one SeedRunner); returns (TrainOutput, runner.timing, wall seconds).
+
+    ``pretrained``: another variant's world model for the same seeds (equal ``pretrain_signature``),
+    which phases 1-2 would reproduce exactly; they are skipped.
+    """
     from shwm_jax.pipeline import SeedRunner
 
     t0 = time.perf_counter()
@@ -286,7 +301,7 @@ def run_variant(cfg, seeds: Sequence[int], label: str, quiet: bool):
         succ = float(np.mean(np.asarray(metrics["success_rate"])[:, -1]))
         log(f"{label}: policy update {done}/{cfg.num_updates}, training return {ret:.2f}, success {succ:.2f}")
 
-    tout = runner.run(on_phase=on_phase, on_chunk=on_chunk)
+    tout = runner.run(on_phase=on_phase, on_chunk=on_chunk, pretrained=pretrained)
     return tout, dict(runner.timing), time.perf_counter() - t0
 
 
@@ -512,19 +527,29 @@ def run(args: argparse.Namespace) -> Path:
         f"({experiment['timing']['references_s']:.1f} s)"
     )
 
-    from shwm_jax.pipeline import NonFiniteError
+    from shwm_jax.pipeline import NonFiniteError, pretrain_signature
 
     main_variant = "shwm-nm" if "shwm-nm" in configs else variants[0]
+    world_models = {}  # pretrain_signature -> (variant, phase-2 results): shared by the variants
     for k, (v, cfg) in enumerate(configs.items()):
         label = f"{v} ({k + 1}/{len(configs)})"
+        sig = pretrain_signature(cfg)
+        shared_from, pretrained = world_models.get(sig, (None, None))
+        if shared_from is not None:
+            log(f"{label}: phases 1-2 are those of {shared_from} (same data and world-model config)")
         try:
-            tout, timing, wall = run_variant(cfg, seeds, label, args.quiet)
+            tout, timing, wall = run_variant(cfg, seeds, label, args.quiet, pretrained)
         except NonFiniteError as e:
             experiment["failed"][v] = str(e)
             log(f"{label}: FAILED: {e}")
             save_experiment()
             continue
         t_post = time.perf_counter()
+        if shared_from is None:
+            world_models[sig] = (
+                v,
+                {"wm_params": tout.wm_params, "wm_hist": tout.wm_history, "wm_metrics": tout.wm_metrics},
+            )
         d = out / "runs" / v
         d.mkdir(parents=True, exist_ok=True)
         per_seed = per_seed_rows(tout, seeds)
@@ -553,6 +578,7 @@ def run(args: argparse.Namespace) -> Path:
         experiment["timing"]["variants"][v] = {
             "wall_s": wall,
             **timing,
+            "pretrain_shared_with": shared_from,
             "post_s": time.perf_counter() - t_post,
             "loadavg_end": _loadavg(),
         }
@@ -602,6 +628,12 @@ def _code_version() -> str | None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
+    from shwm_jax import sharding
+
+    try:
+        sharding.configure_cpu_devices(args.devices, args.num_seeds)
+    except RuntimeError as e:
+        fail(str(e))
     path = run(args)
     print(Path(path).read_text().split("## Headline", 1)[-1].split("\n## ", 1)[0].strip())
     print(f"\nreport: {path}")

@@ -273,6 +273,7 @@ def segment_replay(values, u_write, cells, first, queries, gamma, alpha, beta, m
     gram = jnp.einsum("sf,uf->su", r, r, precision=_HIGHEST)
     sq = jnp.diagonal(gram)
     held_f = held.astype(values.dtype)
-    pair = jnp.einsum("ts,tu->tsu", held_f, held_f) * adj[None].astype(values.dtype)
-    smooth = (held_f @ (deg * sq) - jnp.einsum("tsu,su->t", pair, gram)) / (map_size * map_size)
+    # sum_{s,u} held[t,s] held[t,u] adj[s,u] gram[s,u] as a [T, T] product (no [T, T, T] tensor)
+    pair = jnp.sum((held_f @ (adj.astype(values.dtype) * gram)) * held_f, axis=1)
+    smooth = (held_f @ (deg * sq) - pair) / (map_size * map_size)
     return context, u_map, smooth

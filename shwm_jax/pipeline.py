@@ -108,6 +108,23 @@ def phase4(key, state: ppo.PPOState, config: Config) -> dict:
     return evaluate.evaluate_agent(key, state.agent_params, state.wm_params, config)
 
 
+# The Config fields phases 1-2 read (data, world_model, the calibration inputs), besides the
+# variant's ``stochastic_latent``.  Two configs equal on them collect and pre-train identically for
+# the same seed (``phase_keys`` does not depend on the variant), so one pre-training can serve
+# several variants (``SeedRunner.run(pretrained=...)``; tested in tests/test_experiments.py).
+PRETRAIN_FIELDS = (
+    "env_id", "collect_episodes", "train_frac", "val_frac", "wm_epochs", "wm_batch_size", "det_dim",
+    "sto_dim", "ensemble_size", "wm_lr", "kl_weight", "logvar_min", "logvar_max", "reward_encoder_grad",
+    "u_enc_scale", "u_dyn_scale",
+)  # fmt: skip
+
+
+def pretrain_signature(config: Config) -> tuple:
+    """What phases 1-2 depend on: configs with equal signatures share their world model per seed."""
+    d = config.to_dict()
+    return tuple((f, d[f]) for f in PRETRAIN_FIELDS) + (("stochastic_latent", config.stochastic_latent),)
+
+
 def train_fn(key: jax.Array, config: Config) -> TrainOutput:
     """The whole of Algorithm 1 for one seed; jittable and vmappable."""
     ks = phase_keys(key)
@@ -465,8 +482,13 @@ class SeedRunner:
         restored: Restored | None = None,
         should_stop: Callable[[], bool] | None = None,
         on_phase_end: Callable[[str, dict], None] | None = None,
+        pretrained: dict | None = None,
     ) -> TrainOutput:
         """Algorithm 1 for every row, resuming from ``restored`` (see ``restore``) if given.
+
+        ``pretrained`` (instead of ``restored``): ``{"wm_params", "wm_hist", "wm_metrics"}`` of an
+        earlier run of the same rows whose ``pretrain_signature`` equals this config's (host numpy,
+        the fields of its ``TrainOutput``); phases 1-2 are then skipped, with the same results.
 
         ``on_phase(name)`` is called when a phase starts, ``on_phase_end(name, info)`` when it ends
         (info: seconds, env_steps, ...), ``on_chunk(updates_done, chunk_metrics, state, history)``
@@ -475,6 +497,11 @@ class SeedRunner:
         checkpoints hold all rows and are written by process 0 (``checkpointer`` may be None elsewhere).
         """
         cfg = self.config
+        if pretrained is not None:
+            if restored is not None:
+                raise ValueError("pass either restored or pretrained, not both")
+            restored = Restored(None, "pretrain", 0, dict(pretrained))
+            self.timing.update(collect_s=0.0, pretrain_s=0.0)
         note = on_phase or (lambda _: None)
         done_cb = on_phase_end or (lambda *_: None)
         stop = should_stop or (lambda: False)

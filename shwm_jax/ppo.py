@@ -136,7 +136,6 @@ def agent_forward(
     key,
     updates_done,
     config: Config,
-    greedy: bool = False,
     known_u_dyn: bool = False,
 ):
     """One agent's steps 1-6 (unbatched ``c``).
@@ -146,7 +145,8 @@ def agent_forward(
     (prev_z, prev_action): same number, one ensemble pass per step instead of two.
     """
     nets = agent.make_nets(config)
-    k = None if greedy else key
+    # the latent the policy sees, in training and evaluation alike (config.policy_latent)
+    k = key if config.policy_latent == "sample" else None
     if known_u_dyn:
         latent = world_model.encode(wm_params, c.obs, config, k)
         z, u_enc = latent.z, world_model.latent_u_enc(latent, config)

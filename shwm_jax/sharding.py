@@ -59,6 +59,46 @@ def set_cpu_device_count(n: int) -> None:
                 ) from None
 
 
+def usable_cores() -> int:
+    """CPU cores this process may run on (its affinity mask; ``os.cpu_count()`` elsewhere)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def auto_cpu_devices(rows: int) -> int:
+    """The default device count of a run: on CPU one XLA device per usable core, at most ``rows``.
+
+    XLA:CPU runs a batched matmul (the ensemble's, and every vmapped layer's) on one thread, so a
+    single CPU device leaves the other cores idle; with one device per core the seed rows are
+    split between them (measured on the 2-core CI machine: 10 seeds of pre-training 1.5x faster,
+    ``benchmarks/world_model_throughput.py``).  Does nothing (and returns the count in force) when
+    ``JAX_NUM_CPU_DEVICES`` or ``XLA_FLAGS=--xla_force_host_platform_device_count`` is already
+    set, or when JAX's backends are already up.  Per-seed results on another device count agree
+    to float tolerance, not bitwise (README, "Sweeps and clusters").
+    """
+    if os.environ.get("JAX_NUM_CPU_DEVICES") or "device_count" in os.environ.get("XLA_FLAGS", ""):
+        return int(os.environ.get("JAX_NUM_CPU_DEVICES") or 0) or -1
+    n = max(1, min(usable_cores(), int(rows)))
+    try:
+        set_cpu_device_count(n)
+    except RuntimeError:  # already initialised: keep what is there
+        import jax
+
+        return jax.local_device_count()
+    return n
+
+
+def configure_cpu_devices(devices: int | None, rows: int) -> None:
+    """``devices`` CPU devices (``set_cpu_device_count``), or for None the ``auto_cpu_devices(rows)``
+    default; call before the first JAX operation (``RuntimeError`` as ``set_cpu_device_count``)."""
+    if devices is None:
+        auto_cpu_devices(rows)
+    else:
+        set_cpu_device_count(devices)
+
+
 def initialize_distributed(coordinator: str, num_processes: int, process_id: int) -> None:
     """``jax.distributed.initialize`` for a multi-host run (a no-op for one process)."""
     import jax
@@ -203,29 +243,6 @@ def barrier(name: str) -> None:
 # --------------------------------------------------------------------------- per-process checkpoints
 
 
-class _LocalOcp:
-    """A stand-in for the ``orbax.checkpoint`` module whose ``CheckpointManagerOptions`` carry
-    process-local ``multiprocessing_options`` (this process is the primary and only active one)."""
-
-    def __init__(self, ocp, mp_options):
-        self._ocp, self._mp = ocp, mp_options
-
-    def __getattr__(self, name):
-        return getattr(self._ocp, name)
-
-    def CheckpointManagerOptions(self, **kw):  # noqa: N802 - mirrors orbax's name
-        return self._ocp.CheckpointManagerOptions(multiprocessing_options=self._mp, **kw)
-
-    def CheckpointManager(self, directory, *, options=None, item_names=None, **kw):  # noqa: N802
-        # The items' handlers must be process-local too (orbax's defaults write on process 0 only).
-        handlers = {
-            "state": self._ocp.StandardCheckpointHandler(multiprocessing_options=self._mp),
-            "meta": self._ocp.JsonCheckpointHandler(multiprocessing_options=self._mp),
-        }
-        assert set(item_names) == set(handlers), item_names
-        return self._ocp.CheckpointManager(directory, options=options, item_handlers=handlers, **kw)
-
-
 def checkpointer(directory, *, fingerprint: str, max_to_keep: int = 2):
     """A ``shwm_jax.checkpoint.Checkpointer`` usable from every process of a multi-host run.
 
@@ -234,35 +251,14 @@ def checkpointer(directory, *, fingerprint: str, max_to_keep: int = 2):
     process 0 only anyway); every process reads.  orbax's default multi-process mode would make all
     processes meet at barriers inside ``save``, so the managers are opened with
     ``MultiprocessingOptions(primary_host=<this process>, active_processes={<this process>})`` (and
-    item handlers with the same options) by handing ``Checkpointer`` a process-local view of the
-    orbax module while it builds them.  Everything else (atomic steps, fingerprints, checksums) is
-    unchanged.  The directory must be on a filesystem that every process can read.
+    item handlers with the same options: ``Checkpointer(process_local=True)``).  Everything else
+    (atomic steps, fingerprints, checksums) is unchanged.  The directory must be on a filesystem
+    that every process can read.
     """
     import jax
 
     from shwm_jax import checkpoint as ck
 
-    if jax.process_count() == 1:
-        return ck.Checkpointer(directory, fingerprint=fingerprint, max_to_keep=max_to_keep)
-
-    pid = jax.process_index()
-    mp = ck.ocp.options.MultiprocessingOptions(
-        primary_host=pid, active_processes={pid}, barrier_sync_key_prefix=f"shwm-process-{pid}"
+    return ck.Checkpointer(
+        directory, fingerprint=fingerprint, max_to_keep=max_to_keep, process_local=jax.process_count() > 1
     )
-
-    class ProcessLocalCheckpointer(ck.Checkpointer):
-        def _local(self, build):
-            real = ck.ocp
-            ck.ocp = _LocalOcp(real, mp)
-            try:
-                return build()
-            finally:
-                ck.ocp = real
-
-        def _read_manager(self):
-            return self._local(super()._read_manager)
-
-        def _write_manager(self):
-            return self._local(super()._write_manager)
-
-    return ProcessLocalCheckpointer(directory, fingerprint=fingerprint, max_to_keep=max_to_keep)

@@ -1,8 +1,8 @@
 """One greedy episode of a trained agent, recorded step by step (for the paper's Figs. 4-7).
 
 ``record_episodes(key, agent_params, wm_params, config, num_episodes)`` plays ``num_episodes``
-independent greedy episodes (latent mean, argmax, no epsilon: the policy step of
-``evaluate.agent_act_fn``, i.e. ``ppo.agent_forward(..., greedy=True)``) for exactly
+independent greedy episodes (argmax, no epsilon, the latent of ``config.policy_latent``: the step of
+``evaluate.agent_act_fn``, i.e. ``ppo.agent_forward``) for exactly
 ``max_steps`` steps with ``env.reset`` + ``env.step_env`` (no auto-reset) and keeps, for every
 step ``t``:
 

@@ -151,6 +151,26 @@ def test_keeps_last_two_and_latest_step(tmp_path, carry):
     assert Checkpointer(d, fingerprint=FP).latest_step() == 40
 
 
+def test_process_local_managers_round_trip_and_interoperate(tmp_path, carry):
+    """``process_local`` (multi-process runs) opens the same on-disk format with process-local orbax
+    options: it writes, keeps the last two, and reads back what a plain Checkpointer wrote."""
+    d = tmp_path / "ckpt"
+    ck = Checkpointer(d, fingerprint=FP, process_local=True)
+    assert ck._mp is not None and ck._mp.active_processes == {jax.process_index()}
+    for step in (1, 2, 3):
+        ck.save(step, carry, meta={"step": step})
+    assert ck.all_steps() == [2, 3]
+    out, meta = ck.restore(carry)
+    assert_bitwise_equal(out, carry)
+    assert meta == {"step": 3}
+    ck.close()
+    out2, meta2 = Checkpointer(d, fingerprint=FP).restore(carry, step=2)
+    assert_bitwise_equal(out2, carry)
+    assert meta2 == {"step": 2}
+    with pytest.raises(CheckpointError, match="another config or code version"):
+        Checkpointer(d, fingerprint=fingerprint({"lr": 1.0}, "v"), process_local=True).restore(carry)
+
+
 def test_seed_axis_and_typed_keys(tmp_path):
     seeds = jax.random.split(jax.random.PRNGKey(3), 4)
 

@@ -31,6 +31,10 @@ CASES = [
     (["--num-processes", "2"], ["--coordinator", "allowed"]),
     (["--process-id", "3"], ["--process-id", "3", "allowed: 0..0"]),
     (["--resume", "/nonexistent/run"], ["--resume", "/nonexistent/run", "allowed"]),
+    (["--num-seeds", "abc"], ["--num-seeds", "'abc'", "allowed: an integer"]),
+    (["--devices=two"], ["--devices", "'two'", "allowed: an integer"]),
+    (["--seed"], ["--seed", "needs a value"]),
+    (["--num-seed", "3"], ["unknown option", "'--num-seed'", "--num-seeds"]),
 ]
 
 

@@ -110,6 +110,41 @@ def test_experiment_json_records_provenance_and_timing(sweep):
     assert e["trajectory"]["candidates"] == 2 and e["trajectory"]["seed"] == 0
 
 
+def test_no_map_reuses_the_shwm_nm_world_model(sweep):
+    out, _ = sweep
+    t = load(out / "experiment.json")["timing"]["variants"]
+    assert t["shwm-nm"]["pretrain_shared_with"] is None and t["shwm-nm"]["pretrain_s"] > 0
+    assert t["no-map"]["pretrain_shared_with"] == "shwm-nm" and t["no-map"]["pretrain_s"] == 0
+    a, b = (load(out / "runs" / v / "metrics.json")["per_seed"] for v in ("shwm-nm", "no-map"))
+    for ra, rb in zip(a, b, strict=True):
+        for k in ("recon_mse", "latent_mse", "reward_mse"):
+            assert ra["eval"][k] == rb["eval"][k]
+        assert ra["eval"]["u_map"] != rb["eval"]["u_map"]  # phase 3 is the variant's own (no-map: 0)
+
+
+@pytest.mark.parametrize("variant", ["no-map", "no-uncertainty-propagation", "no-bonus"])
+def test_pretrain_signature_shares_exactly_what_phases_1_2_compute(variant):
+    """Variants with the shwm-nm signature pre-train bit-identically; the others have their own."""
+    import jax
+
+    from shwm_jax import pipeline
+    from shwm_jax.config import get_preset
+
+    base = get_preset("smoke", collect_episodes=8, wm_epochs=1)
+    cfg = base.for_variant(variant)
+    assert pipeline.pretrain_signature(cfg) == pipeline.pretrain_signature(base)
+    for other in ("no-ensemble", "deterministic-latent"):
+        assert pipeline.pretrain_signature(base.for_variant(other)) != pipeline.pretrain_signature(base)
+
+    def phases12(c):
+        ks = pipeline.phase_keys(jax.random.PRNGKey(3))
+        return pipeline.phase2(ks.pretrain, pipeline.phase1(ks.collect, c), c)
+
+    got, want = jax.jit(phases12, static_argnums=())(cfg), jax.jit(phases12)(base)
+    leaves = jax.tree.leaves(jax.tree.map(lambda x, y: bool(np.array_equal(x, y)), got, want))
+    assert leaves and all(leaves)
+
+
 def test_tables_mark_rows_not_run_and_match_the_metrics(sweep):
     out, _ = sweep
     md3 = (out / "table3.md").read_text()

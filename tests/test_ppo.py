@@ -185,3 +185,36 @@ def test_variant_changes_what_it_says(variant, rollout_data):
         assert np.all(u_enc == 0) and np.all(u_dyn[~first] > 0)
     # The full agent has all components active.
     assert np.all(np.asarray(base.u_enc) > 0) and np.all(np.asarray(base.u_map) > 0)
+
+
+@pytest.mark.parametrize("mode", ["mean", "sample"])
+def test_policy_latent_is_the_same_kind_in_training_and_evaluation(mode, rollout_data):
+    """``policy_latent`` picks the z of the policy input in the rollout and in greedy evaluation."""
+    state = rollout_data[0]
+    cfg = CFG.replace(policy_latent=mode)
+    _, traj, _ = jax.jit(ppo.rollout)(state, cfg)
+    # the rollout's first observations are the fresh reset's: re-encode them to compare
+    actor = ppo.init_actor(jax.random.split(state.key, 4)[1], cfg, cfg.num_envs)
+    mean = world_model.encode(state.wm_params, actor.obs, cfg).z
+    z0 = np.asarray(traj.z[0])
+    if mode == "mean":
+        np.testing.assert_allclose(z0, np.asarray(mean), rtol=1e-5, atol=1e-6)
+    else:
+        d = CFG.det_dim
+        np.testing.assert_allclose(z0[:, :d], np.asarray(mean)[:, :d], rtol=1e-5, atol=1e-6)
+        assert np.abs(z0[:, d:] - np.asarray(mean)[:, d:]).min() > 0  # s is a sample, not mu
+    # greedy evaluation's step: the same observation under two keys gives the same z only for "mean"
+    from shwm_jax import evaluate
+
+    act = evaluate.agent_act_fn(state.agent_params, state.wm_params, cfg)
+    carry = evaluate.agent_carry_init(cfg)
+    env_state0 = jax.tree.map(lambda x: x[0], actor.env_state)
+    z_a, z_b = (act(carry, jax.random.PRNGKey(k), actor.obs[0], env_state0, True)[1][1] for k in (0, 1))
+    assert np.array_equal(np.asarray(z_a), np.asarray(z_b)) == (mode == "mean")
+    d = cfg.det_dim
+    np.testing.assert_allclose(np.asarray(z_a)[:d], np.asarray(mean)[0, :d], rtol=1e-4, atol=1e-5)
+
+
+def test_policy_latent_is_validated():
+    with pytest.raises(ValueError, match="policy_latent"):
+        CFG.replace(policy_latent="median").validate()

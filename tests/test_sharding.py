@@ -84,3 +84,28 @@ def test_padding_layout_helpers():
     assert sharding.pad_rows(x, 4)["a"].tolist() == [0, 1, 2, 2]
     arr = mesh.put(np.arange(6).reshape(3, 2))
     assert mesh.local_rows(arr).tolist() == [[0, 1], [2, 3], [4, 5]]
+
+
+@pytest.mark.parametrize("rows", [1, 5])
+def test_default_cpu_devices_is_one_per_core_at_most_rows(rows):
+    """``auto_cpu_devices`` (train.py's and experiments' default): min(usable cores, rows) devices,
+    unless JAX_NUM_CPU_DEVICES is already set."""
+    import os
+    import subprocess
+    import sys
+
+    from shwm_jax import sharding
+
+    code = (
+        "import sys; from shwm_jax import sharding; n = sharding.auto_cpu_devices(int(sys.argv[1])); "
+        "import jax; print(n, jax.local_device_count())"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_NUM_CPU_DEVICES", "XLA_FLAGS")}
+    env["JAX_PLATFORMS"] = "cpu"
+    out = subprocess.run([sys.executable, "-c", code, str(rows)], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    want = min(sharding.usable_cores(), rows)
+    assert out.stdout.split() == [str(want), str(want)]
+    env["JAX_NUM_CPU_DEVICES"] = "3"  # an explicit choice wins
+    out = subprocess.run([sys.executable, "-c", code, str(rows)], env=env, capture_output=True, text=True)
+    assert out.stdout.split() == ["3", "3"], out.stderr
