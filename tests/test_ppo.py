@@ -113,10 +113,19 @@ def test_replay_reproduces_the_rollout(rollout_data):
 def test_ppo_loss_gradients_reach_projection_and_query(rollout_data):
     state, init_map, traj, last, _ = rollout_data
     rewards = traj.reward + CFG.eta * traj.u_total
-    adv, targets = ppo.gae(rewards, traj.value, traj.final_value, last, traj.terminated, traj.truncated,
-                           CFG.discount, CFG.gae_lambda)
-    grads, _ = jax.grad(ppo.ppo_loss, has_aux=True)(state.agent_params, init_map, traj, adv, targets,
-                                                     state.updates_done, CFG)
+    adv, targets = ppo.gae(
+        rewards,
+        traj.value,
+        traj.final_value,
+        last,
+        traj.terminated,
+        traj.truncated,
+        CFG.discount,
+        CFG.gae_lambda,
+    )
+    grads, _ = jax.grad(ppo.ppo_loss, has_aux=True)(
+        state.agent_params, init_map, traj, adv, targets, state.updates_done, CFG
+    )
     for name in ("proj", "query", "policy", "value"):
         norm = float(optax.tree.norm(grads[name]))
         assert np.isfinite(norm) and norm > 0, name
@@ -135,12 +144,55 @@ def test_clipped_objective_improves_a_bandit():
     zeros = jnp.zeros((t_len, n))
     eps = jnp.full((t_len, n), 0.1)
     cells = jnp.full((t_len, n, 2), m // 2, jnp.int32)
-    logits, values, _ = ppo.replay(params, maps, ppo.Transition(
-        z, zeros, zeros, cells, jnp.ones((t_len, n), bool), actions, zeros, eps, zeros, zeros,
-        zeros > 0, zeros > 0, zeros, zeros, zeros, zeros, zeros, zeros, zeros), 0, cfg)
+    logits, values, _ = ppo.replay(
+        params,
+        maps,
+        ppo.Transition(
+            z,
+            zeros,
+            zeros,
+            cells,
+            jnp.ones((t_len, n), bool),
+            actions,
+            zeros,
+            eps,
+            zeros,
+            zeros,
+            zeros > 0,
+            zeros > 0,
+            zeros,
+            zeros,
+            zeros,
+            zeros,
+            zeros,
+            zeros,
+            zeros,
+        ),
+        0,
+        cfg,
+    )
     blp = agent.behaviour_log_prob(logits, actions, eps)
-    traj = ppo.Transition(z, zeros, zeros, cells, jnp.ones((t_len, n), bool), actions, blp, eps, values,
-                          zeros, zeros > 0, zeros > 0, zeros, zeros, zeros, zeros, zeros, zeros, zeros)
+    traj = ppo.Transition(
+        z,
+        zeros,
+        zeros,
+        cells,
+        jnp.ones((t_len, n), bool),
+        actions,
+        blp,
+        eps,
+        values,
+        zeros,
+        zeros > 0,
+        zeros > 0,
+        zeros,
+        zeros,
+        zeros,
+        zeros,
+        zeros,
+        zeros,
+        zeros,
+    )
     adv = jnp.where(actions == 2, 1.0, -1.0)
     opt = optax.adam(1e-3)
     opt_state = opt.init(params)
@@ -159,8 +211,9 @@ def test_clipped_objective_improves_a_bandit():
     assert after > before + 0.05, (before, after)
 
 
-@pytest.mark.parametrize("variant", ["no-map", "no-uncertainty-propagation", "no-ensemble", "no-bonus",
-                                     "deterministic-latent"])
+@pytest.mark.parametrize(
+    "variant", ["no-map", "no-uncertainty-propagation", "no-ensemble", "no-bonus", "deterministic-latent"]
+)
 def test_variant_changes_what_it_says(variant, rollout_data):
     base_state, _, base, _, _ = rollout_data
     cfg = CFG.for_variant(variant).validate()
