@@ -35,13 +35,16 @@ import time
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 
+from shwm_jax import sharding  # noqa: E402 (imports jax but starts no backend)
+
+
 def _cpu_devices_from_argv(argv) -> None:
     """``--devices N`` (default: one per usable core) must reach XLA before JAX starts."""
     n = argv[argv.index("--devices") + 1] if "--devices" in argv[:-1] else None
     if n is None and not os.environ.get("JAX_NUM_CPU_DEVICES"):
-        n = str(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+        n = sharding.usable_cores()
     if n is not None:
-        os.environ["JAX_NUM_CPU_DEVICES"] = n
+        sharding.set_cpu_device_count(int(n))
 
 
 _cpu_devices_from_argv(sys.argv)

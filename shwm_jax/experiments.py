@@ -58,20 +58,14 @@ from pathlib import Path
 import numpy as np
 
 from shwm_jax import report
+from shwm_jax.config import VARIANTS
 
 TABLE_VARIANTS = {
     3: ("deterministic-latent", "no-ensemble", "no-map", "shwm-nm"),
     4: ("shwm-nm", "no-map", "no-uncertainty-propagation", "no-ensemble", "no-bonus", "deterministic-latent"),
     5: ("shwm-nm",),
 }
-RUN_ORDER = (
-    "shwm-nm",
-    "no-map",
-    "no-uncertainty-propagation",
-    "no-ensemble",
-    "no-bonus",
-    "deterministic-latent",
-)
+RUN_ORDER = VARIANTS  # shwm-nm first: the variants sharing its pre-training reuse it
 PACKAGES = ("jax", "jaxlib", "flax", "optax", "distrax", "chex", "numpy", "scipy", "matplotlib", "gymnasium")
 EXTRA_CALIBRATION_KEYS = ("ece_scaled", "nll_scaled", "variance_scale")
 PRESETS = ("paper", "full", "smoke")
@@ -157,7 +151,6 @@ def build_parser() -> argparse.ArgumentParser:
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     args = build_parser().parse_args(argv)
     import envs
-    from shwm_jax.config import VARIANTS
 
     if args.env not in envs.PRESETS:
         fail(f"--env {args.env!r} is not an environment; allowed: {', '.join(envs.PRESETS)}")

@@ -501,7 +501,6 @@ class SeedRunner:
             if restored is not None:
                 raise ValueError("pass either restored or pretrained, not both")
             restored = Restored(None, "pretrain", 0, dict(pretrained))
-            self.timing.update(collect_s=0.0, pretrain_s=0.0)
         note = on_phase or (lambda _: None)
         done_cb = on_phase_end or (lambda *_: None)
         stop = should_stop or (lambda: False)
@@ -614,53 +613,47 @@ class SeedRunner:
         )
 
     # ------------------------------------------------------------------ non-finite checks
-    def _check_pretrain(self, hist, finite, ckdir, last_step):
-        found = _first_nonfinite({k: hist[k] for k in PRETRAIN_LOSS_TERMS if k in hist}, PRETRAIN_LOSS_TERMS)
+    def _raise_nonfinite(self, phase, hist, terms, at, finite, at_end, params_name, ckdir, last_step):
+        """``NonFiniteError`` for the first non-finite loss term of ``hist`` (its step t is ``at(t)``),
+        else for non-finite parameters (``finite`` False for a row) at ``at_end``; else nothing."""
+        found = _first_nonfinite(hist, terms)
         if found is not None:
             t, keys, rows = found
-            raise NonFiniteError(
-                "phase 2 (pretrain)",
-                f"epoch {t + 1} of {self.config.wm_epochs}",
-                keys,
-                self.row_labels(rows),
-                last_step,
-                ckdir,
-            )
-        if not np.all(finite):
-            rows = [int(i) for i in np.nonzero(~np.asarray(finite))[0]]
-            raise NonFiniteError(
-                "phase 2 (pretrain)",
-                f"the end of epoch {self.config.wm_epochs}",
-                ["world-model parameters"],
-                self.row_labels(rows),
-                last_step,
-                ckdir,
-            )
+            where = at(t)
+        elif not np.all(finite):
+            keys, rows, where = [params_name], [int(i) for i in np.nonzero(~np.asarray(finite))[0]], at_end
+        else:
+            return
+        raise NonFiniteError(phase, where, keys, self.row_labels(rows), last_step, ckdir)
+
+    def _check_pretrain(self, hist, finite, ckdir, last_step):
+        epochs = self.config.wm_epochs
+        self._raise_nonfinite(
+            "phase 2 (pretrain)",
+            {k: hist[k] for k in PRETRAIN_LOSS_TERMS if k in hist},
+            PRETRAIN_LOSS_TERMS,
+            lambda t: f"epoch {t + 1} of {epochs}",
+            finite,
+            f"the end of epoch {epochs}",
+            "world-model parameters",
+            ckdir,
+            last_step,
+        )
 
     def _check_chunk(self, metrics, finite, done_before, ckdir, last_step):
         total = self.config.num_updates
-        found = _first_nonfinite(metrics, POLICY_LOSS_TERMS)
-        if found is not None:
-            t, keys, rows = found
-            raise NonFiniteError(
-                "phase 3 (policy)",
-                f"update {done_before + t + 1} of {total}",
-                keys,
-                self.row_labels(rows),
-                last_step,
-                ckdir,
-            )
-        if not np.all(finite):
-            n = next(iter(metrics.values())).shape[1]
-            rows = [int(i) for i in np.nonzero(~np.asarray(finite))[0]]
-            raise NonFiniteError(
-                "phase 3 (policy)",
-                f"update {done_before + n} of {total}",
-                ["agent parameters"],
-                self.row_labels(rows),
-                last_step,
-                ckdir,
-            )
+        n = next(iter(metrics.values())).shape[1]
+        self._raise_nonfinite(
+            "phase 3 (policy)",
+            metrics,
+            POLICY_LOSS_TERMS,
+            lambda t: f"update {done_before + t + 1} of {total}",
+            finite,
+            f"update {done_before + n} of {total}",
+            "agent parameters",
+            ckdir,
+            last_step,
+        )
 
     # ------------------------------------------------------------------ accounting
     def env_steps(self) -> int:

@@ -67,7 +67,7 @@ def usable_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def auto_cpu_devices(rows: int) -> int:
+def auto_cpu_devices(rows: int) -> int | None:
     """The default device count of a run: on CPU one XLA device per usable core, at most ``rows``.
 
     XLA:CPU runs a batched matmul (the ensemble's, and every vmapped layer's) on one thread, so a
@@ -75,11 +75,14 @@ def auto_cpu_devices(rows: int) -> int:
     split between them (measured on the 2-core CI machine: 10 seeds of pre-training 1.5x faster,
     ``benchmarks/world_model_throughput.py``).  Does nothing (and returns the count in force) when
     ``JAX_NUM_CPU_DEVICES`` or ``XLA_FLAGS=--xla_force_host_platform_device_count`` is already
-    set, or when JAX's backends are already up.  Per-seed results on another device count agree
+    set (returning that ``JAX_NUM_CPU_DEVICES``, or None for ``XLA_FLAGS``), or when JAX's backends
+    are already up (returning their device count).  Per-seed results on another device count agree
     to float tolerance, not bitwise (README, "Sweeps and clusters").
     """
-    if os.environ.get("JAX_NUM_CPU_DEVICES") or "device_count" in os.environ.get("XLA_FLAGS", ""):
-        return int(os.environ.get("JAX_NUM_CPU_DEVICES") or 0) or -1
+    if os.environ.get("JAX_NUM_CPU_DEVICES"):
+        return int(os.environ["JAX_NUM_CPU_DEVICES"])
+    if "device_count" in os.environ.get("XLA_FLAGS", ""):
+        return None
     n = max(1, min(usable_cores(), int(rows)))
     try:
         set_cpu_device_count(n)

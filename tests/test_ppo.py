@@ -144,55 +144,13 @@ def test_clipped_objective_improves_a_bandit():
     zeros = jnp.zeros((t_len, n))
     eps = jnp.full((t_len, n), 0.1)
     cells = jnp.full((t_len, n, 2), m // 2, jnp.int32)
-    logits, values, _ = ppo.replay(
-        params,
-        maps,
-        ppo.Transition(
-            z,
-            zeros,
-            zeros,
-            cells,
-            jnp.ones((t_len, n), bool),
-            actions,
-            zeros,
-            eps,
-            zeros,
-            zeros,
-            zeros > 0,
-            zeros > 0,
-            zeros,
-            zeros,
-            zeros,
-            zeros,
-            zeros,
-            zeros,
-            zeros,
-        ),
-        0,
-        cfg,
-    )
+    fields = dict.fromkeys(ppo.Transition._fields, zeros)
+    fields.update(z=z, cell=cells, first=jnp.ones((t_len, n), bool), action=actions, eps=eps)
+    fields.update(terminated=zeros > 0, truncated=zeros > 0)
+    traj0 = ppo.Transition(**fields)
+    logits, values, _ = ppo.replay(params, maps, traj0, 0, cfg)
     blp = agent.behaviour_log_prob(logits, actions, eps)
-    traj = ppo.Transition(
-        z,
-        zeros,
-        zeros,
-        cells,
-        jnp.ones((t_len, n), bool),
-        actions,
-        blp,
-        eps,
-        values,
-        zeros,
-        zeros > 0,
-        zeros > 0,
-        zeros,
-        zeros,
-        zeros,
-        zeros,
-        zeros,
-        zeros,
-        zeros,
-    )
+    traj = traj0._replace(behav_logp=blp, value=values)
     adv = jnp.where(actions == 2, 1.0, -1.0)
     opt = optax.adam(1e-3)
     opt_state = opt.init(params)

@@ -11,16 +11,9 @@ import numpy as np
 import pytest
 
 from shwm_jax import report, results, stats
+from shwm_jax.config import VARIANTS
 
 SEEDS = [0, 1, 2, 3]
-VARIANTS = (
-    "shwm-nm",
-    "no-map",
-    "no-uncertainty-propagation",
-    "no-ensemble",
-    "no-bonus",
-    "deterministic-latent",
-)
 # success rate per seed of every row (the numbers the tables must reproduce)
 SUCCESS = {
     "shwm-nm": [0.60, 0.70, 0.65, 0.75],
