@@ -33,18 +33,27 @@ else the first; the report says which), Fig. 8 from seed 0's test-split calibrat
 Per seed, ``metrics.json`` also carries the scaled calibration numbers
 (``ece_scaled``, ``nll_scaled``, ``variance_scale``; ``shwm_jax.calibration``).
 
+``--append`` extends an existing ``--out``: it trains the requested variants the directory does
+not have yet (the others are kept, not rerun), refusing with exit 2 unless env, preset, seeds,
+evaluation episodes, ``--set`` overrides and every present variant's stored config equal what this
+command builds; ``experiment.json`` lists each appended command with its code version, and the
+tables, figures and report are rebuilt over all rows.  Rows trained by the first command and by
+an append are comparable because every variant is a pure function of (config, seed).
+
 A variant whose training hits a non-finite loss (``pipeline.NonFiniteError``) is recorded as
 failed and the sweep goes on.  ``experiment.json`` and the run's files are written after every
 variant, so ``python -m shwm_jax.report DIR`` can report a partial sweep.
 
-Exit status: 0 done (also with failed variants, which the report names); 2 bad argument or
-an existing non-empty ``--out`` without ``--overwrite``.
+Exit status: 0 done (also with failed variants, which the report names); 2 bad argument, an
+existing non-empty ``--out`` without ``--overwrite`` or ``--append``, or an ``--append`` that does
+not match the run it would extend.
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
+import json
 import os
 import shlex
 import shutil
@@ -130,6 +139,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", default=None, help="output directory (default: results/<preset>[-<env>])")
     p.add_argument("--overwrite", action="store_true", help="allow writing into an existing directory")
+    p.add_argument(
+        "--append",
+        action="store_true",
+        help="add the variants missing from an existing --out of the same env, preset, seeds and config "
+        "(the variants it already has are kept, not rerun); figures and report are rebuilt",
+    )
     p.add_argument("--no-figures", dest="figures", action="store_false", help="skip the figures")
     p.add_argument(
         "--trajectory-candidates",
@@ -164,6 +179,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         fail(f"--devices {args.devices} is invalid; allowed: an integer >= 1")
     if args.trajectory_candidates < 1:
         fail(f"--trajectory-candidates {args.trajectory_candidates} is invalid; allowed: an integer >= 1")
+    if args.append and args.overwrite:
+        fail("--append and --overwrite exclude each other; allowed: one of them")
     for v in args.variants or []:
         if v not in VARIANTS:
             fail(
@@ -203,6 +220,8 @@ def canonical_command(args: argparse.Namespace) -> str:
     parts += ["--out", args.out]
     if args.overwrite:
         parts.append("--overwrite")
+    if args.append:
+        parts.append("--append")
     if not args.figures:
         parts.append("--no-figures")
     if args.trajectory_candidates != 4:
@@ -465,7 +484,10 @@ def prepare_out(args: argparse.Namespace) -> Path:
         fail(f"--out {out} exists and is not a directory; allowed: a new or empty directory")
     if out.exists() and any(out.iterdir()):
         if not args.overwrite:
-            fail(f"output directory {out} exists; pass --overwrite to replace it, or choose another --out")
+            fail(
+                f"output directory {out} exists; pass --overwrite to replace it, --append to add variants "
+                "to it, or choose another --out"
+            )
         for sub in ("runs", "artifacts", "figures"):  # this module's outputs only; other files are kept
             shutil.rmtree(out / sub, ignore_errors=True)
         for name in OUTPUT_FILES:
@@ -473,6 +495,56 @@ def prepare_out(args: argparse.Namespace) -> Path:
                 p.unlink()
     out.mkdir(parents=True, exist_ok=True)
     return out
+
+
+def _jsonable_config(cfg) -> dict:
+    from shwm_jax import results
+
+    return json.loads(json.dumps(results.to_jsonable(cfg.to_dict())))
+
+
+def prepare_append(args: argparse.Namespace, seeds: Sequence[int], eval_episodes: int) -> tuple[dict, list]:
+    """Check that ``--out`` holds an experiment this command may extend; returns (its experiment.json,
+    the trained variants it already has).  Nothing is written; every mismatch exits 2 naming the field."""
+    out = Path(args.out)
+    exp_path = out / "experiment.json"
+    if not exp_path.is_file() or not (out / "runs" / "references.json").is_file():
+        fail(
+            f"--append: {out} has no experiment.json and runs/references.json; "
+            "allowed: a directory written by python -m shwm_jax.experiments"
+        )
+    try:
+        experiment = json.loads(exp_path.read_text())
+    except ValueError as e:
+        fail(f"--append: {exp_path} is not valid JSON ({e}); allowed: an intact experiment.json")
+    want = {
+        "env": args.env,
+        "preset": args.preset,
+        "seeds": list(seeds),
+        "eval_episodes": eval_episodes,
+        "overrides": list(args.overrides),
+    }
+    for k, v in want.items():
+        if experiment.get(k) != v:
+            fail(
+                f"--append: {k} {v!r} differs from {experiment.get(k)!r} recorded in {exp_path}; "
+                f"allowed: the same {k} as the run being extended"
+            )
+    present = [v for v in VARIANTS if (out / "runs" / v / "metrics.json").is_file()]
+    # A present variant's stored config must be what this code builds for it now: otherwise the rows
+    # would come from two different configurations (a changed preset or default).
+    for v, cfg in build_configs(args, present).items():
+        stored = json.loads((out / "runs" / v / "config.json").read_text())["config"]
+        now = _jsonable_config(cfg)
+        diff = sorted(k for k in set(stored) | set(now) if stored.get(k) != now.get(k))
+        if diff:
+            k = diff[0]
+            fail(
+                f"--append: variant {v}'s config field {k} is {stored.get(k)!r} in {out / 'runs' / v} but "
+                f"{now.get(k)!r} now ({len(diff)} field(s) differ: {', '.join(diff[:5])}); allowed: the "
+                "configuration the run was made with (use a new --out to start afresh)"
+            )
+    return experiment, present
 
 
 def run(args: argparse.Namespace) -> Path:
@@ -484,11 +556,13 @@ def run(args: argparse.Namespace) -> Path:
     configs = build_configs(args, variants)
     if not configs:
         fail("no variant to train; allowed: --tables and/or --variants naming at least one variant")
+    seeds = list(range(args.seed, args.seed + args.num_seeds))
+    first = next(iter(configs.values()))
+    if args.append:
+        return _run_append(args, t_start, variants, configs, seeds, first)
     out = prepare_out(args)
     (out / "runs").mkdir(exist_ok=True)
     (out / "artifacts").mkdir(exist_ok=True)
-    seeds = list(range(args.seed, args.seed + args.num_seeds))
-    first = next(iter(configs.values()))
     experiment = {
         "command": canonical_command(args),
         "preset": args.preset, "env": args.env, "seeds": seeds, "tables": args.tables, "variants": variants,
@@ -519,10 +593,59 @@ def run(args: argparse.Namespace) -> Path:
         f"{refs['oracle']['summary']['success_rate']['mean']:.3f} "
         f"({experiment['timing']['references_s']:.1f} s)"
     )
+    main_variant = "shwm-nm" if "shwm-nm" in configs else variants[0]
+    _train_variants(args, out, experiment, configs, seeds, refs, main_variant, save_experiment)
+    return _finish(args, out, experiment, variants, main_variant, save_experiment)
 
+
+def _run_append(args, t_start, variants, configs, seeds, first) -> Path:
+    """``--append``: train the requested variants that ``--out`` lacks, keep the rest, rebuild the report."""
+    from shwm_jax import results
+
+    out = Path(args.out)
+    experiment, present = prepare_append(args, seeds, first.eval_episodes)
+    todo = {v: c for v, c in configs.items() if v not in present}
+    for v in configs:
+        if v in present:
+            log(f"{v}: already in {out} (kept; delete {out / 'runs' / v} to train it again)")
+    refs = json.loads((out / "runs" / "references.json").read_text())
+    previous_total = float(experiment["timing"].get("total_s") or 0.0)
+    record = {
+        "command": canonical_command(args),
+        "variants": list(todo),
+        "code_version": _code_version(),
+        "git_commit": git_commit(),
+        "versions": versions(),
+        "started": _now(),
+        "finished": None,
+        "loadavg_start": _loadavg(),
+    }
+    experiment.setdefault("appended", []).append(record)
+    experiment["tables"] = sorted(set(experiment.get("tables") or []) | set(args.tables))
+    trained = set(experiment.get("variants") or []) | set(present) | set(configs)
+    experiment["variants"] = [v for v in RUN_ORDER if v in trained]
+    experiment["failed"] = {k: e for k, e in (experiment.get("failed") or {}).items() if k not in todo}
+    was_finished, experiment["finished"] = experiment.get("finished"), None
+
+    def save_experiment():
+        experiment["timing"]["total_s"] = previous_total + time.perf_counter() - t_start
+        results.write_json(out / "experiment.json", experiment)
+
+    save_experiment()
+    log(f"{args.env}, preset {args.preset}: appending {', '.join(todo) or 'nothing'} to {out}")
+    main_variant = "shwm-nm" if "shwm-nm" in experiment["variants"] else experiment["variants"][0]
+    _train_variants(args, out, experiment, todo, seeds, refs, main_variant, save_experiment)
+    record["finished"] = _now()
+    if not todo:
+        experiment["finished"] = was_finished
+    return _finish(args, out, experiment, experiment["variants"], main_variant, save_experiment)
+
+
+def _train_variants(args, out, experiment, configs, seeds, refs, main_variant, save_experiment) -> None:
+    """Train each variant of ``configs`` in turn and write its run directory (see ``run``)."""
+    from shwm_jax import results
     from shwm_jax.pipeline import NonFiniteError, pretrain_signature
 
-    main_variant = "shwm-nm" if "shwm-nm" in configs else variants[0]
     world_models = {}  # pretrain_signature -> (variant, phase-2 results): shared by the variants
     for k, (v, cfg) in enumerate(configs.items()):
         label = f"{v} ({k + 1}/{len(configs)})"
@@ -583,12 +706,14 @@ def run(args: argparse.Namespace) -> Path:
         )
         save_experiment()
 
+
+def _finish(args, out, experiment, variants, main_variant, save_experiment) -> Path:
     if args.figures:
         t0 = time.perf_counter()
         trained = [v for v in variants if v not in experiment["failed"]]
         experiment["figure_errors"] = make_figures(out, trained, main_variant)
         experiment["timing"]["figures_s"] = time.perf_counter() - t0
-    experiment["finished"] = _now()
+    experiment["finished"] = experiment.get("finished") or _now()
     experiment["timing"]["loadavg_end"] = _loadavg()
     save_experiment()
     path = report.write_report(out)

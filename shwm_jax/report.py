@@ -670,7 +670,8 @@ def _timing_section(run: dict) -> str:
     total = t.get("total_s")
     if total is not None:
         lines.append(
-            f"Total wall-clock of the command: **{total:.1f} s ({total / 60:.1f} min)** on {_device_text(e)}."
+            f"Total wall-clock of the command{'s (first run and appends)' if e.get('appended') else ''}: "
+            f"**{total:.1f} s ({total / 60:.1f} min)** on {_device_text(e)}."
         )
     la0, la1 = t.get("loadavg_start"), t.get("loadavg_end")
     if la0 or la1:
@@ -819,6 +820,12 @@ def build_report(run_dir) -> str:
         f"finished {e.get('finished') or 'never (see below)'}. Rebuild this report from the JSON files with "
         f"`python -m shwm_jax.report {run_dir}`."
     )
+    appended = e.get("appended") or []
+    if appended:
+        sections.append(
+            "Extended with `--append` (same env, preset, seeds and configuration; the variants already "
+            "present were kept):\n\n" + "\n".join(_append_line(a) for a in appended)
+        )
     failed = e.get("failed") or {}
     if failed:
         sections.append("**Failed variants:** " + "; ".join(f"`{k}`: {v}" for k, v in failed.items()))
@@ -853,6 +860,15 @@ def build_report(run_dir) -> str:
     sections.append("## Configuration\n\n" + _config_section(run))
     sections.append("## Versions\n\n" + _versions_section(run))
     return "\n\n".join(sections) + "\n"
+
+
+def _append_line(a: dict) -> str:
+    trained = ", ".join(f"`{v}`" for v in a.get("variants") or []) or "nothing"
+    return (
+        f"* `{a.get('command', '?')}`: trained {trained}; started {a.get('started', '?')}, finished "
+        f"{a.get('finished') or 'never'}; code {a.get('code_version') or '?'} "
+        f"(git {(a.get('git_commit') or '?')[:12]})"
+    )
 
 
 def _seed_text(seeds: Sequence[int]) -> str:

@@ -245,3 +245,103 @@ def test_existing_output_directory_needs_overwrite(tmp_path, capsys):
     assert e.value.code == 2 and "--overwrite" in capsys.readouterr().err
     args.overwrite = True
     assert experiments.prepare_out(args) == tmp_path and (tmp_path / "keep.txt").exists()
+
+
+def _run_experiments(*argv, timeout=1200):
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    return subprocess.run(
+        [sys.executable, "-m", "shwm_jax.experiments", *argv],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def _with_variants(*variants):
+    i = ARGS.index("--variants")
+    return (*ARGS[:i], "--variants", *variants, *ARGS[i + 3 :])
+
+
+def test_append_adds_a_variant_and_keeps_the_others(sweep, tmp_path):
+    import shutil
+
+    src, _ = sweep
+    out = tmp_path / "appended"
+    shutil.copytree(src, out)
+    before = (out / "runs" / "shwm-nm" / "metrics.json").read_bytes()
+    proc = _run_experiments(*_with_variants("shwm-nm", "no-bonus"), "--out", str(out), "--append")
+    assert proc.returncode == 0, proc.stderr
+    assert "shwm-nm: already in" in proc.stderr
+    # the kept variant is untouched; the new one has a full run directory
+    assert (out / "runs" / "shwm-nm" / "metrics.json").read_bytes() == before
+    new = load(out / "runs" / "no-bonus" / "metrics.json")
+    results.validate_metrics(new)
+    # no-bonus shares shwm-nm's phases 1-2 (same pretrain signature): re-derived in another process,
+    # the world-model metrics are equal, so rows of the first run and of the append are comparable
+    old = load(out / "runs" / "shwm-nm" / "metrics.json")
+    for a, b in zip(old["per_seed"], new["per_seed"], strict=True):
+        assert a["eval"]["recon_mse"] == pytest.approx(b["eval"]["recon_mse"], rel=1e-6)
+        assert a["eval"]["latent_mse"] == pytest.approx(b["eval"]["latent_mse"], rel=1e-6)
+    exp = load(out / "experiment.json")
+    assert exp["variants"] == ["shwm-nm", "no-map", "no-bonus"]
+    assert [a["variants"] for a in exp["appended"]] == [["no-bonus"]]
+    assert exp["appended"][0]["finished"] and exp["finished"]
+    assert set(exp["timing"]["variants"]) == {"shwm-nm", "no-map", "no-bonus"}
+    table4 = (out / "table4.md").read_text()
+    row = next(line for line in table4.splitlines() if line.startswith("| w/o Uncertainty Bonus |"))
+    assert "not run" not in row and row.split("|")[2].strip() == "4"
+    rep = (out / "report.md").read_text()
+    assert "--append" in rep and "trained `no-bonus`" in rep
+
+
+@pytest.mark.parametrize(
+    "change, msg",
+    [
+        (("--num-seeds", "3"), "--append: seeds"),
+        (("--set", "eta=0.5"), "--append: overrides"),
+        (("--env", "GridNav-PO-8x8"), "--append: env"),
+    ],
+)
+def test_append_refuses_a_different_run_and_writes_nothing(sweep, tmp_path, change, msg):
+    import shutil
+
+    src, _ = sweep
+    out = tmp_path / "appended"
+    shutil.copytree(src, out)
+    snapshot = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    argv = list(_with_variants("no-bonus"))
+    k = argv.index(change[0]) if change[0] in argv else None
+    if k is None:
+        argv += list(change)
+    else:
+        argv[k + 1] = change[1]
+    proc = _run_experiments(*argv, "--out", str(out), "--append", timeout=300)
+    assert proc.returncode == 2 and msg in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == snapshot
+
+
+def test_append_refuses_a_changed_config(sweep, tmp_path, capsys):
+    import shutil
+
+    src, _ = sweep
+    out = tmp_path / "appended"
+    shutil.copytree(src, out)
+    path = out / "runs" / "no-map" / "config.json"
+    stored = load(path)
+    stored["config"]["policy_lr"] = 123.0
+    path.write_text(json.dumps(stored))
+    args = experiments.parse_args([*_with_variants("no-bonus"), "--out", str(out), "--append"])
+    with pytest.raises(SystemExit) as e:
+        experiments.run(args)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "no-map's config field policy_lr is 123.0" in err
+    assert not (out / "runs" / "no-bonus").exists()
+
+
+def test_append_and_overwrite_exclude_each_other(capsys):
+    with pytest.raises(SystemExit) as e:
+        experiments.parse_args(["--append", "--overwrite"])
+    assert e.value.code == 2 and "exclude each other" in capsys.readouterr().err
