@@ -357,18 +357,13 @@ def update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
     (params, opt_state), aux = jax.lax.scan(
         epoch, (state.agent_params, state.opt_state), jax.random.split(k_ep, config.ppo_epochs)
     )
-    done = traj.terminated | traj.truncated
-    n_done = jnp.maximum(done.sum(), 1)
     u_raw_hi = traj.u_total >= 1.0
     u_raw_lo = traj.u_total <= 0.0
     metrics = {k: v.mean() for k, v in aux.items()}
+    metrics.update(episode_stats(traj))
     metrics.update(
         {
             "reward": traj.reward.mean(),
-            "episodes": done.sum(),
-            "episode_return": jnp.where(done, traj.episode_return, 0).sum() / n_done,
-            "success_rate": traj.terminated.sum() / n_done,
-            "episode_length": jnp.where(done, traj.episode_length, 0).sum() / n_done,
             "u_enc": traj.u_enc.mean(),
             "u_dyn": traj.u_dyn.mean(),
             "u_map": traj.u_map.mean(),
@@ -383,6 +378,33 @@ def update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
         agent_params=params, opt_state=opt_state, key=key, updates_done=state.updates_done + 1
     )
     return state, metrics
+
+
+def episode_stats(traj: Transition) -> dict:
+    """Training-episode statistics of one segment ([T, num_envs] arrays of ``traj``).
+
+    * ``success_rate``: the fraction of the ``num_envs`` episodes the segment starts fresh whose
+      first end inside the segment is reaching the goal.  With ``rollout_steps >= max_steps`` every
+      such episode ends inside the segment, so this is the behaviour policy's success rate
+      (epsilon-mixture actions); with shorter segments (``GridNav-Rooms-13x13``: 100-step episodes,
+      50-step segments at the ``full`` preset) it is the success rate *within rollout_steps steps*.
+    * ``completed_success_rate``: terminations / completed episodes of the segment.  Biased upward
+      when segments are shorter than episodes (an episode cut by the segment's end is not counted,
+      and short successful ones are), so it is kept only beside ``success_rate``.
+    * ``episode_return``, ``episode_length``: means over the episodes completed inside the segment.
+    * ``episodes``: how many completed; ``episodes_cut``: how many were still running at the end.
+    """
+    done = traj.terminated | traj.truncated
+    n_done = jnp.maximum(done.sum(), 1)
+    first_end = done & (jnp.cumsum(done, axis=0) == 1)
+    return {
+        "episodes": done.sum(),
+        "episodes_cut": (~done[-1]).sum(),
+        "success_rate": (traj.terminated & first_end).sum(axis=0).mean(),
+        "completed_success_rate": traj.terminated.sum() / n_done,
+        "episode_return": jnp.where(done, traj.episode_return, 0).sum() / n_done,
+        "episode_length": jnp.where(done, traj.episode_length, 0).sum() / n_done,
+    }
 
 
 def run_updates(state: PPOState, config: Config, num_updates: int) -> tuple[PPOState, dict]:

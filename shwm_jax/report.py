@@ -135,7 +135,12 @@ FIGURES: tuple[tuple[str, str, str], ...] = (
     ("fig3_learning_curves.png", "Fig. 3",
      "Training episode return per PPO update for every trained variant (mean over seeds, 95% t-band), and "
      "the exploration rate ε of `shwm-nm` (Eq. 25)."),
-    ("fig3_success.png", "Fig. 3 (success)", "The same learning curves for the training success rate."),
+    ("fig3_success.png", "Fig. 3 (success)",
+     "The same learning curves for the training success rate: the fraction of the episodes each "
+     "rollout segment starts that reach the goal inside it (`ppo.episode_stats`; with segments "
+     "shorter than the step limit, success within the segment's steps). Runs made before this "
+     "definition plot the success among the segment's completed episodes, which such segments bias "
+     "upward."),
     ("fig4_uncertainty_heatmap.png", "Fig. 4",
      "Map uncertainty U_map after one greedy episode of seed 0's trained `shwm-nm` agent, cropped to the "
      "grid "

@@ -229,3 +229,31 @@ def test_policy_latent_is_the_same_kind_in_training_and_evaluation(mode, rollout
 def test_policy_latent_is_validated():
     with pytest.raises(ValueError, match="policy_latent"):
         CFG.replace(policy_latent="median").validate()
+
+
+def test_episode_stats_count_each_segments_first_episode():
+    from collections import namedtuple
+
+    Segment = namedtuple("Segment", "terminated truncated episode_return episode_length")
+    t, n = 6, 4
+    term = np.zeros((t, n), bool)
+    trunc = np.zeros((t, n), bool)
+    ret = np.zeros((t, n), np.float32)
+    length = np.zeros((t, n), np.float32)
+    term[1, 0], ret[1, 0], length[1, 0] = True, 10.0, 2  # success, then a new episode cut by the end
+    trunc[2, 1], ret[2, 1], length[2, 1] = True, -0.03, 3  # first episode times out ...
+    term[4, 1], ret[4, 1], length[4, 1] = True, 9.0, 2  # ... the second succeeds: not the first
+    # env 2 never finishes (cut); env 3 succeeds on the segment's last step
+    term[5, 3], ret[5, 3], length[5, 3] = True, 8.0, 6
+    traj = Segment(
+        terminated=jnp.asarray(term),
+        truncated=jnp.asarray(trunc),
+        episode_return=jnp.asarray(ret),
+        episode_length=jnp.asarray(length),
+    )
+    s = jax.jit(ppo.episode_stats)(traj)
+    assert float(s["success_rate"]) == pytest.approx(2 / 4)
+    assert float(s["completed_success_rate"]) == pytest.approx(3 / 4)
+    assert int(s["episodes"]) == 4 and int(s["episodes_cut"]) == 3
+    assert float(s["episode_return"]) == pytest.approx((10 - 0.03 + 9 + 8) / 4, rel=1e-6)
+    assert float(s["episode_length"]) == pytest.approx(13 / 4)
