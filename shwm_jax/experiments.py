@@ -559,7 +559,7 @@ def run(args: argparse.Namespace) -> Path:
     seeds = list(range(args.seed, args.seed + args.num_seeds))
     first = next(iter(configs.values()))
     if args.append:
-        return _run_append(args, t_start, variants, configs, seeds, first)
+        return _run_append(args, t_start, configs, seeds, first)
     out = prepare_out(args)
     (out / "runs").mkdir(exist_ok=True)
     (out / "artifacts").mkdir(exist_ok=True)
@@ -598,7 +598,7 @@ def run(args: argparse.Namespace) -> Path:
     return _finish(args, out, experiment, variants, main_variant, save_experiment)
 
 
-def _run_append(args, t_start, variants, configs, seeds, first) -> Path:
+def _run_append(args, t_start, configs, seeds, first) -> Path:
     """``--append``: train the requested variants that ``--out`` lacks, keep the rest, rebuild the report."""
     from shwm_jax import results
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import shlex
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -38,18 +39,22 @@ ARGS = (
 FIGURES = [name for name, _, _ in report.FIGURES]
 
 
-@pytest.fixture(scope="module")
-def sweep(tmp_path_factory):
-    out = tmp_path_factory.mktemp("experiments") / "smoke"
+def _run_experiments(*argv, timeout=1200):
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.run(
-        [sys.executable, "-m", "shwm_jax.experiments", *ARGS, "--out", str(out)],
+    return subprocess.run(
+        [sys.executable, "-m", "shwm_jax.experiments", *argv],
         cwd=ROOT,
         env=env,
         capture_output=True,
         text=True,
-        timeout=1200,
+        timeout=timeout,
     )
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("experiments") / "smoke"
+    proc = _run_experiments(*ARGS, "--out", str(out))
     assert proc.returncode == 0, f"experiments failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}"
     return out, proc
 
@@ -247,26 +252,12 @@ def test_existing_output_directory_needs_overwrite(tmp_path, capsys):
     assert experiments.prepare_out(args) == tmp_path and (tmp_path / "keep.txt").exists()
 
 
-def _run_experiments(*argv, timeout=1200):
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
-    return subprocess.run(
-        [sys.executable, "-m", "shwm_jax.experiments", *argv],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
-
-
 def _with_variants(*variants):
     i = ARGS.index("--variants")
     return (*ARGS[:i], "--variants", *variants, *ARGS[i + 3 :])
 
 
 def test_append_adds_a_variant_and_keeps_the_others(sweep, tmp_path):
-    import shutil
-
     src, _ = sweep
     out = tmp_path / "appended"
     shutil.copytree(src, out)
@@ -305,18 +296,15 @@ def test_append_adds_a_variant_and_keeps_the_others(sweep, tmp_path):
     ],
 )
 def test_append_refuses_a_different_run_and_writes_nothing(sweep, tmp_path, change, msg):
-    import shutil
-
     src, _ = sweep
     out = tmp_path / "appended"
     shutil.copytree(src, out)
     snapshot = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
     argv = list(_with_variants("no-bonus"))
-    k = argv.index(change[0]) if change[0] in argv else None
-    if k is None:
-        argv += list(change)
+    if change[0] in argv:
+        argv[argv.index(change[0]) + 1] = change[1]
     else:
-        argv[k + 1] = change[1]
+        argv += list(change)
     proc = _run_experiments(*argv, "--out", str(out), "--append", timeout=300)
     assert proc.returncode == 2 and msg in proc.stderr, proc.stderr
     assert "Traceback" not in proc.stderr
@@ -324,8 +312,6 @@ def test_append_refuses_a_different_run_and_writes_nothing(sweep, tmp_path, chan
 
 
 def test_append_refuses_a_changed_config(sweep, tmp_path, capsys):
-    import shutil
-
     src, _ = sweep
     out = tmp_path / "appended"
     shutil.copytree(src, out)
