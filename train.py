@@ -1,6 +1,7 @@
 """Train SHWM-NM: the whole of Algorithm 1 for several seeds (and sweep points), sharded over devices.
 
-    python train.py                                  # paper preset, shwm-nm, 5 seeds, paper env
+    python train.py                                  # full preset, shwm-nm, 5 seeds, paper env (~4-5 min)
+    python train.py --preset paper                   # Algorithm 1 at the paper's own budget
     python train.py --preset smoke --num-seeds 2 --out runs/smoke
     python train.py --preset full --variant no-map --env GridNav-PO-8x8 --num-seeds 10
     python train.py --preset smoke --num-seeds 4 --devices 2           # seeds sharded over 2 devices
@@ -12,11 +13,20 @@ Prints a progress bar per phase (``--quiet``: one log line per phase/chunk inste
 results table (mean ± std [95% CI] across seeds, with the ``random`` and ``oracle`` reference
 policies beside it), and writes the run directory of DESIGN §5: ``config.json`` (written first;
 it holds the command's arguments, which ``--resume`` reuses), ``metrics.json``, ``history.csv``
-and ``checkpoints/`` (orbax; the last 2 kept).  A sweep writes ``points/<NNN-key=value...>/``
-with one ``metrics.json``/``history.csv``/``config.json`` per point, plus ``sweep.json`` and
-``summary.md`` (the summary table).  An existing run directory is never overwritten unless
-``--overwrite`` is given (without ``--out`` a fresh ``runs/<preset>-<variant>-<env>[-k]`` name
-is chosen).
+``checkpoints/`` (orbax; the last 2 kept) and ``agent/``: the final trained parameters of every
+seed (agent networks and world model, ``shwm_jax.saved_agent``), which ``shwm_jax.load_run`` /
+``shwm_jax.load_policy`` load and ``python -m shwm_jax.evaluate RUN_DIR`` re-evaluates and replays
+(the run ends by printing those commands).  A sweep writes ``points/<NNN-key=value...>/`` with one
+``metrics.json``/``history.csv``/``config.json``/``agent/`` per point, plus ``sweep.json`` and
+``summary.md`` (the summary table).
+
+Presets: ``full`` (the default) trains an agent that solves the paper's env (0.999 greedy success
+over 10 seeds, README); ``paper`` is Algorithm 1 at the paper's own budget (100 PPO updates of
+one env, one episode each), whose greedy policy is still near uniform and scores below the random
+policy (README, "Algorithm 1 at the paper's own budget"); ``smoke`` is for tests.
+
+An existing run directory is never overwritten unless ``--overwrite`` is given (without ``--out``
+a fresh ``runs/<preset>-<variant>-<env>[-k]`` name is chosen).
 
 Exit status: 0 done; 2 bad command-line/config value or unusable checkpoint (one line on stderr,
 nothing written); 3 non-finite loss or parameters (the message names phase, update and loss
@@ -51,8 +61,8 @@ PRESETS = ("paper", "full", "smoke")  # = shwm_jax.config.PRESETS (importing it 
 
 @dataclasses.dataclass
 class Args:
-    preset: str = "paper"
-    """Budget preset: paper | full | smoke (see shwm_jax/config.py)."""
+    preset: str = "full"
+    """Budget preset: full (an agent that works) | paper (Algorithm 1's own budget) | smoke (tests)."""
     variant: str = "shwm-nm"
     """shwm-nm | no-map | no-uncertainty-propagation | no-ensemble | no-bonus | deterministic-latent."""
     env: str = "GridNav-Paper-8x8"
@@ -486,6 +496,8 @@ def execute(plan: Plan) -> dict:
                 prog.close()
                 if ckpts[g] is not None:
                     ckpts[g].close()
+            if pid == 0:
+                save_agents(plan, group, runner)
             for k in timing:
                 timing[k] += runner.timing[k]
             group_info.append(
@@ -544,6 +556,71 @@ def execute(plan: Plan) -> dict:
     return write_results(plan, all_rows, timing, shards, results)
 
 
+def agent_dir(plan: Plan, point: int) -> Path:
+    """Where the saved agent of a point goes: ``<run>/agent``, or ``<run>/points/<p>/agent`` in a sweep."""
+    from shwm_jax.saved_agent import AGENT_DIR
+
+    base = plan.out / "points" / plan.points[point].dirname if plan.is_sweep else plan.out
+    return base / AGENT_DIR
+
+
+def save_agents(plan: Plan, group: list[int], runner) -> None:
+    """Write the final parameters of every seed of every point of ``group`` (``shwm_jax.saved_agent``)."""
+    import jax
+
+    from shwm_jax import saved_agent
+    from shwm_jax.checkpoint import CheckpointError
+
+    n = len(plan.seeds)
+    for p_local, p in enumerate(group):  # runner rows are point-major: (p_local, seed) at p_local * n + k
+        rows = jax.tree.map(lambda x, a=p_local * n: x[a : a + n], runner.final_params)
+        try:
+            saved_agent.save_agent(
+                agent_dir(plan, p),
+                plan.configs[p],
+                plan.seeds,
+                rows["agent_params"],
+                rows["wm_params"],
+                meta={"point": plan.points[p].assign},
+            )
+        except (CheckpointError, OSError) as e:
+            fail(f"saving the trained agent to {agent_dir(plan, p)} failed: {e}", 1)
+
+
+def next_commands(run: Path, cfg) -> str:
+    """What to do with the saved agent next, with the run directory filled in."""
+    import shlex
+
+    q = shlex.quote(str(run))
+    other = "GridNav-PO-8x8" if cfg.env_id == "GridNav-Paper-8x8" else "GridNav-Paper-8x8"
+    cmds = [(f"python -m shwm_jax.evaluate {q}", "re-evaluate the saved agent (table + JSON)")]
+    if envs_obs_shape(other) == envs_obs_shape(cfg.env_id):
+        cmds.append((f"python -m shwm_jax.evaluate {q} --env {other}", "evaluate it on another env preset"))
+    gif = shlex.quote(str(run / "replay.gif"))
+    cmds.append((f"python -m shwm_jax.evaluate {q} --replay {gif} --episodes 2", "watch two episodes"))
+    width = max(len(c) for c, _ in cmds)
+    lines = [
+        f"next (the trained agent of every seed is saved in {run / 'agent'}; "
+        f"in Python: shwm_jax.load_policy({str(run)!r}, seed=0)):"
+    ]
+    lines += [f"  {c:<{width}}  # {why}" for c, why in cmds]
+    return "\n".join(lines)
+
+
+def envs_obs_shape(env_id: str) -> tuple:
+    import envs
+
+    return tuple(envs.PRESETS[env_id].obs_shape)
+
+
+PAPER_PRESET_NOTE = (
+    "note: preset paper reproduces Algorithm 1 at the paper's own budget (100 PPO updates of one env, one "
+    "episode each).  At that budget the policy is still close to uniform, so its greedy argmax mostly "
+    "repeats one action and scores below the random policy (README, 'Algorithm 1 at the paper's own "
+    "budget'); the default --preset full trains an agent that solves this env."
+)
+
+
 def scalar_columns(hist: dict) -> dict:
     """History arrays [seeds, steps, ...] -> one [seeds, steps] column per element (``key_0``, ...)."""
     out = {}
@@ -564,10 +641,20 @@ def row_results(plan: Plan, group: list[int], runner, tout, calibration, results
     for i, r in enumerate(runner.local_real):
         p_local, seed = runner.rows[r]
         ev = results.per_seed_eval(i, tout.eval, tout.wm_metrics, calib)
+        ev_sampled = results.per_seed_sampled_eval(i, tout.eval_sampled)
         wm_h = scalar_columns({k: v[i : i + 1] for k, v in tout.wm_history.items()})
         ppo_h = scalar_columns({k: v[i : i + 1] for k, v in tout.ppo_history.items()})
         hist_rows, cols = results.history_rows([seed], wm_h, ppo_h)
-        out.append({"point": group[p_local], "seed": seed, "eval": ev, "history": hist_rows, "columns": cols})
+        out.append(
+            {
+                "point": group[p_local],
+                "seed": seed,
+                "eval": ev,
+                "eval_sampled": ev_sampled,
+                "history": hist_rows,
+                "columns": cols,
+            }
+        )
     return out
 
 
@@ -594,7 +681,7 @@ def write_results(plan: Plan, rows: list[dict], timing: dict, shards: list[dict]
         cfg = plan.configs[p.index]
         mine = sorted((r for r in rows if r["point"] == p.index), key=lambda r: r["seed"])
         seeds = [r["seed"] for r in mine]
-        per_seed = [{"seed": r["seed"], "eval": r["eval"]} for r in mine]
+        per_seed = [{"seed": r["seed"], "eval": r["eval"], "eval_sampled": r["eval_sampled"]} for r in mine]
         refs = {}
         for name in ("random", "oracle"):
             ref_rows = [{"seed": r["seed"], "eval": r["references"][name]} for r in mine]
@@ -623,7 +710,8 @@ def write_results(plan: Plan, rows: list[dict], timing: dict, shards: list[dict]
         cfg = plan.configs[0]
         table = results.results_table(
             {
-                f"{cfg.variant}": metrics["summary"],
+                f"{cfg.variant} (greedy)": metrics["summary"],
+                f"{cfg.variant} (sampled)": metrics["summary_sampled"],
                 "random": metrics["references"]["random"]["summary"],
                 "oracle": metrics["references"]["oracle"]["summary"],
             }
@@ -631,17 +719,24 @@ def write_results(plan: Plan, rows: list[dict], timing: dict, shards: list[dict]
         print(
             f"\n{cfg.env_id}, preset {cfg.preset}, {len(plan.seeds)} seeds "
             f"({plan.seeds[0]}..{plan.seeds[-1]}); "
-            f"mean ± std [95% bootstrap CI] across seeds, {cfg.eval_episodes} greedy episodes per seed\n"
+            f"mean ± std [95% bootstrap CI] across seeds, {cfg.eval_episodes} episodes per seed and row\n"
+            f"{SAMPLED_LEGEND}\n"
         )
         print(table)
         wm_keys = ("latent_mse", "recon_mse", "reward_mse", "u_enc", "u_dyn", "u_map", "u_total")
-        print("\nworld model (test split) and uncertainty:\n")
+        print("\nworld model (test split) and uncertainty (along the greedy episodes):\n")
         print(results.results_table({cfg.variant: metrics["summary"]}, wm_keys))
         print_timing(metrics["timing"])
+        if cfg.preset == "paper":
+            print(f"\n{PAPER_PRESET_NOTE}")
         print(f"run directory: {out}")
+        print(f"\n{next_commands(out, cfg)}")
         return metrics
 
-    rows_tbl = {p.label: per_point[p.index]["summary"] for p in plan.points}
+    rows_tbl = {}
+    for p in plan.points:
+        rows_tbl[p.label] = per_point[p.index]["summary"]
+        rows_tbl[f"{p.label} (sampled)"] = per_point[p.index]["summary_sampled"]
     cfg0 = plan.configs[0]
     ref = per_point[0]["references"]
     rows_tbl["random"] = ref["random"]["summary"]
@@ -656,6 +751,7 @@ def write_results(plan: Plan, rows: list[dict], timing: dict, shards: list[dict]
                 "assign": p.assign,
                 "dir": f"points/{p.dirname}",
                 "summary": per_point[p.index]["summary"],
+                "summary_sampled": per_point[p.index]["summary_sampled"],
             }
             for p in plan.points
         ],
@@ -666,14 +762,25 @@ def write_results(plan: Plan, rows: list[dict], timing: dict, shards: list[dict]
     results.write_json(out / "sweep.json", summary)
     head = (
         f"{cfg0.env_id}, preset {cfg0.preset}, {len(plan.points)} sweep points x {len(plan.seeds)} seeds, "
-        f"{len(groups)} compiled group(s); mean ± std [95% bootstrap CI] across seeds"
+        f"{len(groups)} compiled group(s); mean ± std [95% bootstrap CI] across seeds\n"
+        "rows <point> = greedy (argmax of π, no ε; metrics.json `eval`), <point> (sampled) = "
+        "actions drawn from π (no ε; `eval_sampled`); random and oracle are the reference policies"
     )
     results.atomic_write_text(out / "summary.md", f"{head}\n\n{table}\n")
     print(f"\n{head}\n")
     print(table)
     print_timing(timing)
-    print(f"run directory: {out} (per point: {out / 'points'})")
+    if cfg0.preset == "paper":
+        print(f"\n{PAPER_PRESET_NOTE}")
+    print(f"run directory: {out} (per point: {out / 'points'}, each with its own agent/)")
+    print(f"\n{next_commands(out / 'points' / plan.points[0].dirname, cfg0)}")
     return summary
+
+
+SAMPLED_LEGEND = (
+    "(greedy) = argmax of π, no ε (metrics.json `eval`); (sampled) = actions drawn from π, "
+    "no ε (`eval_sampled`); random and oracle are the reference policies"
+)
 
 
 def print_timing(t: dict) -> None:

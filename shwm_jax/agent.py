@@ -96,6 +96,7 @@ class MapStepOut(NamedTuple):
     u_total: jax.Array
     eps: jax.Array
     map_norm: jax.Array  # mean feature norm of the map after the write
+    u_total_raw: jax.Array  # Eq. 15 before the clip to [0, 1]
 
 
 def write_uncertainty(u_enc, u_dyn, u_total, config: Config):
@@ -115,6 +116,23 @@ def epsilon(u_total, updates_done, config: Config):
     return uncertainty.exploration_epsilon(u_total, updates_done, config)
 
 
+def _read(params, nets, map_state, z, config: Config):
+    """Step 3 (Eq. 19-22): (c, U_map); zeros without the map."""
+    if not config.use_map:
+        return jnp.zeros((config.feature_dim,), z.dtype), jnp.zeros((), z.dtype)
+    q = nets.query.apply({"params": params["query"]}, z)
+    gamma = config.map_gamma if config.propagate_uncertainty else 0.0
+    context, u_map, _ = neural_map.read(map_state, q, gamma, config.map_read)
+    return context, u_map
+
+
+def map_value(params, nets, map_state, post, config: Config):
+    """V of the observation ``post`` (a ``PostStep`` of one agent) read from ``map_state``, no write."""
+    context, u_map = _read(params, nets, map_state, post.z, config)
+    u_tot = uncertainty.u_total(post.u_enc, post.u_dyn, u_map, config)
+    return _heads(params, nets, post.z, context, u_tot, config)[1]
+
+
 def map_step(
     params: dict,
     nets: AgentNets,
@@ -127,27 +145,19 @@ def map_step(
     config: Config,
 ) -> tuple[neural_map.MapState, MapStepOut]:
     """Steps 3-6 for one agent: read, U_total, write, policy/value heads."""
-    if config.use_map:
-        q = nets.query.apply({"params": params["query"]}, z)
-        gamma = config.map_gamma if config.propagate_uncertainty else 0.0
-        context, u_map, _ = neural_map.read(map_state, q, gamma)
-    else:
-        context = jnp.zeros((config.feature_dim,), z.dtype)
-        u_map = jnp.zeros((), z.dtype)
-    u_tot = uncertainty.u_total(u_enc, u_dyn, u_map, config)
+    context, u_map = _read(params, nets, map_state, z, config)
+    u_raw = uncertainty.u_total_raw(u_enc, u_dyn, u_map, config)
+    u_tot = jnp.clip(u_raw, 0.0, 1.0)
     if config.use_map:
         value_feature = nets.proj.apply({"params": params["proj"]}, z)
         u_write = write_uncertainty(u_enc, u_dyn, u_tot, config)
         map_state = neural_map.write(
             map_state, cell, value_feature, u_write, config.map_alpha, config.map_beta
         )
-    u_in = u_tot if config.propagate_uncertainty else jnp.zeros_like(u_tot)
-    x = jnp.concatenate([z, context, u_in[None]])
-    logits = nets.policy.apply({"params": params["policy"]}, x)
-    value = nets.value.apply({"params": params["value"]}, x)
+    logits, value = _heads(params, nets, z, context, u_tot, config)
     eps = epsilon(u_tot, updates_done, config)
     map_norm = jnp.mean(jnp.linalg.norm(map_state.features, axis=-1))
-    return map_state, MapStepOut(logits, value, u_map, u_tot, eps, map_norm)
+    return map_state, MapStepOut(logits, value, u_map, u_tot, eps, map_norm, u_raw)
 
 
 def behaviour_log_prob(logits, action, eps):
@@ -191,34 +201,69 @@ def sequential_writes(config: Config) -> bool:
     return config.use_map and config.propagate_uncertainty and config.map_write_uncertainty == "total"
 
 
+def _heads(params, nets, z, context, u_tot, config: Config):
+    u_in = u_tot if config.propagate_uncertainty else jnp.zeros_like(u_tot)
+    x = jnp.concatenate([z, context, u_in[..., None]], axis=-1)
+    logits = nets.policy.apply({"params": params["policy"]}, x)
+    return logits, nets.value.apply({"params": params["value"]}, x)
+
+
+class PostStep(NamedTuple):
+    """The observation after each step of a segment (its value bootstraps GAE): [T, ...]."""
+
+    z: jax.Array
+    u_enc: jax.Array
+    u_dyn: jax.Array
+
+
 def replay_segment(
-    params: dict, nets: AgentNets, z, u_enc, u_dyn, cells, first, map_size: int, config: Config
+    params: dict,
+    nets: AgentNets,
+    z,
+    u_enc,
+    u_dyn,
+    cells,
+    first,
+    map_size: int,
+    config: Config,
+    init_map: neural_map.MapState | None = None,
+    max_init_cells: int | None = None,
+    post: PostStep | None = None,
 ):
     """Steps 3-6 for a whole segment [T] of one agent at once (``neural_map.segment_replay``).
 
-    Same numbers as running ``map_step`` over the segment from a fresh map, for every
-    configuration but the literal ``"total"`` write (``sequential_writes``).  Returns
-    (logits [T, A], values [T], smooth [T]).
+    Same numbers as running ``map_step`` over the segment from ``init_map`` (a fresh map if
+    None), for every configuration but the literal ``"total"`` write (``sequential_writes``).
+    With ``post`` also the value of ``post`` observation t read from the map after write t.
+    Returns (logits [T, A], values [T], smooth [T], post values [T] or None).
     """
     if sequential_writes(config):
         raise ValueError(
             "replay_segment needs map_write_uncertainty='local' (the 'total' write is sequential)"
         )
+    post_ctx = post_u_map = None
     if config.use_map:
         q = nets.query.apply({"params": params["query"]}, z)
         gamma = config.map_gamma if config.propagate_uncertainty else 0.0
         u_write = write_uncertainty(u_enc, u_dyn, None, config)
         feats = nets.proj.apply({"params": params["proj"]}, z)
         values = (1.0 - config.map_alpha) * (1.0 - u_write)[:, None] * feats
-        context, u_map, smooth = neural_map.segment_replay(
-            values, u_write, cells, first, q, gamma, config.map_alpha, config.map_beta, map_size
-        )
+        reads = neural_map.segment_replay(
+            values, u_write, cells, first, q, gamma, config.map_alpha, config.map_beta, map_size,
+            init=init_map, max_init_cells=max_init_cells, mode=config.map_read,
+            post_queries=None if post is None else nets.query.apply({"params": params["query"]}, post.z),
+        )  # fmt: skip
+        context, u_map, smooth = reads.context, reads.u_map, reads.smooth
+        post_ctx, post_u_map = reads.post_context, reads.post_u_map
     else:
         context = jnp.zeros(z.shape[:-1] + (config.feature_dim,), z.dtype)
         u_map = smooth = jnp.zeros(z.shape[:-1], z.dtype)
+        if post is not None:
+            post_ctx, post_u_map = jnp.zeros_like(context), jnp.zeros_like(u_map)
     u_tot = uncertainty.u_total(u_enc, u_dyn, u_map, config)
-    u_in = u_tot if config.propagate_uncertainty else jnp.zeros_like(u_tot)
-    x = jnp.concatenate([z, context, u_in[..., None]], axis=-1)
-    logits = nets.policy.apply({"params": params["policy"]}, x)
-    values_out = nets.value.apply({"params": params["value"]}, x)
-    return logits, values_out, smooth
+    logits, values_out = _heads(params, nets, z, context, u_tot, config)
+    post_values = None
+    if post is not None:
+        post_tot = uncertainty.u_total(post.u_enc, post.u_dyn, post_u_map, config)
+        post_values = _heads(params, nets, post.z, post_ctx, post_tot, config)[1]
+    return logits, values_out, smooth, post_values

@@ -521,6 +521,15 @@ class Checkpointer:
         self._check_record(step, record)
         return record["meta"]
 
+    def read_record(self, step: int | None = None) -> dict:
+        """The stored JSON record of ``step`` (default: the latest) *without* any check: ``format``,
+        ``fingerprint``, ``leaves`` (one spec per leaf: path, shape, dtype, ...) and ``meta``.
+
+        Reads no array.  For callers that want to say precisely why a checkpoint does not fit (another
+        format, another fingerprint, other leaves) before :meth:`restore` refuses it.
+        """
+        return self._read_meta_raw(self._resolve_step(step))
+
     def restore(self, like: Any, step: int | None = None) -> tuple[Any, dict]:
         """Restore ``step`` (default: the latest) into the structure of ``like``; return ``(carry, meta)``.
 

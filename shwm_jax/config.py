@@ -36,6 +36,7 @@ VARIANTS = (
 )
 REFERENCE_POLICIES = ("random", "oracle")
 MAP_WRITE_UNCERTAINTY = ("local", "total")
+MAP_READ = ("pooled", "literal")
 POLICY_LATENT = ("mean", "sample")
 PRESETS = ("paper", "full", "smoke")
 
@@ -69,11 +70,19 @@ class Config:
     # Scale of the reward loss's gradient that reaches the encoder (1 = the plain joint gradient of
     # Eq. 28, 0 = stop-gradient); the reward head itself always gets the full gradient (world_model).
     reward_encoder_grad: float = 0.01
+    # Free bits (Kingma et al. 2016): the KL term of the loss is sum_j max(kl_free_bits, E_batch KL_j)
+    # over the stochastic dims j (nats per dim; a dim below the threshold gets no KL gradient).
+    # 0 = the plain Eq. 30 KL, with which s collapsed to the prior (test U_enc 1.000); 0.5 gives
+    # U_enc 0.25 at the paper preset (paper: 0.241), recon unchanged (world_model docstring).
+    kl_free_bits: float = 0.5
 
     # ------------------------------------------------------ neural map (Eq. 16-23)
     map_size: int = static(0)  # 0 -> 2N+1 (17 for the 8x8 env), start-relative frame
     feature_dim: int = static(64)
     map_write_uncertainty: str = static("local")  # "local" (default) | "total" (literal Eq. 18)
+    # Eq. 20-22 over the cells: "pooled" (default) = the unwritten cells (all M = 0, U = 1) form one
+    # "unknown" slot; "literal" = every cell its own softmax term (neural_map module docstring).
+    map_read: str = static("pooled")
     map_alpha: float = 0.5  # Eq. 17
     map_beta: float = 0.3  # Eq. 18
     map_gamma: float = 2.0  # Eq. 20 uncertainty penalty
@@ -86,6 +95,10 @@ class Config:
     # evaluation alike: "mean" = [d; mu], "sample" = [d; mu + sigma*eps] (Eq. 10).  A policy
     # trained on samples and evaluated on means sees another input distribution (see README).
     policy_latent: str = static("mean")
+    # Joint training (DESIGN §3): off = the encoder and world model are frozen in phase 3; on = the
+    # world-model losses of Eq. 28 (recon + kl_weight*KL + dyn + reward, ``world_model.joint_update``)
+    # keep training on the rollout transitions.
+    joint_training: bool = static(False)
     num_envs: int = static(1)
     rollout_steps: int = static(50)  # steps per env per update (one episode at the paper's budget)
     num_updates: int = static(100)  # Alg. 1: 100 episodes, one update each
@@ -181,6 +194,8 @@ class Config:
             bad("preset", ", ".join(PRESETS) + ", custom")
         if self.map_write_uncertainty not in MAP_WRITE_UNCERTAINTY:
             bad("map_write_uncertainty", ", ".join(MAP_WRITE_UNCERTAINTY))
+        if self.map_read not in MAP_READ:
+            bad("map_read", ", ".join(MAP_READ))
         if self.policy_latent not in POLICY_LATENT:
             bad("policy_latent", ", ".join(POLICY_LATENT))
         positive_ints = (
@@ -211,10 +226,13 @@ class Config:
             "ent_coef",
             "eta",
             "map_gamma",
+            "kl_free_bits",
         ):
             v = _num(getattr(self, name))
             if not (v >= 0 and math.isfinite(v)):
                 bad(name, "a finite number >= 0")
+        if not isinstance(self.joint_training, bool):
+            bad("joint_training", "True or False")
         if not (0.0 <= _num(self.reward_encoder_grad) <= 1.0):
             bad("reward_encoder_grad", "[0, 1]")
         if not _num(self.max_grad_norm) > 0:

@@ -23,7 +23,14 @@ carry are frozen, so ``act_fn`` never sees a finished episode's successor states
 
 Conventions (DESIGN §5): the return is undiscounted; ``length`` counts steps and equals the
 step limit for failures; ``optimal_length`` is the BFS distance start -> goal;
-``path_efficiency`` is ``optimal_length / length`` for successes and 0 for failures.
+``path_efficiency`` is ``optimal_length / length`` for successes and 0 for failures;
+``timed_out`` marks the episodes the env truncated at the step limit without reaching the goal;
+``timeout_rate`` (``summarize``) is their fraction.  GridNav episodes end only at the goal or
+at the step limit, so there ``success_rate + timeout_rate == 1``.
+
+The agent (``agent_act_fn``, ``evaluate_agent``) is evaluated two ways: greedy (the default:
+argmax of pi, no epsilon; DESIGN §5's ``eval``) and sampled (``sampled=True``: actions drawn
+from pi, no epsilon; ``eval_sampled``).  Both use the latent of ``config.policy_latent``.
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
+import distrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -52,6 +60,7 @@ class EpisodeMetrics(NamedTuple):
     length: jax.Array  # int32, steps taken (the step limit for failures)
     optimal_length: jax.Array  # int32, BFS shortest-path length from the start
     path_efficiency: jax.Array  # float32, optimal/length for successes, 0 for failures
+    timed_out: jax.Array  # bool, truncated at the step limit without reaching the goal
 
 
 def _select(mask: jax.Array, new: Any, old: Any) -> Any:
@@ -96,7 +105,7 @@ def run_episodes(
             raise ValueError(f"act_fn aux[{name!r}] must be a scalar per episode; got shape {s.shape[1:]}")
 
     def body(c, k):
-        obs, state, carry, alive, first, ret, success, aux_sum = c
+        obs, state, carry, alive, first, ret, success, timed_out, aux_sum = c
         ks = jax.random.split(k, (e, 2))
         k_act, k_env = ks[:, 0], ks[:, 1]
         action, new_carry, aux = policy(carry, k_act, obs, state, first)
@@ -104,22 +113,23 @@ def run_episodes(
         alive_f = alive.astype(jnp.float32)
         ret = ret + reward * alive_f
         success = success | (terminated & alive)
+        timed_out = timed_out | (truncated & alive)
         aux_sum = jax.tree.map(lambda s, a: s + a.astype(jnp.float32) * alive_f, aux_sum, aux)
         obs = _select(alive, new_obs, obs)
         state = _select(alive, new_state, state)
         carry = _select(alive, new_carry, carry)
         alive = alive & ~(terminated | truncated)
-        return (obs, state, carry, alive, jnp.zeros_like(first), ret, success, aux_sum), None
+        return (obs, state, carry, alive, jnp.zeros_like(first), ret, success, timed_out, aux_sum), None
 
     zeros_f, zeros_b = jnp.zeros((e,), jnp.float32), jnp.zeros((e,), jnp.bool_)
-    init = (obs, state, carry, first0, first0, zeros_f, zeros_b, aux0)
+    init = (obs, state, carry, first0, first0, zeros_f, zeros_b, zeros_b, aux0)
     step_keys = jax.random.split(k_run, env_params.max_steps)
-    (_, final, _, _, _, ret, success, aux_sum), _ = jax.lax.scan(body, init, step_keys)
+    (_, final, _, _, _, ret, success, timed_out, aux_sum), _ = jax.lax.scan(body, init, step_keys)
     # Every episode has ended: truncation fires at time == max_steps, so time is the length.
     length = final.time.astype(jnp.int32)
     optimal = final.episode_optimal_steps.astype(jnp.int32)
     efficiency = jnp.where(success, optimal / jnp.maximum(length, 1), 0.0).astype(jnp.float32)
-    metrics = EpisodeMetrics(ret, success, length, optimal, efficiency)
+    metrics = EpisodeMetrics(ret, success, length, optimal, efficiency, timed_out)
     aux = jax.tree.map(lambda s: s / jnp.maximum(length, 1).astype(jnp.float32), aux_sum)
     return metrics, aux
 
@@ -132,7 +142,8 @@ def summarize(metrics: EpisodeMetrics, aux: dict[str, jax.Array] | None = None) 
     """Means over episodes with DESIGN §5's names (plus the mean of every aux key, if given).
 
     ``avg_reward`` (undiscounted return), ``success_rate`` (fraction in [0, 1]),
-    ``trajectory_length``, ``optimal_length``, ``path_efficiency``.
+    ``trajectory_length``, ``optimal_length``, ``path_efficiency``, ``timeout_rate`` (fraction
+    of episodes truncated at the step limit without success).
     """
     m = jax.device_get(metrics)
     out = {
@@ -141,6 +152,7 @@ def summarize(metrics: EpisodeMetrics, aux: dict[str, jax.Array] | None = None) 
         "trajectory_length": float(np.mean(m.length)),
         "optimal_length": float(np.mean(m.optimal_length)),
         "path_efficiency": float(np.mean(m.path_efficiency)),
+        "timeout_rate": float(np.mean(m.timed_out)),
     }
     for name, value in (jax.device_get(aux) or {}).items():
         out[name] = float(np.mean(value))
@@ -192,13 +204,20 @@ __all__ = [
     "run_episodes",
     "run_episodes_jit",
     "summarize",
+    "summarize_jnp",
 ]
 
 
 # --------------------------------------------------------------------- the agent
-def agent_act_fn(agent_params, wm_params, config):
-    """Greedy SHWM-NM policy step for ``run_episodes``: argmax, no epsilon, the latent of
-    ``config.policy_latent`` (the mean by default, as in training).
+def agent_act_fn(agent_params, wm_params, config, sampled: bool = False):
+    """SHWM-NM policy step for ``run_episodes``, no epsilon, the latent of ``config.policy_latent``
+    (the mean by default, as in training).
+
+    Greedy (``sampled=False``, DESIGN §5's ``eval``): the argmax of pi; the step's key goes to
+    ``ppo.agent_forward`` as is (it is used only for a sampled latent).  Sampled
+    (``sampled=True``, ``eval_sampled``): the key is split in two, one for the latent and one
+    for the action, drawn from ``distrax.Categorical(logits)`` (pi itself, not the
+    epsilon-mixture of training).
 
     The carry is (map state, previous latent, previous action); aux holds the
     uncertainty components of each step and the map's mean feature norm.
@@ -208,10 +227,17 @@ def agent_act_fn(agent_params, wm_params, config):
     def act(carry, key, obs, env_state, first):
         map_state, prev_z, prev_action = carry
         c = ppo.ActorCarry(env_state, obs, map_state, prev_z, prev_action, first, jnp.float32(0), obs)
+        if sampled:
+            k_z, k_act = jax.random.split(key)
+        else:
+            k_z, k_act = key, None  # greedy: the key exactly as before (the latent's only)
         z, u_enc, u_dyn, _, map_after, out = ppo.agent_forward(
-            agent_params, wm_params, c, key, jnp.int32(0), config
+            agent_params, wm_params, c, k_z, jnp.int32(0), config
         )
-        action = jnp.argmax(out.logits).astype(jnp.int32)
+        if sampled:
+            action = distrax.Categorical(logits=out.logits).sample(seed=k_act).astype(jnp.int32)
+        else:
+            action = jnp.argmax(out.logits).astype(jnp.int32)
         aux = {
             "u_enc": u_enc,
             "u_dyn": u_dyn,
@@ -231,19 +257,24 @@ def agent_carry_init(config):
     return (neural_map.init(m, config.feature_dim), jnp.zeros((config.latent_dim,)), jnp.int32(0))
 
 
-def evaluate_agent(key, agent_params, wm_params, config, num_episodes: int | None = None) -> dict:
-    """Greedy evaluation on ``config.eval_episodes`` fresh episodes (jittable, vmappable over seeds).
+def evaluate_agent(
+    key, agent_params, wm_params, config, num_episodes: int | None = None, sampled: bool = False
+) -> dict:
+    """Evaluation on ``config.eval_episodes`` fresh episodes (jittable, vmappable over seeds):
+    greedy by default, actions drawn from pi with ``sampled=True`` (``agent_act_fn``).
 
     Returns jnp scalars: avg_reward, success_rate, trajectory_length, optimal_length,
-    path_efficiency and the mean (over each episode's steps, then episodes) of u_enc,
-    u_dyn, u_map, u_total and map_norm.
+    path_efficiency, timeout_rate and the mean (over each episode's steps, then episodes) of
+    u_enc, u_dyn, u_map, u_total and map_norm.
     """
     env, params = envs.make(config.env_id)
     n = config.eval_episodes if num_episodes is None else num_episodes
-    metrics, aux = run_episodes(
-        key, env, params, agent_act_fn(agent_params, wm_params, config), agent_carry_init(config), n
-    )
-    return {**summarize_jnp(metrics), **{k: jnp.mean(v) for k, v in aux.items()}}
+    act = agent_act_fn(agent_params, wm_params, config, sampled=sampled)
+    metrics, aux = run_episodes(key, env, params, act, agent_carry_init(config), n)
+    return {
+        **summarize_jnp(metrics),
+        **{k: jnp.mean(v) for k, v in aux.items()},
+    }
 
 
 def summarize_jnp(metrics: EpisodeMetrics) -> dict:
@@ -254,4 +285,11 @@ def summarize_jnp(metrics: EpisodeMetrics) -> dict:
         "trajectory_length": jnp.mean(metrics.length.astype(jnp.float32)),
         "optimal_length": jnp.mean(metrics.optimal_length.astype(jnp.float32)),
         "path_efficiency": jnp.mean(metrics.path_efficiency),
+        "timeout_rate": jnp.mean(metrics.timed_out.astype(jnp.float32)),
     }
+
+
+if __name__ == "__main__":  # python -m shwm_jax.evaluate RUN_DIR ...: re-evaluate or replay a saved agent
+    from shwm_jax.evaluate_cli import main
+
+    raise SystemExit(main())

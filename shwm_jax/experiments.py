@@ -11,10 +11,10 @@ paper's "deterministic world model"), ``no-ensemble`` ("neural map only"), ``no-
 variant of ``shwm_jax.config``.  The variants run **one after another** (each is a different
 compiled program: the variant is a static field of ``Config``), each with all its seeds
 vmapped inside one ``pipeline.SeedRunner`` (Algorithm 1: collect, pre-train, PPO, greedy
-evaluation).  The reference policies ``random`` and ``oracle`` (BFS shortest path; no table
-of the paper has it) are evaluated with the same seeds and episode counts
-(``evaluate.evaluate_reference``, as ``train.py`` does).  ``--variants`` restricts the trained
-variants (rows of the others are reported as "not run").
+evaluation and the evaluation with actions sampled from pi).  The reference policies ``random``
+and ``oracle`` (BFS shortest path; no table of the paper has it) are evaluated with the same
+seeds and episode counts (``evaluate.evaluate_reference``, as ``train.py`` does).  ``--variants``
+restricts the trained variants (rows of the others are reported as "not run").
 
 Output directory (``--out``, default ``results/<preset>`` for the paper env and
 ``results/<preset>-<env>`` otherwise)::
@@ -318,7 +318,8 @@ def run_variant(cfg, seeds: Sequence[int], label: str, quiet: bool, pretrained: 
 
 
 def per_seed_rows(tout, seeds: Sequence[int]) -> list[dict]:
-    """``[{"seed", "eval"}]`` with DESIGN §5's eval block plus the scaled calibration numbers."""
+    """``[{"seed", "eval", "eval_sampled"}]``: DESIGN §5's greedy eval block plus the scaled calibration
+    numbers, and the sampled evaluation's block."""
     from shwm_jax import calibration, results
 
     calib = calibration.calibration_metrics(tout.wm_metrics)
@@ -328,7 +329,8 @@ def per_seed_rows(tout, seeds: Sequence[int]) -> list[dict]:
         for k in EXTRA_CALIBRATION_KEYS:
             if k in calib:
                 ev[k] = float(np.asarray(calib[k])[i])
-        rows.append({"seed": int(seed), "eval": ev})
+        ev_sampled = results.per_seed_sampled_eval(i, tout.eval_sampled)
+        rows.append({"seed": int(seed), "eval": ev, "eval_sampled": ev_sampled})
     return rows
 
 
@@ -428,6 +430,9 @@ def make_figures(out_dir, variants: Sequence[str], main_variant: str = "shwm-nm"
         fig2 = {"wm_u_enc": h.get("wm_u_enc"), "wm_u_dyn": h.get("wm_u_dyn")}
         fig2.update({k: h.get(f"ppo_{k}") for k in ("u_enc", "u_dyn", "u_map", "u_total")})
         attempt("fig2_uncertainty.png", lambda p: plots.fig2_uncertainty(fig2, p))
+        if "ppo_u_total_hist_clip" in h:  # runs made before the health statistic lack it
+            fig9 = {k[len("ppo_") :]: v for k, v in h.items() if k.startswith("ppo_u_total_hist_")}
+            attempt("fig9_u_total_histogram.png", lambda p: plots.fig9_u_total_histogram(fig9, p))
     if hist:
         eps = hist[main_variant]["ppo_eps"] if main_variant in hist else None
         ret = {v: h["ppo_episode_return"] for v, h in hist.items()}
@@ -698,11 +703,12 @@ def _train_variants(args, out, experiment, configs, seeds, refs, main_variant, s
             "post_s": time.perf_counter() - t_post,
             "loadavg_end": _loadavg(),
         }
-        s = metrics["summary"]
+        s, ss = metrics["summary"], metrics["summary_sampled"]
         log(
-            f"{label}: done in {wall:.1f} s (compile {timing['compile_s']:.1f} s); success "
+            f"{label}: done in {wall:.1f} s (compile {timing['compile_s']:.1f} s); greedy success "
             f"{s['success_rate']['mean']:.3f} ± {s['success_rate']['std']:.3f}, return "
-            f"{s['avg_reward']['mean']:.2f}"
+            f"{s['avg_reward']['mean']:.2f}; sampled success {ss['success_rate']['mean']:.3f} ± "
+            f"{ss['success_rate']['std']:.3f}"
         )
         save_experiment()
 

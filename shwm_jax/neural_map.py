@@ -1,38 +1,29 @@
-"""Uncertainty-aware neural map memory (paper §3.2.2, Eq. 16–23; DESIGN §3).
+"""Uncertainty-aware neural map memory (paper §3.2.2, Eq. 16-23; DESIGN §3).
 
-The map is an immutable pytree ``MapState`` holding
+``MapState`` is an immutable pytree: ``features`` M float32[H, W, F], ``uncertainty`` U
+float32[H, W] in [0, 1] (Eq. 16) and ``written`` bool[H, W] (cells written this episode).
+An episode starts from ``init``: M = 0, U = 1, nothing written.  Every function is pure,
+jittable and ``vmap``-able; a batch of maps is a leading axis.
 
-* ``features``    ``M``     float32[H, W, F]  (Eq. 16; 17 x 17 x 64 for the 8x8 env)
-* ``uncertainty`` ``U_map`` float32[H, W]     (Eq. 16), each entry in [0, 1]
+Per step (DESIGN §3): ``read`` (Eq. 20-22) with q = ``QueryMLP(z)``, then ``write`` (Eq.
+17-18) of ``MapProjection(z)`` at the agent's cell (start-relative frame: ``cell_index``).
 
-and every operation is a pure, jittable, ``vmap``-able function of it, so a batch of
-maps is ``jax.vmap`` over a leading axis and the map recursion can be carried through
-``lax.scan`` (and replayed inside the PPO loss so gradients reach ``f`` and
-``MLP_query``, DESIGN §3).
+Reads (``mode``, ``Config.map_read``):
 
-Per agent step (DESIGN §3, in this order): ``q = QueryMLP(z)``; ``read`` (Eq. 20–22)
-gives the context ``c`` and ``U_map``; the caller forms ``U_total`` (Eq. 15) and the
-write uncertainty (``config.map_write_uncertainty``: ``"local"`` = clip(U_enc/10 +
-U_dyn/10, 0, 1), the default; ``"total"`` = the literal Eq. 17–18 with ``U_total``);
-``write`` (Eq. 17–18) stores ``MapProjection(z)`` at the agent's cell.
+* ``"literal"``: Eq. 20-22 as written: a softmax over all H*W cells.
+* ``"pooled"`` (default): the unwritten cells all hold the same key (M = 0, U = 1), so they
+  count as one "unknown" slot: their logits get ``-log(n_unwritten)``.  An empty map reads
+  U_map = 1 and c = 0; gamma, the attention and its gradient are kept.  Read literally,
+  ~280 unwritten cells outweigh the visited ones and U_total is clipped at 1 on nearly
+  every step (docs/design-choices.md has the numbers).
 
-Why ``"local"`` is the default: with the literal form the written uncertainty
-``0.3·U + 0.7·clip(U_local + U_map, 0, 1)`` is never below the attention-weighted
-mean ``U_map``, so the map's uncertainty cannot fall below its initial value; with
-``U`` initialised to 1, ``U_total ≡ 1``, so Eq. 18 keeps ``U ≡ 1`` and Eq. 17 never
-writes a feature (``1 - U_total = 0``).  ``tests/test_neural_map.py`` demonstrates
-this fixed point.
-
-Numeric hyperparameters (``alpha``, ``beta``, ``gamma``) are ordinary arguments so
-they can be traced leaves of ``Config`` (``config.map_alpha`` etc.); shapes
-(``map_size``, ``feature_dim``) are static Python ints.
-
-Frame (DESIGN §3): start-relative, ``cell = pos - start + map_size // 2`` with
-``map_size = 2N + 1``, so every reachable offset fits; ``cell_index`` additionally
-clips to the map so an index can never wrap around or be silently dropped.
+``segment_replay`` computes all reads of a rollout segment in closed form (no dense map
+carry), from an optional initial map; it equals the step-by-step recursion (tested).
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import flax.linen as nn
 import jax
@@ -40,6 +31,7 @@ import jax.numpy as jnp
 from flax import struct
 
 __all__ = [
+    "MAP_READS",
     "MapState",
     "init",
     "cell_index",
@@ -49,17 +41,21 @@ __all__ = [
     "reset_where",
     "MapProjection",
     "QueryMLP",
+    "SegmentReads",
+    "segment_replay",
 ]
 
+MAP_READS = ("pooled", "literal")
 _HIGHEST = jax.lax.Precision.HIGHEST  # the map is tiny; keep f32 matmuls exact on GPU/TPU too
 
 
 @struct.dataclass
 class MapState:
-    """The neural map (Eq. 16): ``features`` M[H, W, F] and ``uncertainty`` U_map[H, W]."""
+    """The neural map (Eq. 16): M[H, W, F], U_map[H, W], and which cells this episode wrote."""
 
     features: jax.Array  # float32[H, W, F]
     uncertainty: jax.Array  # float32[H, W]
+    written: jax.Array  # bool[H, W]
 
     @property
     def map_size(self) -> int:
@@ -71,21 +67,16 @@ class MapState:
 
 
 def init(map_size: int, feature_dim: int) -> MapState:
-    """The map at episode start (DESIGN §3): features all 0, uncertainty all 1."""
+    """The map at episode start (DESIGN §3): features 0, uncertainty 1, nothing written."""
     return MapState(
         features=jnp.zeros((map_size, map_size, feature_dim), jnp.float32),
         uncertainty=jnp.ones((map_size, map_size), jnp.float32),
+        written=jnp.zeros((map_size, map_size), jnp.bool_),
     )
 
 
 def cell_index(pos, start_pos, map_size: int) -> jax.Array:
-    """Map cell of grid position ``pos`` in the start-relative frame (DESIGN §3).
-
-    ``cell = pos - start_pos + map_size // 2``, int32[2] (row, col), so the episode's
-    start cell is the map centre.  The result is clipped to ``[0, map_size - 1]``:
-    with ``map_size >= 2N - 1`` (``Config.validate``) clipping never triggers; it only
-    guards against negative indices wrapping around.
-    """
+    """int32[2] map cell of grid ``pos``: ``pos - start_pos + map_size // 2``, clipped to the map."""
     pos = jnp.asarray(pos, jnp.int32)
     start_pos = jnp.asarray(start_pos, jnp.int32)
     cell = pos - start_pos + map_size // 2
@@ -93,47 +84,43 @@ def cell_index(pos, start_pos, map_size: int) -> jax.Array:
 
 
 def write(state: MapState, cell, value_feature, u_write, alpha, beta) -> MapState:
-    """Uncertainty-weighted write at one cell (Eq. 17–18).
+    """Eq. 17-18 at one cell: ``M <- alpha M + (1-alpha)(1-u) f(z)``, ``U <- beta U + (1-beta) u``.
 
-    Eq. 17: ``M[c] <- alpha * M[c] + (1 - alpha) * (1 - u_write) * value_feature``
-    Eq. 18: ``U[c] <- beta * U[c] + (1 - beta) * u_write``
-
-    ``value_feature`` is ``f(z_t)`` (float[F]), already projected by the caller
-    (``MapProjection``); ``u_write`` is a scalar in [0, 1] (``U_local`` or the literal
-    ``U_total``, see the module docstring).  Exactly one cell (a single ``.at[].set``
-    scatter per array) changes.  Differentiable in ``value_feature``, ``u_write`` and
-    the map.  ``cell`` is clipped to the map, like ``cell_index``.
+    ``value_feature`` = f(z_t) float[F]; ``u_write`` a scalar in [0, 1].  Exactly one cell
+    changes (and is marked written); differentiable in the value, ``u_write`` and the map.
     """
     h, w = state.uncertainty.shape
     cell = jnp.asarray(cell, jnp.int32)
     i = jnp.clip(cell[0], 0, h - 1)
     j = jnp.clip(cell[1], 0, w - 1)
-    feat_dtype = state.features.dtype
-    unc_dtype = state.uncertainty.dtype
     new_m = alpha * state.features[i, j] + (1.0 - alpha) * (1.0 - u_write) * value_feature
     new_u = beta * state.uncertainty[i, j] + (1.0 - beta) * u_write
     return MapState(
-        features=state.features.at[i, j].set(new_m.astype(feat_dtype)),
-        uncertainty=state.uncertainty.at[i, j].set(jnp.asarray(new_u, unc_dtype)),
+        features=state.features.at[i, j].set(new_m.astype(state.features.dtype)),
+        uncertainty=state.uncertainty.at[i, j].set(jnp.asarray(new_u, state.uncertainty.dtype)),
+        written=state.written.at[i, j].set(True),
     )
 
 
-def read(state: MapState, query, gamma):
-    """Attention read over all cells (Eq. 20–22).
+def _check_mode(mode: str) -> None:
+    if mode not in MAP_READS:
+        raise ValueError(f"map read mode {mode!r} is invalid; allowed: {', '.join(MAP_READS)}")
 
-    Eq. 20: ``logits_ij = (q · M_ij - gamma * U_ij) / sqrt(F)``, ``attn = softmax`` over
-    all H·W cells (F = feature dim, 64 in the paper, hence the paper's sqrt(64)).
-    Eq. 21: ``c = sum_ij attn_ij M_ij``.  Eq. 22: ``U_map = sum_ij attn_ij U_ij``.
 
-    Returns ``(context float[F], u_map scalar, attention float[H, W])``.  A larger
-    ``gamma`` moves attention towards low-uncertainty cells.  Differentiable in
-    ``query`` (so gradients reach ``MLP_query``) and in the map.
-    """
+def read(state: MapState, query, gamma, mode: str = "pooled"):
+    """Attention read (Eq. 20-22): ``logits = (q . M_ij - gamma U_ij) / sqrt(F)``, softmax over cells,
+    ``c = sum attn M``, ``U_map = sum attn U``.  ``mode="pooled"`` adds ``-log(n_unwritten)`` to the
+    unwritten cells' logits (module docstring).  Returns (c float[F], U_map [], attn float[H, W])."""
+    _check_mode(mode)
     h, w, f = state.features.shape
     m = state.features.reshape(h * w, f)
     u = state.uncertainty.reshape(h * w)
     scores = jnp.einsum("nf,f->n", m, query, precision=_HIGHEST)
     logits = (scores - gamma * u) / jnp.sqrt(jnp.asarray(f, m.dtype))
+    if mode == "pooled":
+        unwritten = ~state.written.reshape(h * w)
+        n_unw = jnp.maximum(jnp.sum(unwritten), 1).astype(m.dtype)
+        logits = logits - jnp.where(unwritten, jnp.log(n_unw), 0.0)
     attn = jax.nn.softmax(logits)
     context = jnp.einsum("n,nf->f", attn, m, precision=_HIGHEST)
     u_map = jnp.einsum("n,n->", attn, u, precision=_HIGHEST)
@@ -141,19 +128,8 @@ def read(state: MapState, query, gamma):
 
 
 def smoothness_loss(state: MapState) -> jax.Array:
-    """Map smoothness regulariser (Eq. 23).
-
-    ``L_map = (1/N) sum_ij ( ||M_ij - M_{i+1,j}||^2 + ||M_ij - M_{i,j+1}||^2 )`` with
-
-    * ``N = H * W``, the number of cells (289 for a 17x17 map), fixed by the shape;
-    * ``||.||^2`` the squared Euclidean norm over the F feature channels (a sum, not a
-      mean, over channels);
-    * only neighbour pairs that exist: no wrap-around and no padding, i.e. the
-      ``(H-1)·W`` vertical pairs ``(i, j)-(i+1, j)`` and the ``H·(W-1)`` horizontal
-      pairs ``(i, j)-(i, j+1)``; each unordered pair is counted once.
-
-    Zero for a constant map.  Only the features enter; the uncertainty does not.
-    """
+    """Eq. 23: ``(1/(H W)) sum ||M_ij - M_i+1,j||^2 + ||M_ij - M_i,j+1||^2`` over existing neighbour
+    pairs (squared norm over channels, no wrap-around); 0 for a constant map."""
     m = state.features
     h, w, _ = m.shape
     dv = m[1:, :, :] - m[:-1, :, :]
@@ -164,13 +140,7 @@ def smoothness_loss(state: MapState) -> jax.Array:
 def reset_where(
     state: MapState, done, map_size: int | None = None, feature_dim: int | None = None
 ) -> MapState:
-    """``init`` where ``done`` (scalar bool), else ``state`` unchanged.
-
-    Meant for use under ``vmap`` inside scans (reset the map of each env whose episode
-    ended).  ``map_size``/``feature_dim`` are optional: the fresh map takes the shape of
-    ``state``; when given they are checked against it (static shapes, so this also works
-    when only ``state`` and ``done`` are vmapped or traced).
-    """
+    """``init`` where the scalar bool ``done``, else ``state``; the optional sizes are checked."""
     h, w, f = state.features.shape
     if map_size is not None and (h, w) != (map_size, map_size):
         raise ValueError(f"reset_where: map_size={map_size} but the state's map is {h}x{w}")
@@ -180,6 +150,7 @@ def reset_where(
     return MapState(
         features=jnp.where(done, jnp.zeros_like(state.features), state.features),
         uncertainty=jnp.where(done, jnp.ones_like(state.uncertainty), state.uncertainty),
+        written=jnp.where(done, jnp.zeros_like(state.written), state.written),
     )
 
 
@@ -205,75 +176,114 @@ class QueryMLP(nn.Module):
         return nn.Dense(self.feature_dim, name="out")(h)
 
 
-def segment_replay(values, u_write, cells, first, queries, gamma, alpha, beta, map_size: int):
-    """All reads of one segment at once, in closed form (Eq. 17-23); no per-step map carry.
+class SegmentReads(NamedTuple):
+    """``segment_replay``'s outputs for a segment of T steps."""
 
-    Equivalent to running, for t = 0..T-1 from a fresh map (``first[0]`` must be True):
-    ``reset_where(first[t])`` -> ``read(query[t])`` -> ``write(cells[t], values[t], u_write[t])``
-    -> ``smoothness_loss``, when the written values and uncertainties do not depend on the
-    reads (``map_write_uncertainty="local"``; the literal ``"total"`` write needs the
-    sequential scan).  Used by the PPO loss, whose backward pass through the dense 17x17x64
-    map carry costs ~20x more.
+    context: jax.Array  # [T, F] c_t of the read before the write at t
+    u_map: jax.Array  # [T]
+    smooth: jax.Array  # [T] Eq. 23 of the map after the write at t
+    post_context: jax.Array | None  # [T, F] read with post_queries[t] after the write at t
+    post_u_map: jax.Array | None  # [T]
 
-    Why it is exact: within an episode the map holds non-zero features / uncertainty < 1
-    only in written cells, so (with ``e`` the episode of a step and ``rank_s`` the number of
-    earlier writes to ``cells[s]`` in it)
 
-    * the cell's value right after write ``s`` is ``R_s = sum_{s'} G[s, s'] v_{s'}`` with
-      ``G[s, s'] = alpha^(rank_s - rank_s')`` over earlier-or-equal writes to the same cell
-      (Eq. 17 unrolled; ``v = (1 - alpha)(1 - u) f(z)`` is passed in as ``values``
-      already multiplied), and likewise ``UR_s = beta^(rank_s+1) + (1-beta) sum G_beta u``
-      (Eq. 18);
-    * the read at ``t`` (before the write at ``t``) sees each visited cell through its
-      latest write ``s < t`` and every never-written cell with feature 0 and uncertainty 1;
-      the latter all share the logit ``-gamma / sqrt(F)`` and enter the softmax as one term
-      weighted by their count (Eq. 20-22);
-    * Eq. 23 over all neighbour pairs equals ``sum_c deg(c) ||M_c||^2 - sum_{c != c'
-      adjacent} M_c . M_c'`` over written cells (unwritten cells are 0), ``deg`` counting the
-      neighbours inside the map.
+def segment_replay(
+    values,
+    u_write,
+    cells,
+    first,
+    queries,
+    gamma,
+    alpha,
+    beta,
+    map_size: int,
+    *,
+    init: MapState | None = None,
+    max_init_cells: int | None = None,
+    mode: str = "pooled",
+    post_queries=None,
+) -> SegmentReads:
+    """All reads of one segment in closed form (Eq. 17-23), without a per-step map carry.
 
-    Args (one segment of one agent; ``T`` steps): ``values`` [T, F], ``u_write`` [T],
-    ``cells`` int [T, 2], ``first`` bool [T], ``queries`` [T, F].  Returns ``(context [T,
-    F], u_map [T], smooth [T])`` where ``smooth[t]`` is Eq. 23 of the map after write ``t``.
+    Equals, for t = 0..T-1 from ``init`` (a fresh map if None): ``reset_where(first[t])`` ->
+    ``read(queries[t])`` -> write ``values[t]`` (already ``(1-alpha)(1-u) f(z)``) with
+    ``u_write[t]`` at ``cells[t]`` -> Eq. 23, plus a read with ``post_queries[t]`` after the
+    write (for bootstrap values).  Valid when the written values do not depend on the reads
+    (``map_write_uncertainty="local"``).  ``init`` is stop-gradiented (truncated BPTT) and may
+    hold at most ``max_init_cells`` written cells (default H*W).
+
+    Exactness: entries are the init map's written cells (time -1, episode 0) and the T writes;
+    a cell's value after entry e is ``R_e = sum alpha^(rank_e - rank_e') v_e'`` over earlier
+    entries of the same cell and episode (Eq. 17 unrolled; likewise U, Eq. 18).  The read at t
+    sees each written cell through its latest entry before t; unwritten cells share the logit
+    ``-gamma/sqrt(F)`` and enter as one term (``"pooled"``) or weighted by their count
+    (``"literal"``).  Eq. 23 = ``sum deg(c)||M_c||^2 - sum_{c~c'} M_c . M_c'`` over written cells.
+    Shapes: values [T, F], u_write [T], cells int[T, 2], first bool[T], queries [T, F].
     """
+    _check_mode(mode)
     t_len, f = values.shape
+    dt = values.dtype
+    n_cells = map_size * map_size
+    sg = jax.lax.stop_gradient
     steps = jnp.arange(t_len)
-    ep = jnp.cumsum(first.astype(jnp.int32))
-    same_cell = jnp.all(cells[:, None, :] == cells[None, :, :], axis=-1)
-    same = same_cell & (ep[:, None] == ep[None, :])  # [s, s']
-    earlier = steps[None, :] < steps[:, None]  # s' < s
-    rank = jnp.sum(same & earlier, axis=1)  # earlier writes to the same cell in the episode
-    chain = same & (steps[None, :] <= steps[:, None])
-    power = jnp.where(chain, rank[:, None] - rank[None, :], 0).astype(values.dtype)
-    r = (jnp.where(chain, alpha**power, 0.0)) @ values  # [T, F] value after write s
-    ur = beta ** (rank + 1).astype(values.dtype) + (1.0 - beta) * (
-        jnp.where(chain, beta**power, 0.0) @ u_write
-    )
-    # next write to the same cell (T if none): s is the latest write of its cell for t in (s, next_s].
-    later = same & (steps[None, :] > steps[:, None])
-    next_s = jnp.min(jnp.where(later, steps[None, :], t_len), axis=1)
-    same_ep = ep[:, None] == ep[None, :]  # [t, s]
-    visible = (steps[None, :] < steps[:, None]) & (steps[:, None] <= next_s[None, :]) & same_ep  # read at t
-    scale = jnp.sqrt(jnp.asarray(f, values.dtype))
-    logits = (jnp.einsum("tf,sf->ts", queries, r, precision=_HIGHEST) - gamma * ur[None, :]) / scale
-    unvisited = map_size * map_size - jnp.sum(visible, axis=1)
+    ep_t = jnp.cumsum(first.astype(jnp.int32))  # the episode carried in from init is 0
+    if init is None:
+        k = 0
+        cells0 = jnp.zeros((0, 2), cells.dtype)
+        v0, w0 = jnp.zeros((0, f), dt), jnp.zeros((0,), dt)
+        ep0 = jnp.zeros((0,), jnp.int32)
+    else:
+        k = min(n_cells, max_init_cells or n_cells)
+        flat = init.written.reshape(-1)
+        idx = jnp.nonzero(flat, size=k, fill_value=0)[0]
+        valid = jnp.arange(k) < jnp.sum(flat)
+        cells0 = jnp.stack([idx // map_size, idx % map_size], axis=-1).astype(cells.dtype)
+        v0 = sg(init.features.reshape(n_cells, f)[idx].astype(dt))
+        w0 = sg(init.uncertainty.reshape(n_cells)[idx].astype(dt))
+        ep0 = jnp.where(valid, 0, -1).astype(jnp.int32)  # padding entries match no step
+    n = k + t_len
+    is_init = jnp.arange(n) < k
+    tau = jnp.concatenate([jnp.full((k,), -1), steps])  # entry times
+    ep = jnp.concatenate([ep0, ep_t])
+    cl = jnp.concatenate([cells0, cells])
+    v_in = jnp.concatenate([v0, values])
+    w_in = jnp.concatenate([w0, (1.0 - beta) * u_write.astype(dt)])
+    ent = jnp.arange(n)
+    same = jnp.all(cl[:, None, :] == cl[None, :, :], axis=-1) & (ep[:, None] == ep[None, :])  # [e, e']
+    rank = jnp.sum(same & (ent[None, :] < ent[:, None]), axis=1)
+    chain = same & (ent[None, :] <= ent[:, None])
+    power = jnp.where(chain, rank[:, None] - rank[None, :], 0).astype(dt)
+    r = jnp.where(chain, alpha**power, 0.0) @ v_in  # [n, F] the cell's features after entry e
+    rooted = jnp.any(chain & is_init[None, :], axis=1)  # the chain starts at an init entry
+    ur = jnp.where(chain, beta**power, 0.0) @ w_in + jnp.where(rooted, 0.0, beta ** (rank + 1).astype(dt))
+    later = same & (ent[None, :] > ent[:, None])
+    next_tau = jnp.min(jnp.where(later, tau[None, :], t_len), axis=1)  # the cell's next entry (T: none)
+    same_ep = ep_t[:, None] == ep[None, :]  # [t, e]
+    visible = (tau[None, :] < steps[:, None]) & (steps[:, None] <= next_tau[None, :]) & same_ep
+    held = (tau[None, :] <= steps[:, None]) & (steps[:, None] < next_tau[None, :]) & same_ep
+    scale = jnp.sqrt(jnp.asarray(f, dt))
     logit_u = -gamma / scale
-    mx = jax.lax.stop_gradient(jnp.maximum(jnp.max(jnp.where(visible, logits, -jnp.inf), axis=1), logit_u))
-    w = jnp.where(visible, jnp.exp(logits - mx[:, None]), 0.0)
-    w_u = unvisited * jnp.exp(logit_u - mx)
-    z = jnp.sum(w, axis=1) + w_u
-    attn = w / z[:, None]
-    context = jnp.einsum("ts,sf->tf", attn, r, precision=_HIGHEST)
-    u_map = attn @ ur + w_u / z
-    # Eq. 23 after the write at t: the latest writes s <= t < next_s of the episode.
-    held = (steps[None, :] <= steps[:, None]) & (steps[:, None] < next_s[None, :]) & same_ep  # [t, s]
-    i, j = cells[:, 0], cells[:, 1]
-    deg = (i > 0).astype(values.dtype) + (i < map_size - 1) + (j > 0) + (j < map_size - 1)
+
+    def attend(q, vis):
+        logits = (jnp.einsum("tf,ef->te", q, r, precision=_HIGHEST) - gamma * ur[None, :]) / scale
+        n_unw = n_cells - jnp.sum(vis, axis=1)
+        pool = n_unw.astype(dt) if mode == "literal" else (n_unw > 0).astype(dt)
+        mx = sg(jnp.maximum(jnp.max(jnp.where(vis, logits, -jnp.inf), axis=1), logit_u))
+        wts = jnp.where(vis, jnp.exp(logits - mx[:, None]), 0.0)
+        w_u = pool * jnp.exp(logit_u - mx)
+        z = jnp.sum(wts, axis=1) + w_u
+        attn = wts / z[:, None]
+        return jnp.einsum("te,ef->tf", attn, r, precision=_HIGHEST), attn @ ur + w_u / z
+
+    context, u_map = attend(queries, visible)
+    post_context = post_u_map = None
+    if post_queries is not None:
+        post_context, post_u_map = attend(post_queries, held)
+    i, j = cl[:, 0], cl[:, 1]
+    deg = (i > 0).astype(dt) + (i < map_size - 1) + (j > 0) + (j < map_size - 1)
     adj = (jnp.abs(i[:, None] - i[None, :]) + jnp.abs(j[:, None] - j[None, :])) == 1
     gram = jnp.einsum("sf,uf->su", r, r, precision=_HIGHEST)
-    sq = jnp.diagonal(gram)
-    held_f = held.astype(values.dtype)
-    # sum_{s,u} held[t,s] held[t,u] adj[s,u] gram[s,u] as a [T, T] product (no [T, T, T] tensor)
-    pair = jnp.sum((held_f @ (adj.astype(values.dtype) * gram)) * held_f, axis=1)
-    smooth = (held_f @ (deg * sq) - pair) / (map_size * map_size)
-    return context, u_map, smooth
+    held_f = held.astype(dt)
+    # sum_{e,e'} held[t,e] held[t,e'] adj gram as a [T, n] product (no [T, n, n] tensor)
+    pair = jnp.sum((held_f @ (adj.astype(dt) * gram)) * held_f, axis=1)
+    smooth = (held_f @ (deg * jnp.diagonal(gram)) - pair) / n_cells
+    return SegmentReads(context, u_map, smooth, post_context, post_u_map)

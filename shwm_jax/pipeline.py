@@ -5,8 +5,10 @@
 
 Phases: 1 collect random-policy episodes (``data.collect``), 2 pre-train the world
 model (``world_model.pretrain``), 3 PPO with the uncertainty bonus (``ppo``), then
-greedy evaluation (``evaluate.evaluate_agent``).  The seed's key is split once into
-one key per phase (``phase_keys``), so the chunked driver ``SeedRunner`` — which runs
+evaluation (``evaluate.evaluate_agent``): greedy (``TrainOutput.eval``, with the eval phase's
+key) and sampled from pi (``TrainOutput.eval_sampled``, with ``fold_in(key, 1)`` of that key,
+so the greedy numbers do not depend on whether the sampled evaluation runs).  The seed's key
+is split once into one key per phase (``phase_keys``), so the chunked driver ``SeedRunner`` — which runs
 the same phase functions one jitted call at a time, with phase 3 as chunks of
 ``config.updates_per_chunk`` updates and a Python loop (progress, logging, checkpoints,
 non-finite checks) between chunks — computes the same numbers as ``train``.
@@ -75,7 +77,8 @@ class TrainOutput(NamedTuple):
     wm_history: dict  # per pre-training epoch
     ppo_history: dict  # per PPO update
     wm_metrics: dict  # test split (Eq. 33-35) + calibration inputs
-    eval: dict  # greedy evaluation (DESIGN §5)
+    eval: dict  # greedy evaluation (DESIGN §5): argmax of pi, no epsilon
+    eval_sampled: dict  # the same metrics with actions drawn from pi (no epsilon)
 
 
 class PhaseKeys(NamedTuple):
@@ -105,7 +108,18 @@ def phase3_init(key, wm_params, config: Config) -> ppo.PPOState:
 
 
 def phase4(key, state: ppo.PPOState, config: Config) -> dict:
+    """Greedy evaluation (``TrainOutput.eval``)."""
     return evaluate.evaluate_agent(key, state.agent_params, state.wm_params, config)
+
+
+SAMPLED_EVAL_FOLD = 1  # the sampled evaluation's key: fold_in(eval phase key, 1)
+
+
+def phase4_sampled(key, state: ppo.PPOState, config: Config) -> dict:
+    """Sampled evaluation (``TrainOutput.eval_sampled``); ``key`` is the eval phase key, as for
+    ``phase4``: its own key is derived from it, independent of the greedy evaluation's."""
+    k = jax.random.fold_in(key, SAMPLED_EVAL_FOLD)
+    return evaluate.evaluate_agent(k, state.agent_params, state.wm_params, config, sampled=True)
 
 
 # The Config fields phases 1-2 read (data, world_model, the calibration inputs), besides the
@@ -115,7 +129,7 @@ def phase4(key, state: ppo.PPOState, config: Config) -> dict:
 PRETRAIN_FIELDS = (
     "env_id", "collect_episodes", "train_frac", "val_frac", "wm_epochs", "wm_batch_size", "det_dim",
     "sto_dim", "ensemble_size", "wm_lr", "kl_weight", "logvar_min", "logvar_max", "reward_encoder_grad",
-    "u_enc_scale", "u_dyn_scale",
+    "u_enc_scale", "u_dyn_scale", "kl_free_bits",
 )  # fmt: skip
 
 
@@ -133,7 +147,8 @@ def train_fn(key: jax.Array, config: Config) -> TrainOutput:
     state = phase3_init(ks.ppo, wm_params, config)
     state, ppo_hist = ppo.run_updates(state, config, config.num_updates)
     ev = phase4(ks.eval, state, config)
-    return TrainOutput(wm_params, state.agent_params, wm_hist, ppo_hist, wm_metrics, ev)
+    ev_sampled = phase4_sampled(ks.eval, state, config)
+    return TrainOutput(wm_params, state.agent_params, wm_hist, ppo_hist, wm_metrics, ev, ev_sampled)
 
 
 def make_train(config: Config) -> Callable[[jax.Array], TrainOutput]:
@@ -174,7 +189,8 @@ def _chunk_row(n: int):
 
 
 def _eval_row(key, state, cfg):
-    return phase4(key, state, cfg)
+    """(greedy, sampled) evaluation: one program, both timed in ``eval_s``."""
+    return phase4(key, state, cfg), phase4_sampled(key, state, cfg)
 
 
 # ----------------------------------------------------------------------- failures
@@ -335,6 +351,9 @@ class SeedRunner:
         self.timing = {"compile_s": 0.0, "collect_s": 0.0, "pretrain_s": 0.0, "policy_s": 0.0, "eval_s": 0.0}
         self.compiles: dict[str, int] = {}
         self.last_chunk_s = 0.0
+        # After ``run``: {"agent_params", "wm_params"} of the final PPO state, host numpy of *all* real
+        # rows (leading axis = row, on every process); train.py saves them to <run>/agent/.
+        self.final_params: dict | None = None
         self._programs: dict[str, Any] = {}
         self._shapes: dict[str, Any] = {}
 
@@ -427,6 +446,7 @@ class SeedRunner:
         return out
 
     def evaluate(self, state):
+        """(greedy, sampled) evaluation dicts of every row (``TrainOutput.eval``, ``eval_sampled``)."""
         return self._call("eval", "eval_s", _eval_row, self.keys.eval, state, self.cfg_rows)[0]
 
     # ------------------------------------------------------------------ checkpoints
@@ -599,10 +619,12 @@ class SeedRunner:
                 done,
             )
         done_cb("policy", {"seconds": self.timing["policy_s"]})
+        self.final_params = self.gather({"agent_params": state.agent_params, "wm_params": state.wm_params})
         # ---- evaluation
         note("eval")
-        ev = self.evaluate(state)
-        done_cb("eval", {"seconds": self.timing["eval_s"], "episodes": n_local * cfg.eval_episodes})
+        ev, ev_sampled = self.evaluate(state)
+        # greedy + sampled: two sets of eval_episodes episodes per row
+        done_cb("eval", {"seconds": self.timing["eval_s"], "episodes": 2 * n_local * cfg.eval_episodes})
         return TrainOutput(
             self.host(state.wm_params),
             self.host(state.agent_params),
@@ -610,6 +632,7 @@ class SeedRunner:
             self.local_view(hist),
             self.local_view(wm_metrics_f),
             self.host(ev),
+            self.host(ev_sampled),
         )
 
     # ------------------------------------------------------------------ non-finite checks

@@ -50,6 +50,7 @@ __all__ = [
     "fig6_map_features",
     "fig7_reconstructions",
     "fig8_reliability",
+    "fig9_u_total_histogram",
 ]
 
 DPI = 100
@@ -61,6 +62,7 @@ FIGSIZES: dict[str, tuple[float, float]] = {
     "fig6": (10.0, 4.5),
     "fig7": (12.0, 5.0),
     "fig8": (6.0, 6.0),
+    "fig9": (8.0, 4.5),
 }
 
 _LINESTYLES = ("-", "--", "-.", ":", (0, (5, 1, 1, 1, 1, 1)), (0, (1, 3)))
@@ -867,3 +869,49 @@ def fig8_reliability(pred_var, sq_err, out_path, num_bins: int = 10) -> str:
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8, loc="upper left")
     return _save(fig, out_path)
+
+
+# ----------------------------------------------------------------------------- Fig. 9 (not in the paper)
+
+
+def fig9_u_total_histogram(history: Mapping, path, last: int = 10) -> str:
+    """Histogram of U_total over the PPO steps that are not an episode's first (``ppo.u_total_health``).
+
+    ``history`` holds ``"u_total_hist_0"`` .. ``"u_total_hist_9"`` (the fraction of steps with the
+    unclipped Eq. 15 sum in [k/10, (k+1)/10)) and ``"u_total_hist_clip"`` (the fraction above 1,
+    clipped), each ``[seeds, updates]``.  Bars: the mean over seeds of the mean over the last ``last``
+    updates, with the seeds' std as error bars; the clipped bin is hatched and its fraction is in
+    the title.  Size ``FIGSIZES["fig9"]`` = 8 x 4.5 in → 800 x 450 px.  Returns ``path``.
+    """
+    if not isinstance(history, Mapping):
+        raise ValueError(f"history must be a dict of arrays, got {type(history).__name__}")
+    keys = [f"u_total_hist_{i}" for i in range(10)] + ["u_total_hist_clip"]
+    missing = [k for k in keys if history.get(k) is None]
+    if missing:
+        raise ValueError(f"history lacks {missing}; expected all of {keys}, each of shape [seeds, updates]")
+    arrs = [_array(history[k], f"history[{k!r}]", 2, "[seeds, updates]") for k in keys]
+    if len({a.shape for a in arrs}) != 1 or arrs[0].shape[1] < 1:
+        shapes = sorted({a.shape for a in arrs})
+        raise ValueError(f"the u_total_hist_* arrays must share one shape [seeds, updates >= 1]: {shapes}")
+    if not isinstance(last, int) or last < 1:
+        raise ValueError(f"last={last!r} is invalid; allowed: an integer >= 1")
+    per_seed = np.stack([np.nanmean(a[:, -last:], axis=1) for a in arrs], axis=1)  # [seeds, 11]
+    mean = per_seed.mean(axis=0)
+    std = per_seed.std(axis=0, ddof=1) if per_seed.shape[0] > 1 else np.zeros_like(mean)
+    fig = _new_figure("fig9")
+    ax = fig.add_subplot(1, 1, 1)
+    x = np.arange(11)
+    colors = _colors(11)
+    bars = ax.bar(x, mean, yerr=std, color=colors, edgecolor="0.2", capsize=3)
+    bars[-1].set_hatch(_WALL_HATCH)
+    ax.set_xticks(x, [f"{i / 10:.1f}" for i in range(10)] + ["> 1\n(clipped)"], fontsize=8)
+    ax.set_xlabel("U_total before the clip (bin start)")
+    ax.set_ylabel("fraction of PPO steps (episode first steps excluded)")
+    n_up = arrs[0].shape[1]
+    ax.set_title(
+        f"U_total over the last {min(last, n_up)} of {n_up} PPO updates, mean of {per_seed.shape[0]} seeds: "
+        f"clipped on {mean[-1]:.1%} of steps",
+        fontsize=9,
+    )
+    ax.grid(alpha=0.3, axis="y")
+    return _save(fig, path)

@@ -1,25 +1,18 @@
 """Phase 3: uncertainty-driven PPO (paper §3.2.3, Eq. 24-27; DESIGN §3).
 
-* Rollout: a ``lax.scan`` over ``config.rollout_steps`` with the environment vmapped
-  over ``config.num_envs``.  Each segment starts fresh episodes (env and map reset, as
-  Algorithm 1 resets both per episode); inside it the env auto-resets and the map is
-  reset at every episode start.
-* Advantages: GAE (gamma, lambda) on r_t + eta * U_total_t (Eq. 27).  Termination does
-  not bootstrap; truncation at the step limit bootstraps from the value of
-  ``info["final_obs"]``; the segment end bootstraps from the next observation.
-* Loss: the clipped objective (Eq. 26) with the ratio of the epsilon-mixture
-  probabilities (1 - eps) pi(a) + eps / 4 (the behaviour probability that chose the
-  action, eps as stored), value loss, entropy bonus and lambda_map * smoothness
-  (Eq. 23, averaged over the maps after each write).  The loss *replays* the map
-  recursion over the rollout from the fresh map at the segment start (resetting at
-  episode starts), so gradients reach f and MLP_query, as recurrent PPO does; by default
-  in closed form (``neural_map.segment_replay``, exact and ~20x cheaper to differentiate
-  than a scan over the dense map); minibatches split environments, not time.
-* optax Adam(policy_lr) after global-norm clipping; epochs and minibatches are nested
-  scans.  The world model is frozen in phase 3.
-
-All functions take the ``Config`` as an argument so numeric hyperparameters stay
-traced (a sweep over them compiles once).
+* Runner state (PureJaxRL style): env, map, previous latent/action and U_dyn of every env
+  carry over from one update to the next (``PPOState.actor``), so episodes span segments.
+* Rollout: ``lax.scan`` over ``rollout_steps`` of ``num_envs`` vmapped envs (auto-reset; the
+  map is reset at every episode start).  It stores each step's next observation, so the value
+  of s_{t+1} (map after the write at t) is computed for all steps at once by the replay.
+* GAE (gamma, lambda) on r_t + eta * U_total_t (Eq. 27); termination does not bootstrap,
+  truncation bootstraps from the pre-reset observation, the segment end from the next one.
+* Loss: clipped objective (Eq. 26) with the epsilon-mixture ratio, value loss, entropy and
+  lambda_map * Eq. 23.  It replays the map from the map stored at the segment start
+  (``neural_map.segment_replay``; gradients stop there, as truncated BPTT), so gradients
+  reach f and MLP_query; minibatches split environments, not time.
+* ``joint_training``: after the PPO epochs, ``num_minibatches`` world-model steps of Eq. 28
+  on random ``wm_batch_size`` subsets of the segment's transitions; otherwise frozen.
 """
 
 from __future__ import annotations
@@ -52,6 +45,8 @@ class ActorCarry:
 
 
 class Transition(NamedTuple):
+    """One rollout step per env ([T, E] after the scan)."""
+
     z: jax.Array
     u_enc: jax.Array
     u_dyn: jax.Array
@@ -64,13 +59,16 @@ class Transition(NamedTuple):
     reward: jax.Array
     terminated: jax.Array
     truncated: jax.Array
-    final_value: jax.Array
     u_map: jax.Array
     u_total: jax.Array
+    u_total_raw: jax.Array  # Eq. 15 before its clip (the U_total health statistic)
     map_norm: jax.Array
     episode_return: jax.Array
     episode_length: jax.Array
     optimal_steps: jax.Array
+    next_obs: jax.Array  # the pre-reset observation after the step
+    u_dyn_next: jax.Array  # U_dyn of next_obs, from the ensemble's prediction given (z_t, a_t)
+    obs: jax.Array | None  # the step's observation (stored for joint_training only)
 
 
 @struct.dataclass
@@ -78,9 +76,10 @@ class PPOState:
     agent_params: dict
     opt_state: optax.OptState
     wm_params: dict
-    actor: ActorCarry
+    actor: ActorCarry  # the runner state, carried across updates
     key: jax.Array
     updates_done: jax.Array
+    wm_opt_state: optax.OptState | None = None  # joint_training only
 
 
 def make_optimizer(config: Config) -> optax.GradientTransformation:
@@ -126,6 +125,7 @@ def init_ppo(key: jax.Array, wm_params: dict, config: Config) -> PPOState:
         actor=init_actor(k_env, config, config.num_envs),
         key=k_run,
         updates_done=jnp.int32(0),
+        wm_opt_state=world_model.joint_init(wm_params, config) if config.joint_training else None,
     )
 
 
@@ -162,85 +162,52 @@ def agent_forward(
     return z, u_enc, u_dyn, cell, map_state, out
 
 
-def rollout(state: PPOState, config: Config) -> tuple[PPOState, Transition, jax.Array]:
-    """Collect ``rollout_steps`` x ``num_envs`` transitions; returns the bootstrap value too."""
+def rollout(state: PPOState, config: Config) -> tuple[PPOState, Transition]:
+    """Collect ``rollout_steps`` x ``num_envs`` transitions from the carried runner state."""
     env, env_params = env_and_params(config)
-    mid_truncation = config.rollout_steps > env_params.max_steps
 
     def one_env(c: ActorCarry, key):
-        k_z, k_act, k_env, k_final = jax.random.split(key, 4)
+        k_z, k_act, k_env = jax.random.split(key, 3)
         z, u_enc, u_dyn, cell, map_after, out = agent_forward(
             state.agent_params, state.wm_params, c, k_z, state.updates_done, config, known_u_dyn=True
         )
         action = agent.sample_action(k_act, out.logits, out.eps)
         blp = agent.behaviour_log_prob(out.logits, action, out.eps)
         obs2, env_state2, reward, term, trunc, info = env.step(k_env, c.env_state, action, env_params)
-        # U_dyn of the next observation (Eq. 14 from (z_t, a_t)), shared by the pre-reset
-        # observation's value below and by the next step when the episode goes on.
+        # U_dyn of the next observation (Eq. 14 from (z_t, a_t)): the next step's when the episode
+        # goes on, and the bootstrap value's of the pre-reset observation either way.
         u_dyn_next = uncertainty.u_dyn(world_model.predict_next(state.wm_params, z, action, config))
-        # Value of the pre-reset observation, for bootstrapping a truncated episode.  When
-        # truncation can only fall on the segment's last step (segments start fresh episodes
-        # and are at most max_steps long) it is the segment's bootstrap value, computed once.
-        fc = c.replace(
-            obs=info["final_obs"],
-            map_state=map_after,
-            prev_z=z,
-            prev_action=action,
-            first=jnp.bool_(False),
-            u_dyn=u_dyn_next,
-        )
-        if mid_truncation:
-            final_value = agent_forward(
-                state.agent_params, state.wm_params, fc, k_final, state.updates_done, config, known_u_dyn=True
-            )[-1].value
-        else:
-            final_value = jnp.zeros_like(out.value)
         done = term | trunc
         new_c = ActorCarry(env_state2, obs2, map_after, z, action, done, u_dyn_next, info["final_obs"])
         tr = Transition(
-            z,
-            u_enc,
-            u_dyn,
-            cell,
-            c.first,
-            action,
-            blp,
-            out.eps,
-            out.value,
-            reward,
-            term,
-            trunc,
-            final_value,
-            out.u_map,
-            out.u_total,
-            out.map_norm,
-            info["episode_return"],
-            info["episode_length"],
-            info["optimal_steps"],
-        )
+            z, u_enc, u_dyn, cell, c.first, action, blp, out.eps, out.value, reward, term, trunc,
+            out.u_map, out.u_total, out.u_total_raw, out.map_norm, info["episode_return"],
+            info["episode_length"], info["optimal_steps"], info["final_obs"], u_dyn_next,
+            c.obs if config.joint_training else None,
+        )  # fmt: skip
         return new_c, tr
 
     def step(carry, key):
         keys = jax.random.split(key, config.num_envs)
         return jax.vmap(one_env)(carry, keys)
 
-    key, k_reset, k_roll, k_last = jax.random.split(state.key, 4)
-    # Every segment starts fresh episodes (Algorithm 1: "reset environment and neural map").
-    actor = init_actor(k_reset, config, config.num_envs)
-    actor, traj = jax.lax.scan(step, actor, jax.random.split(k_roll, config.rollout_steps))
-    # Bootstrap value: of the last step's pre-reset observation (its next observation when the
-    # episode goes on; ignored by GAE after a termination).
-    boot = actor.replace(obs=actor.final_obs, first=jnp.zeros_like(actor.first))
-    last = jax.vmap(
-        lambda c, k: (
-            agent_forward(
-                state.agent_params, state.wm_params, c, k, state.updates_done, config, known_u_dyn=True
-            )[-1].value
-        )
-    )(boot, jax.random.split(k_last, config.num_envs))
-    if not mid_truncation:
-        traj = traj._replace(final_value=traj.final_value.at[-1].set(last))
-    return state.replace(actor=actor, key=key), traj, last
+    key, k_roll = jax.random.split(state.key)
+    actor, traj = jax.lax.scan(step, state.actor, jax.random.split(k_roll, config.rollout_steps))
+    return state.replace(actor=actor, key=key), traj
+
+
+def post_step(wm_params, traj: Transition, key, config: Config) -> agent.PostStep:
+    """z, U_enc and U_dyn of every step's next observation [T, E] (batched encoder pass)."""
+    t, e = traj.reward.shape
+    flat = traj.next_obs.reshape((t * e, *traj.next_obs.shape[2:]))
+    k = jax.random.split(key, t * e) if config.policy_latent == "sample" else None
+
+    def enc(obs, kk):
+        latent = world_model.encode(wm_params, obs, config, kk)
+        return latent.z, world_model.latent_u_enc(latent, config)
+
+    z, u_enc = jax.vmap(enc)(flat, k) if k is not None else jax.vmap(lambda o: enc(o, None))(flat)
+    return agent.PostStep(z.reshape(t, e, -1), u_enc.reshape(t, e), traj.u_dyn_next)
 
 
 def gae(rewards, values, final_values, last_value, terminated, truncated, discount, lam):
@@ -268,38 +235,52 @@ def gae(rewards, values, final_values, last_value, terminated, truncated, discou
     return adv, adv + values
 
 
-def replay(agent_params, init_map, traj: Transition, updates_done, config: Config):
-    """Re-run steps 3-6 over a segment [T, B]; returns (logits, values, smoothness) [T, B, ...].
+def max_init_cells(config: Config) -> int:
+    """At most how many cells the map carried into a segment holds: one per step of the episode."""
+    env, env_params = env_and_params(config)
+    m = map_size_for(config)
+    return min(m * m, int(env_params.max_steps))
 
-    Segments start fresh episodes (``rollout`` resets env and map), so by default every
-    read is computed at once in closed form (``agent.replay_segment``); the literal
-    ``"total"`` write, whose written values depend on the reads, is replayed step by
-    step with the dense map from ``init_map``.
+
+def replay(agent_params, init_map, traj: Transition, updates_done, config: Config, post=None):
+    """Re-run steps 3-6 over a segment [T, B] from the maps ``init_map`` [B] stored at its start.
+
+    Returns (logits, values, smoothness, post values or None) [T, B, ...]; ``post`` (an
+    ``agent.PostStep`` [T, B]) asks for the value of each step's next observation too.  In closed
+    form by default (``agent.replay_segment``); the literal ``"total"`` write, whose written values
+    depend on the reads, is replayed step by step on the dense map.
     """
     nets = agent.make_nets(config)
     m = map_size_for(config)
+    init_map = jax.lax.stop_gradient(init_map)  # truncated BPTT: no gradient into earlier segments
     if not agent.sequential_writes(config):
-        fn = lambda x: agent.replay_segment(
-            agent_params, nets, x.z, x.u_enc, x.u_dyn, x.cell, x.first, m, config
-        )
-        return jax.vmap(fn, in_axes=1, out_axes=1)(traj)
+        k = max_init_cells(config)
 
-    def one(map_state, x):
+        def fn(x, mp, ps):
+            return agent.replay_segment(
+                agent_params, nets, x.z, x.u_enc, x.u_dyn, x.cell, x.first, m, config, mp, k, ps
+            )
+
+        return jax.vmap(fn, in_axes=(1, 0, 1), out_axes=1)(traj, init_map, post)
+
+    def one(map_state, x, ps):
         map_state = neural_map.reset_where(map_state, x.first, m, config.feature_dim)
         map_state, out = agent.map_step(
             agent_params, nets, map_state, x.cell, x.z, x.u_enc, x.u_dyn, updates_done, config
         )
-        return map_state, (out.logits, out.value, neural_map.smoothness_loss(map_state))
+        pv = None if ps is None else agent.map_value(agent_params, nets, map_state, ps, config)
+        return map_state, (out.logits, out.value, neural_map.smoothness_loss(map_state), pv)
 
-    def step(maps, x):
-        return jax.vmap(one)(maps, x)
+    def step(maps, xs):
+        x, ps = xs
+        return jax.vmap(one)(maps, x, ps)
 
-    _, (logits, values, smooth) = jax.lax.scan(step, init_map, traj)
-    return logits, values, smooth
+    _, (logits, values, smooth, post_values) = jax.lax.scan(step, init_map, (traj, post))
+    return logits, values, smooth, post_values
 
 
 def ppo_loss(agent_params, init_map, traj: Transition, adv, targets, updates_done, config: Config):
-    logits, values, smooth = replay(agent_params, init_map, traj, updates_done, config)
+    logits, values, smooth, _ = replay(agent_params, init_map, traj, updates_done, config)
     new_logp = agent.behaviour_log_prob(logits, traj.action, traj.eps)
     ratio = jnp.exp(new_logp - traj.behav_logp)
     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
@@ -318,16 +299,39 @@ def ppo_loss(agent_params, init_map, traj: Transition, adv, targets, updates_don
     return total, aux
 
 
+U_TOTAL_BINS = 10  # histogram of U_total over [0, 1) in tenths, plus one bin for clipped steps
+
+
+def u_total_health(traj: Transition) -> dict:
+    """U_total statistics over the steps that are not an episode's first (on a first step the map
+    is empty and U_map = 1 by construction).  ``u_total_clip_frac``: the fraction whose Eq. 15 sum
+    left [0, 1] and was clipped (an exact 1 that needed no clip does not count);
+    ``u_total_hist_k``: the fraction in [k/10, (k+1)/10) before the clip, ``u_total_hist_clip``: > 1."""
+    keep = ~traj.first
+    n = jnp.maximum(keep.sum(), 1)
+    raw = traj.u_total_raw
+    out = {"u_total_clip_frac": (keep & ((raw > 1.0) | (raw < 0.0))).sum() / n}
+    b = jnp.clip(jnp.floor(raw * U_TOTAL_BINS), 0, U_TOTAL_BINS).astype(jnp.int32)
+    b = jnp.where(raw > 1.0, U_TOTAL_BINS, jnp.minimum(b, U_TOTAL_BINS - 1))
+    for i in range(U_TOTAL_BINS):
+        out[f"u_total_hist_{i}"] = (keep & (b == i)).sum() / n
+    out["u_total_hist_clip"] = (keep & (b == U_TOTAL_BINS)).sum() / n
+    return out
+
+
 def update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
     """One PPO update: rollout, GAE, ``ppo_epochs`` x ``num_minibatches`` gradient steps."""
-    state, traj, last_value = rollout(state, config)
-    init_map = fresh_maps(config, config.num_envs)
+    init_map = state.actor.map_state  # the maps at the segment start (the loss replays from them)
+    k_post, k_wm = jax.random.split(jax.random.fold_in(state.key, 1))
+    state, traj = rollout(state, config)
+    post = post_step(state.wm_params, traj, k_post, config)
+    _, _, _, next_values = replay(state.agent_params, init_map, traj, state.updates_done, config, post)
     rewards = traj.reward + config.eta * traj.u_total
     adv, targets = gae(
         rewards,
         traj.value,
-        traj.final_value,
-        last_value,
+        next_values,
+        next_values[-1],
         traj.terminated,
         traj.truncated,
         config.discount,
@@ -335,11 +339,12 @@ def update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
     )
     opt = make_optimizer(config)
     mb = config.num_envs // config.num_minibatches
+    loss_traj = traj._replace(next_obs=None, obs=None)  # what the loss needs
 
     def minibatch(carry, idx):
         params, opt_state = carry
         take_t = lambda x: jnp.take(x, idx, axis=1)  # time-major [T, E]
-        sub_traj = jax.tree.map(take_t, traj)
+        sub_traj = jax.tree.map(take_t, loss_traj)
         sub_map = jax.tree.map(lambda x: jnp.take(x, idx, axis=0), init_map)
         grads, aux = jax.grad(ppo_loss, has_aux=True)(
             params, sub_map, sub_traj, take_t(adv), take_t(targets), state.updates_done, config
@@ -357,10 +362,12 @@ def update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
     (params, opt_state), aux = jax.lax.scan(
         epoch, (state.agent_params, state.opt_state), jax.random.split(k_ep, config.ppo_epochs)
     )
-    u_raw_hi = traj.u_total >= 1.0
-    u_raw_lo = traj.u_total <= 0.0
     metrics = {k: v.mean() for k, v in aux.items()}
+    if config.joint_training:
+        state, wm_metrics = joint_world_model(state, traj, k_wm, config)
+        metrics.update(wm_metrics)
     metrics.update(episode_stats(traj))
+    metrics.update(u_total_health(traj))
     metrics.update(
         {
             "reward": traj.reward.mean(),
@@ -368,7 +375,6 @@ def update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
             "u_dyn": traj.u_dyn.mean(),
             "u_map": traj.u_map.mean(),
             "u_total": traj.u_total.mean(),
-            "u_total_clip_frac": (u_raw_hi | u_raw_lo).mean(),
             "eps": traj.eps.mean(),
             "map_norm": traj.map_norm.mean(),
             "value": traj.value.mean(),
@@ -380,28 +386,49 @@ def update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
     return state, metrics
 
 
+def joint_world_model(state: PPOState, traj: Transition, key, config: Config):
+    """``joint_training``: ``num_minibatches`` steps of Eq. 28 (``world_model.joint_update``), each on
+    ``wm_batch_size`` transitions of the segment drawn without replacement; mean metrics."""
+    n = traj.reward.size
+    flat = lambda x: x.reshape((n, *x.shape[2:]))
+    data = {
+        "obs": flat(traj.obs),
+        "next_obs": flat(traj.next_obs),
+        "action": flat(traj.action),
+        "reward": flat(traj.reward),
+        "mask": jnp.ones((n,), jnp.float32),
+    }
+    b = min(config.wm_batch_size, n)
+
+    def step(carry, k):
+        params, opt_state = carry
+        k_idx, k_step = jax.random.split(k)
+        idx = jax.random.permutation(k_idx, n)[:b]
+        batch = jax.tree.map(lambda x: x[idx], data)
+        params, opt_state, m = world_model.joint_update(params, opt_state, batch, k_step, config)
+        return (params, opt_state), m
+
+    (wm_params, wm_opt), m = jax.lax.scan(
+        step, (state.wm_params, state.wm_opt_state), jax.random.split(key, config.num_minibatches)
+    )
+    return state.replace(wm_params=wm_params, wm_opt_state=wm_opt), {k: v.mean() for k, v in m.items()}
+
+
 def episode_stats(traj: Transition) -> dict:
     """Training-episode statistics of one segment ([T, num_envs] arrays of ``traj``).
 
-    * ``success_rate``: the fraction of the ``num_envs`` episodes the segment starts fresh whose
-      first end inside the segment is reaching the goal.  With ``rollout_steps >= max_steps`` every
-      such episode ends inside the segment, so this is the behaviour policy's success rate
-      (epsilon-mixture actions); with shorter segments (``GridNav-Rooms-13x13``: 100-step episodes,
-      50-step segments at the ``full`` preset) it is the success rate *within rollout_steps steps*.
-    * ``completed_success_rate``: terminations / completed episodes of the segment.  Biased upward
-      when segments are shorter than episodes (an episode cut by the segment's end is not counted,
-      and short successful ones are), so it is kept only beside ``success_rate``.
-    * ``episode_return``, ``episode_length``: means over the episodes completed inside the segment.
-    * ``episodes``: how many completed; ``episodes_cut``: how many were still running at the end.
+    Episodes span segments (the runner state carries over), so each episode is counted once, in
+    the segment where it ends, with its whole return and length (the env state accumulates them):
+    ``success_rate`` = goal reached / episodes ended in the segment (0 when none ended, see
+    ``episodes``), ``episode_return``, ``episode_length`` their means; ``episodes``: how many
+    ended; ``episodes_cut``: how many were still running at the segment end (they go on).
     """
     done = traj.terminated | traj.truncated
     n_done = jnp.maximum(done.sum(), 1)
-    first_end = done & (jnp.cumsum(done, axis=0) == 1)
     return {
         "episodes": done.sum(),
         "episodes_cut": (~done[-1]).sum(),
-        "success_rate": (traj.terminated & first_end).sum(axis=0).mean(),
-        "completed_success_rate": traj.terminated.sum() / n_done,
+        "success_rate": traj.terminated.sum() / n_done,
         "episode_return": jnp.where(done, traj.episode_return, 0).sum() / n_done,
         "episode_length": jnp.where(done, traj.episode_length, 0).sum() / n_done,
     }

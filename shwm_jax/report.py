@@ -13,8 +13,15 @@ Output: ``table3.md/.csv`` (the paper's Table 3 rows plus an oracle row), ``tabl
 (ablations), ``table5.md/.csv`` (+ ``table5_variants.csv``: calibration of every trained
 variant), ``headline.md`` (the short table for the README) and ``report.md``.
 
-Statistics (all across seeds; one value per seed = the mean over that seed's greedy
-evaluation episodes; ``shwm_jax.stats``):
+Evaluations.  The measured columns are the greedy evaluation (``per_seed[].eval``: argmax of
+pi, no epsilon), except the "Sampled success %" columns of Tables 3 and 4 and the headline
+(``per_seed[].eval_sampled``: actions drawn from pi, no epsilon, as many fresh episodes).
+Runs written before the sampled evaluation existed (no ``eval_sampled``) show "–" there, and
+so do the reference policies, which have one action rule each (their numbers are in the
+greedy columns).
+
+Statistics (all across seeds; one value per seed = the mean over that seed's evaluation
+episodes; ``shwm_jax.stats``):
 
 * mean ± sample std (ddof = 1), the 95 % percentile-bootstrap CI of the mean
   (``scipy.stats.bootstrap``, 10,000 resamples, seeded) and the IQM
@@ -136,11 +143,13 @@ FIGURES: tuple[tuple[str, str, str], ...] = (
      "Training episode return per PPO update for every trained variant (mean over seeds, 95% t-band), and "
      "the exploration rate ε of `shwm-nm` (Eq. 25)."),
     ("fig3_success.png", "Fig. 3 (success)",
-     "The same learning curves for the training success rate: the fraction of the episodes each "
-     "rollout segment starts that reach the goal inside it (`ppo.episode_stats`; with segments "
-     "shorter than the step limit, success within the segment's steps). Runs made before this "
-     "definition plot the success among the segment's completed episodes, which such segments bias "
-     "upward."),
+     "The same learning curves for the training success rate: the fraction of the episodes that end "
+     "in an update's rollout segment that reach the goal; episodes span segments (the runner state "
+     "carries over), so each is counted once, where it ends (`ppo.episode_stats`). Runs made before "
+     "the carried runner state started every segment with fresh episodes."),
+    ("fig9_u_total_histogram.png", "U_total histogram (not in the paper)",
+     "U_total of `shwm-nm` before its clip over the PPO steps that are not an episode's first, over the "
+     "last 10 updates (mean of seeds, std as error bars); the hatched bar is the clipped fraction."),
     ("fig4_uncertainty_heatmap.png", "Fig. 4",
      "Map uncertainty U_map after one greedy episode of seed 0's trained `shwm-nm` agent, cropped to the "
      "grid "
@@ -192,18 +201,22 @@ def _per_seed(run: dict, row: str) -> list[dict] | None:
     return None if m is None else m["per_seed"]
 
 
-def values(run: dict, row: str, key: str) -> np.ndarray | None:
-    """Per-seed values of ``key`` for a row (a trained variant or a reference policy); None if absent."""
+def values(run: dict, row: str, key: str, block: str = "eval") -> np.ndarray | None:
+    """Per-seed values of ``key`` for a row (a trained variant or a reference policy); None if absent.
+
+    ``block``: ``"eval"`` (greedy, DESIGN §5) or ``"eval_sampled"`` (actions drawn from pi; absent
+    in runs written before it existed and for the reference policies).
+    """
     per_seed = _per_seed(run, row)
     if not per_seed:
         return None
-    vals = [p["eval"].get(key) for p in per_seed]
+    vals = [(p.get(block) or {}).get(key) for p in per_seed]
     vals = [v for v in vals if v is not None and not (isinstance(v, float) and math.isnan(v))]
     return np.asarray(vals, float) if vals else None
 
 
-def _summary(run, row, key):
-    v = values(run, row, key)
+def _summary(run, row, key, block: str = "eval"):
+    v = values(run, row, key, block)
     return None if v is None else stats.summarize(v)
 
 
@@ -321,6 +334,12 @@ def _n_seeds(run, row) -> int:
 
 
 # ----------------------------------------------------------------------------- Table 3
+SAMPLED = "eval_sampled"
+SAMPLED_COL = "sampled_success_rate"  # the markdown/csv column of the sampled evaluation's success
+SAMPLED_MISSING = (
+    "“–” there: a run written before the sampled evaluation existed, or a reference policy (random "
+    "and oracle have one action rule each; their numbers are in the other columns)."
+)
 T3_METRICS = ("avg_reward", "success_rate", "trajectory_length", "latent_mse", "recon_mse")
 T4_METRICS = ("avg_reward", "success_rate", "u_total")
 
@@ -345,6 +364,16 @@ def _nav_table(run: dict, spec, metrics: Sequence[str], title_rows: Sequence[tup
                 row_md[m] = f"{_fmt(s, 100.0 if pct else 1.0, digits)}; IQM {iqm}"
             row_md[m + "_paper"] = _paper(paper.get(m), m)
             row_csv.update(_csv_metric_cells(m, s, paper.get(m)))
+            if m == "success_rate":  # the sampled evaluation's success beside the greedy one
+                ss = _summary(run, key, m, SAMPLED)
+                if status is not None:
+                    row_md[SAMPLED_COL] = status
+                elif ss is None:
+                    row_md[SAMPLED_COL] = "–"
+                else:
+                    row_md[SAMPLED_COL] = f"{_fmt(ss, 100.0, digits)}; IQM {_num(ss['iqm'], digits, 100.0)}"
+                cells = _csv_metric_cells(SAMPLED_COL, ss)
+                row_csv.update({c: v for c, v in cells.items() if c != f"{SAMPLED_COL}_paper"})
         for m in ("success_rate", "avg_reward"):
             pw, pp = _tests(run, key, m)
             row_md[f"p_{m}"] = "–" if key == BASELINE or pw is None else f"{_p(pw)} / {_p(pp)}"
@@ -356,6 +385,9 @@ def _nav_table(run: dict, spec, metrics: Sequence[str], title_rows: Sequence[tup
     for m, name in title_rows:
         md_cols += [m, m + "_paper"]
         headers += [name, f"{name}: paper"]
+        if m == "success_rate":
+            md_cols.append(SAMPLED_COL)
+            headers.append("Sampled success %")
     md_cols += ["p_success_rate", "p_avg_reward"]
     headers += ["p success vs SHWM-NM (Welch / perm.)", "p reward vs SHWM-NM (Welch / perm.)"]
     renamed = [{h: r.get(c) for c, h in zip(md_cols, headers, strict=True)} for r in md_rows]
@@ -370,9 +402,11 @@ def _nav_table(run: dict, spec, metrics: Sequence[str], title_rows: Sequence[tup
 def _legend_nav() -> str:
     return (
         "Cells: mean ± std [95% bootstrap CI]; IQM, across seeds (one value per seed: the mean over its "
-        "greedy evaluation episodes; IQM = interquartile mean); success in %; paper = the value "
+        "evaluation episodes; IQM = interquartile mean); success in %; paper = the value "
         "the paper reports; p = two-sided Welch t-test / permutation test of the per-seed values against "
-        "`shwm-nm` (uncorrected)."
+        "`shwm-nm` (uncorrected). Every column is the **greedy** evaluation (argmax of π, no ε; "
+        "metrics.json `eval`) except **Sampled success %**: the same agent on as many fresh episodes "
+        "with actions drawn from π (no ε; `eval_sampled`). " + SAMPLED_MISSING
     )
 
 
@@ -480,7 +514,15 @@ def _context(run: dict) -> str:
     preset = e.get("preset", "?")
     seeds = e.get("seeds") or []
     ep = e.get("eval_episodes", "?")
-    return f"{env}, preset `{preset}`, {len(seeds)} seeds, {ep} greedy evaluation episodes per seed"
+    text = f"{env}, preset `{preset}`, {len(seeds)} seeds, {ep} greedy evaluation episodes per seed"
+    if _has_sampled(run):
+        text += " (and as many with actions sampled from π)"
+    return text
+
+
+def _has_sampled(run: dict) -> bool:
+    """Whether any trained variant's metrics.json has the sampled evaluation (newer runs)."""
+    return any(SAMPLED in p for m in run["metrics"].values() for p in m.get("per_seed") or [])
 
 
 def write_tables(run_dir, tables: Sequence[int] | None = None) -> dict[int, str]:
@@ -543,25 +585,37 @@ def headline(run: dict) -> str:
         s_succ, s_rew, s_len = (
             _summary(run, key, k) for k in ("success_rate", "avg_reward", "trajectory_length")
         )
+        s_samp = _summary(run, key, "success_rate", SAMPLED)
         rows.append(
             {
                 "Method": label,
                 "Success %": status or _fmt(s_succ, 100.0, 1),
+                "Sampled success %": status or _fmt(s_samp, 100.0, 1),
                 "paper success": _paper(paper.get("success_rate"), "success_rate"),
                 "Avg reward": status or _fmt(s_rew, 1.0, 2),
                 "paper reward": _paper(paper.get("avg_reward"), "avg_reward"),
                 "Trajectory length": status or _fmt(s_len, 1.0, 1),
             }
         )
-    cols = ["Method", "Success %", "paper success", "Avg reward", "paper reward", "Trajectory length"]
-    return f"{_context(run)}; mean ± std [95% bootstrap CI] across seeds\n\n" + stats.markdown_table(
-        rows, cols
+    cols = [
+        "Method",
+        "Success %",
+        "Sampled success %",
+        "paper success",
+        "Avg reward",
+        "paper reward",
+        "Trajectory length",
+    ]
+    return (
+        f"{_context(run)}; mean ± std [95% bootstrap CI] across seeds. Greedy evaluation (argmax of π, "
+        "no ε) except Sampled success % (actions drawn from π, no ε; “–”: not recorded, or a reference "
+        "policy)\n\n" + stats.markdown_table(rows, cols)
     )
 
 
 # ----------------------------------------------------------------------------- findings
-def _mean(run, row, key):
-    v = values(run, row, key)
+def _mean(run, row, key, block: str = "eval"):
+    v = values(run, row, key, block)
     return None if v is None else float(np.mean(v))
 
 
@@ -649,6 +703,16 @@ def findings(run: dict) -> list[str]:
                 f"No trained variant differs from `shwm-nm` in success rate with both p < 0.05 "
                 f"(uncorrected, {n} seeds)."
             )
+    g, smp = _mean(run, BASELINE, "success_rate"), _mean(run, BASELINE, "success_rate", SAMPLED)
+    if g is not None and smp is not None:
+        g_to, s_to = _mean(run, BASELINE, "timeout_rate"), _mean(run, BASELINE, "timeout_rate", SAMPLED)
+        txt = (
+            f"**Greedy vs sampled.** `{BASELINE}` reaches {100 * g:.1f}% success greedily (argmax of π) "
+            f"and {100 * smp:.1f}% with its actions drawn from π (no ε in either)"
+        )
+        if g_to is not None and s_to is not None:
+            txt += f"; {100 * g_to:.1f}% and {100 * s_to:.1f}% of the episodes run to the step limit"
+        out.append(txt + ".")
     ece = _mean(run, BASELINE, "ece")
     if ece is not None:
         txt = f"ECE of the ensemble's variance is {ece:.4g} (paper: 2.649, binning not stated)"
@@ -851,8 +915,9 @@ def build_report(run_dir) -> str:
         sections.append(_table_section(n, run))
     sections.append(
         "## Statistics\n\n"
-        "One value per seed (the mean over its greedy evaluation episodes; world-model metrics on the test "
-        "split). Across seeds: mean ± sample std (ddof = 1); 95% percentile bootstrap CI of the mean "
+        "One value per seed (the mean over its greedy evaluation episodes, or over its sampled ones for the "
+        "sampled success; world-model metrics on the test split). Across seeds: mean ± sample std "
+        "(ddof = 1); 95% percentile bootstrap CI of the mean "
         "(`scipy.stats.bootstrap`, 10,000 resamples, seeded); IQM = `scipy.stats.trim_mean(x, 0.25)`. "
         "Against `shwm-nm`: two-sided Welch t-test (`scipy.stats.ttest_ind(equal_var=False)`) and two-sided "
         "permutation test of the difference of means (`scipy.stats.permutation_test`, exact when there are "

@@ -3,6 +3,20 @@
 
 A run directory is written atomically file by file (write to a temporary name, then
 ``os.replace``), so an interrupted write never leaves a half-written JSON behind.
+
+Evaluation blocks of ``metrics.json`` (DESIGN §5):
+
+* ``per_seed[].eval`` -- greedy evaluation (argmax of pi, latent of ``policy_latent``, the mean
+  by default, no epsilon) plus the world-model and calibration metrics (``EVAL_KEYS``);
+* ``per_seed[].eval_sampled`` -- the same navigation and uncertainty metrics with actions drawn
+  from pi (no epsilon) on as many fresh episodes (``SAMPLED_EVAL_KEYS``);
+* ``summary`` summarises ``eval`` across seeds, ``summary_sampled`` (same layout) summarises
+  ``eval_sampled``; the keys of ``summary`` are those of older files.
+
+``timeout_rate`` is the fraction of episodes truncated at the step limit without reaching the
+goal (on GridNav ``success_rate + timeout_rate == 1``).  Files written before the sampled
+evaluation existed lack ``eval_sampled``, ``summary_sampled`` and ``timeout_rate``; the report
+(``shwm_jax.report``) shows "–" for them, ``validate_metrics`` rejects them.
 """
 
 from __future__ import annotations
@@ -27,6 +41,7 @@ EVAL_KEYS = (
     "trajectory_length",
     "optimal_length",
     "path_efficiency",
+    "timeout_rate",
     "latent_mse",
     "recon_mse",
     "reward_mse",
@@ -49,7 +64,29 @@ TIMING_KEYS = (
     "total_s",
     "env_steps",
 )
-TABLE_KEYS = ("avg_reward", "success_rate", "trajectory_length", "optimal_length", "path_efficiency")
+# The navigation and uncertainty keys of ``eval_sampled`` (no world-model or calibration metrics:
+# those do not depend on how the actions are chosen and stay in ``eval``).
+SAMPLED_EVAL_KEYS = (
+    "avg_reward",
+    "success_rate",
+    "trajectory_length",
+    "optimal_length",
+    "path_efficiency",
+    "timeout_rate",
+    "u_enc",
+    "u_dyn",
+    "u_map",
+    "u_total",
+)
+TABLE_KEYS = (
+    "avg_reward",
+    "success_rate",
+    "trajectory_length",
+    "optimal_length",
+    "path_efficiency",
+    "timeout_rate",
+)
+FRACTION_KEYS = ("success_rate", "timeout_rate", "path_efficiency")
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
@@ -81,10 +118,20 @@ def per_seed_eval(seed_index: int, eval_batched: dict, wm_metrics: dict, calibra
     return out
 
 
-def summarize_seeds(per_seed: Sequence[dict], keys: Sequence[str] = EVAL_KEYS) -> dict:
+def per_seed_sampled_eval(seed_index: int, eval_sampled_batched: dict) -> dict:
+    """The ``eval_sampled`` block of one seed (``SAMPLED_EVAL_KEYS``)."""
+    out = {}
+    for k in SAMPLED_EVAL_KEYS:
+        v = eval_sampled_batched.get(k)
+        out[k] = None if v is None else float(np.asarray(v)[seed_index])
+    return out
+
+
+def summarize_seeds(per_seed: Sequence[dict], keys: Sequence[str] = EVAL_KEYS, block: str = "eval") -> dict:
+    """mean, std, ci95, iqm across seeds of ``per_seed[].<block>[key]`` for every key present."""
     summary = {}
     for k in keys:
-        vals = [p["eval"][k] for p in per_seed if p["eval"].get(k) is not None]
+        vals = [p[block][k] for p in per_seed if (p.get(block) or {}).get(k) is not None]
         if vals:
             s = stats.summarize(np.asarray(vals, float))
             summary[k] = {"mean": s["mean"], "std": s["std"], "ci95": list(s["ci95"]), "iqm": s["iqm"]}
@@ -103,6 +150,8 @@ def build_metrics(
         "summary": summarize_seeds(per_seed),
         "timing": {k: timing.get(k, 0) for k in TIMING_KEYS},
     }
+    if any("eval_sampled" in p for p in per_seed):
+        metrics["summary_sampled"] = summarize_seeds(per_seed, SAMPLED_EVAL_KEYS, "eval_sampled")
     if references:
         metrics["references"] = references
     return to_jsonable(metrics)
@@ -185,21 +234,38 @@ def validate_metrics(metrics: dict) -> None:
     ):
         need(isinstance(metrics.get(key), typ), f"'{key}' must be a {typ.__name__}")
     need(len(metrics["per_seed"]) == len(metrics["seeds"]), "one per_seed entry per seed")
-    for entry, seed in zip(metrics["per_seed"], metrics["seeds"], strict=True):
-        need(entry.get("seed") == seed, f"per_seed seed {entry.get('seed')} != {seed}")
-        ev = entry.get("eval")
-        need(isinstance(ev, dict), "per_seed[].eval must be a dict")
-        missing = [k for k in EVAL_KEYS if k not in ev]
-        need(not missing, f"per_seed[].eval lacks {missing}")
-        for k in EVAL_KEYS:
-            need(ev[k] is None or isinstance(ev[k], int | float), f"eval.{k} must be a number or null")
-        need(0.0 <= ev["success_rate"] <= 1.0, f"success_rate {ev['success_rate']} not in [0, 1]")
+
+    def check_block(ev, where: str, keys: Sequence[str]):
+        need(isinstance(ev, dict), f"{where} must be a dict")
+        missing = [k for k in keys if k not in ev]
+        need(not missing, f"{where} lacks {missing}")
+        for k in keys:
+            need(ev[k] is None or isinstance(ev[k], int | float), f"{where}.{k} must be a number or null")
+        for k in FRACTION_KEYS:
+            v = ev[k]
+            need(v is not None and 0.0 <= v <= 1.0, f"{where}.{k} {v} not in [0, 1]")
         need(
-            ev["trajectory_length"] >= ev["optimal_length"] * ev["success_rate"] - 1e-6,
-            "trajectory_length shorter than optimal",
+            ev["success_rate"] + ev["timeout_rate"] <= 1.0 + 1e-6,
+            f"{where}: success_rate {ev['success_rate']} + timeout_rate {ev['timeout_rate']} > 1",
         )
-    for k, s in metrics["summary"].items():
-        need(set(s) >= {"mean", "std", "ci95", "iqm"}, f"summary.{k} needs mean, std, ci95, iqm")
-        need(len(s["ci95"]) == 2, f"summary.{k}.ci95 must be [lo, hi]")
+        if ev["trajectory_length"] is not None and ev["optimal_length"] is not None:
+            need(
+                ev["trajectory_length"] >= ev["optimal_length"] * ev["success_rate"] - 1e-6,
+                f"{where}: trajectory_length shorter than optimal",
+            )
+
+    for i, (entry, seed) in enumerate(zip(metrics["per_seed"], metrics["seeds"], strict=True)):
+        need(entry.get("seed") == seed, f"per_seed seed {entry.get('seed')} != {seed}")
+        check_block(entry.get("eval"), f"per_seed[{i}].eval", EVAL_KEYS)
+        need(
+            "eval_sampled" in entry,
+            f"per_seed[{i}] lacks eval_sampled (the sampled evaluation; a file written before it existed?)",
+        )
+        check_block(entry["eval_sampled"], f"per_seed[{i}].eval_sampled", SAMPLED_EVAL_KEYS)
+    need(isinstance(metrics.get("summary_sampled"), dict), "'summary_sampled' must be a dict")
+    for block in ("summary", "summary_sampled"):
+        for k, s in metrics[block].items():
+            need(set(s) >= {"mean", "std", "ci95", "iqm"}, f"{block}.{k} needs mean, std, ci95, iqm")
+            need(len(s["ci95"]) == 2, f"{block}.{k}.ci95 must be [lo, hi]")
     missing = [k for k in TIMING_KEYS if k not in metrics["timing"]]
     need(not missing, f"timing lacks {missing}")

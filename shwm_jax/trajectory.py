@@ -35,9 +35,9 @@ from shwm_jax import evaluate, world_model
 __all__ = ["record_episodes", "select_episode", "pick_episode", "reconstruct", "record_greedy_episode"]
 
 
-def _record(key, agent_params, wm_params, config, num_episodes: int):
+def _record(key, agent_params, wm_params, config, num_episodes: int, sampled: bool = False):
     env, params = envs.make(config.env_id)
-    act = evaluate.agent_act_fn(agent_params, wm_params, config)
+    act = evaluate.agent_act_fn(agent_params, wm_params, config, sampled=sampled)
     carry0 = evaluate.agent_carry_init(config)
 
     def one(key):
@@ -80,14 +80,17 @@ def _record(key, agent_params, wm_params, config, num_episodes: int):
     return jax.vmap(one)(jax.random.split(key, num_episodes))
 
 
-_record_jit = jax.jit(_record, static_argnames=("num_episodes",))  # config: a pytree argument
+_record_jit = jax.jit(_record, static_argnames=("num_episodes", "sampled"))  # config: a pytree argument
 
 
-def record_episodes(key, agent_params, wm_params, config, num_episodes: int = 4) -> dict[str, np.ndarray]:
-    """``num_episodes`` recorded greedy episodes; numpy arrays with a leading episode axis (module doc)."""
+def record_episodes(
+    key, agent_params, wm_params, config, num_episodes: int = 4, sampled: bool = False
+) -> dict[str, np.ndarray]:
+    """``num_episodes`` recorded greedy episodes (``sampled=True``: actions drawn from pi, no epsilon,
+    as ``evaluate.agent_act_fn``); numpy arrays with a leading episode axis (module doc)."""
     if not isinstance(num_episodes, int) or num_episodes < 1:
         raise ValueError(f"num_episodes={num_episodes!r} is invalid; allowed: an integer >= 1")
-    out = _record_jit(key, agent_params, wm_params, config, num_episodes)
+    out = _record_jit(key, agent_params, wm_params, config, num_episodes, sampled)
     out = jax.tree.map(np.asarray, jax.device_get(out))
     out["success"] = out["terminated"].any(axis=1)
     return out

@@ -48,9 +48,14 @@ def u_local(u_enc, u_dyn, config) -> jax.Array:
     return jnp.clip(u_enc * config.u_enc_scale + u_dyn * config.u_dyn_scale, 0.0, 1.0)
 
 
+def u_total_raw(u_enc, u_dyn, u_map, config) -> jax.Array:
+    """Eq. 15 before the clip: U_enc * u_enc_scale + U_dyn * u_dyn_scale + U_map."""
+    return u_enc * config.u_enc_scale + u_dyn * config.u_dyn_scale + u_map
+
+
 def u_total(u_enc, u_dyn, u_map, config) -> jax.Array:
     """Eq. 15 (clipped, DESIGN §3): clip(U_enc * u_enc_scale + U_dyn * u_dyn_scale + U_map, 0, 1)."""
-    return jnp.clip(u_enc * config.u_enc_scale + u_dyn * config.u_dyn_scale + u_map, 0.0, 1.0)
+    return jnp.clip(u_total_raw(u_enc, u_dyn, u_map, config), 0.0, 1.0)
 
 
 def exploration_epsilon(u_total, updates_done, config) -> jax.Array:

@@ -14,7 +14,8 @@ episodes' first ones is reconstructed; o_t would skip the goal-reaching final ob
 * ``recon`` (Eq. 29): mean over the N*N*C pixels of (Decoder(z_{t+1}) - o_{t+1})^2, with s the
   reparameterised sample (s = mu for ``deterministic-latent``);
 * ``kl`` (Eq. 30): KL(q(s|o) || N(0, I)) summed over the 16 stochastic dims (closed form,
-  ``distrax``), weighted by ``config.kl_weight``; 0 for ``deterministic-latent``;
+  ``distrax``), weighted by ``config.kl_weight``, with free bits (below); 0 for
+  ``deterministic-latent``;
 * ``dyn`` (Eq. 31 per member): member m's mean of ||z^(m)_{t+1} - sg([d_{t+1}; mu_{t+1}])||^2 (a
   squared norm over the 32 dims) on *its own* minibatch, averaged over the M members; Eq. 31 on
   the ensemble mean is the reported ``latent_mse``;
@@ -37,6 +38,25 @@ made from measurements on the ``paper`` data, quoted below):
 * the dynamics loss trains the ensemble only: its inputs z_t and targets [d_{t+1}; mu_{t+1}]
   are stop-gradiented (the members have their own minibatches, and a representation that a
   regression could move would move U_dyn's scale with it).
+
+Free bits (``config.kl_free_bits`` = lambda, default 0.5 nats per dim; Kingma et al. 2016): the loss's
+KL term is sum_j max(lambda, KL_j), KL_j the batch mean of dim j's KL, so a dim whose KL is below
+lambda gets no KL gradient (``kl_free_bits_term``; the reported ``kl`` stays Eq. 30's value).
+With the plain KL (lambda = 0) the stochastic half sat at the prior: d carries what the decoder
+needs, and test U_enc = mean(sigma^2) was 1.000 from the first epoch on.  Measured on
+GridNav-Paper-8x8, 2 seeds (0, 1), test split (``pipeline.phase1``/``phase2`` under
+``jit(vmap)``):
+
+  preset (epochs x batch)  lambda  U_enc          recon MSE        latent MSE     U_dyn
+  paper (50 x 32)          0       1.000, 1.000   0.00095, 0.00136 0.037, 0.042   0.289, 0.326
+  paper (50 x 32)          0.5     0.258, 0.243   0.00109, 0.00113 0.037, 0.041   0.295, 0.329
+  full (20 x 256)          0       0.999, 0.999   0.00258, 0.00214 0.173, 0.200   0.234, 0.230
+  full (20 x 256)          0.5     0.568, 0.627   0.00253, 0.00216 0.166, 0.194   0.241, 0.230
+
+(The paper reports a mean aleatoric uncertainty of 0.2411.)  At the ``full`` preset U_enc is
+still falling at the last epoch (20x fewer steps) and the test KL (1.1-1.5 nats) is below
+16 lambda; recon there misses 0.002 with either lambda.  With lambda = 0 the results equal the
+code before free bits to float rounding (histories bitwise or to ~2e-7).
 
 Latent scale: d is layer-normalised over its 16 dims (no affine; ``networks.Encoder``).
 Reconstruction alone leaves d's scale free, and with the sampled s beside it in z the decoder
@@ -65,15 +85,22 @@ Initialisation: He-normal convolutions (``networks``), and the decoder's output 
 logit of the training data's mean pixel per channel (``init_output_bias``, data-dependent):
 both shorten the plateau on which the decoder outputs the mean image.
 
+Joint training (phase 3, ``config.joint_training``; DESIGN §3): ``joint_init`` / ``joint_update``
+take one Adam step of the same ``wm_loss`` (same routing) on any flat batch of transitions, e.g.
+a PPO rollout's.  There are no per-member minibatch orders there: every member regresses on the
+same batch (``member_batch=None``).
+
 Evaluation (validation history, ``world_model_metrics``) uses the latent mean z = [d; mu].
-Everything is float32; numeric hyperparameters (``wm_lr``, ``kl_weight``, ``logvar_min/max``,
-``reward_encoder_grad``) are read from the traced config, so a sweep over them compiles once.
+Everything is float32; numeric hyperparameters (``wm_lr``, ``kl_weight``, ``kl_free_bits``,
+``logvar_min/max``, ``reward_encoder_grad``) are read from the traced config, so a sweep over
+them compiles once.
 """
 
 from __future__ import annotations
 
 import math
 
+import distrax
 import jax
 import jax.numpy as jnp
 import optax
@@ -226,6 +253,22 @@ def _masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
     return jnp.sum(mask * x) / jnp.maximum(jnp.sum(mask), 1.0)
 
 
+def kl_free_bits_term(mu: jax.Array, logvar: jax.Array, mask: jax.Array, free_bits) -> jax.Array:
+    """The KL term of the loss with free bits (Kingma et al. 2016, "Improved variational inference
+    with inverse autoregressive flow"): sum_j max(free_bits, KL_j), KL_j the ``mask``-weighted batch
+    mean of dim j's KL (Eq. 30 per dim).
+
+    A dim whose batch-mean KL is below ``free_bits`` (nats) gets no KL gradient.  With
+    ``free_bits`` = 0 it is the plain Eq. 30 KL (summed over dims, mean over the batch); 0 when
+    no row is valid."""
+    q = networks.stochastic_distribution(mu, logvar)
+    per_dim = q.kl_divergence(distrax.Normal(jnp.zeros_like(mu), jnp.ones_like(mu)))  # [B, sto_dim]
+    w = mask.astype(per_dim.dtype)[..., None]
+    n = jnp.sum(w)
+    kl_dim = jnp.sum(w * per_dim, axis=0) / jnp.maximum(n, 1.0)  # [sto_dim]
+    return jnp.where(n > 0, jnp.sum(jnp.maximum(kl_dim, free_bits)), 0.0)  # 0 on an all-padding batch
+
+
 def wm_loss(
     params: WMParams,
     batch: dict,
@@ -243,7 +286,9 @@ def wm_loss(
     member m's own minibatch of (block-cached) latents, ``z`` [M, B, 32] (inputs), ``action`` int
     [M, B], ``target`` [M, B, 32] and ``mask`` [M, B].  Without it every member regresses
     sg(z_t) -> sg([d_{t+1}; mu_{t+1}]) on ``batch`` (e.g. joint training on rollout data).
-    Components: recon, kl, dyn (mean over members of their own losses), reward, ``dyn_members`` [M].
+    Components: recon, kl (Eq. 30, the value reported), kl_loss (the KL term the total uses:
+    ``kl_free_bits_term``, equal to kl when ``config.kl_free_bits`` = 0), dyn (mean over members of
+    their own losses), reward, ``dyn_members`` [M].
     ``eps`` [B, sto_dim] (optional) replaces the draw of the sample's noise from ``key``.
     """
     next_obs = batch["next_obs"]
@@ -260,8 +305,9 @@ def wm_loss(
         _, mu_k, logvar_k = enc.apply({"params": params["encoder"]}, jax.lax.stop_gradient(h),
                                       config.logvar_min, config.logvar_max, method="heads")  # fmt: skip
         kl = _masked_mean(networks.kl_standard_normal(mu_k, logvar_k), mask)
+        kl_loss = kl_free_bits_term(mu_k, logvar_k, mask, config.kl_free_bits)
     else:
-        kl = jnp.zeros((), jnp.float32)
+        kl = kl_loss = jnp.zeros((), jnp.float32)
     z_r = _scale_grad(lat.z, config.reward_encoder_grad)
     reward = _masked_mean(jnp.square(predict_reward(params, z_r) - batch["reward"]), mask)
 
@@ -282,8 +328,9 @@ def wm_loss(
     dyn_members = jnp.sum(m_mask * sq, axis=-1) / jnp.maximum(jnp.sum(m_mask, axis=-1), 1.0)
     dyn = jnp.mean(dyn_members)
 
-    total = recon + config.kl_weight * kl + dyn + reward
-    return total, {"recon": recon, "kl": kl, "dyn": dyn, "reward": reward, "dyn_members": dyn_members}
+    total = recon + config.kl_weight * kl_loss + dyn + reward
+    return total, {"recon": recon, "kl": kl, "kl_loss": kl_loss, "dyn": dyn, "reward": reward,
+                   "dyn_members": dyn_members}  # fmt: skip
 
 
 def optimizer(config) -> optax.GradientTransformation:
@@ -297,6 +344,52 @@ def train_step(params, opt_state, batch, member_batch, key, config, eps=None):
                                                                    eps)  # fmt: skip
     updates, opt_state = optimizer(config).update(grads, opt_state, params)
     return optax.apply_updates(params, updates), opt_state, loss, aux
+
+
+# ------------------------------------------------------------ joint training (phase 3)
+JOINT_METRICS = ("wm_loss", "wm_recon", "wm_kl", "wm_dyn", "wm_reward")
+
+
+def joint_init(params: WMParams, config) -> optax.OptState:
+    """Optimizer state for ``joint_update``: a fresh state of the pre-training optimizer
+    (``optimizer(config)``, Adam at ``wm_lr``) for ``params``."""
+    return optimizer(config).init(params)
+
+
+def joint_update(params: WMParams, opt_state, batch: dict, key: jax.Array, config):
+    """One Adam step of the pre-training loss ``wm_loss`` on arbitrary transitions (phase 3's
+    ``joint_training``: Eq. 28 continues on rollout data); returns (params, opt_state, metrics).
+
+    ``batch``: flat arrays with a leading transition axis B: ``obs`` and ``next_obs`` [B, N, N, C]
+    (for a step that ended an episode, ``next_obs`` is the pre-reset final observation),
+    ``action`` int [B], ``reward`` [B] (the environment's reward r_t, not the bonus-augmented
+    one) and ``mask`` [B] (float or bool; 1 = a valid transition).  The loss and its gradient
+    routing are ``wm_loss``'s (``train_step``), with one difference from pre-training: there are no
+    per-member minibatch orders here (``member_batch=None``), so every ensemble member regresses
+    sg(z_t) -> sg([d_{t+1}; mu_{t+1}]) on this same batch, with z_t = [d_t; s_t] a fresh
+    (stop-gradiented) encoding of ``obs``.  Members still differ by their parameters.  ``key``
+    draws the samples s of z_{t+1} and z_t.
+
+    Masked-out rows contribute nothing: they are zeroed before the loss, so their content
+    (even NaN) cannot reach the result, and a batch with no valid transition leaves ``params``
+    and ``opt_state`` unchanged (Adam's momentum would otherwise still move the parameters).
+    ``metrics``: the scalars of ``JOINT_METRICS`` (``wm_kl`` the raw Eq. 30 KL, before
+    ``kl_weight`` and free bits) computed on the batch before the step, and ``wm_valid``, the
+    number of valid transitions.  Jittable and vmappable over seeds (params, opt_state, batch,
+    key); numeric config leaves stay traced.
+    """
+    mask = batch["mask"].astype(bool)
+    rows = lambda x: jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - 1)), x, jnp.zeros_like(x))
+    clean = {k: rows(batch[k]) for k in ("obs", "next_obs", "action", "reward")}
+    clean["mask"] = mask.astype(jnp.float32)
+    new_p, new_o, loss, aux = train_step(params, opt_state, clean, None, key, config)
+    any_valid = jnp.any(mask)
+    params, opt_state = jax.tree.map(
+        lambda a, o: jnp.where(any_valid, a, o), (new_p, new_o), (params, opt_state)
+    )
+    metrics = {"wm_loss": loss, "wm_recon": aux["recon"], "wm_kl": aux["kl"], "wm_dyn": aux["dyn"],
+               "wm_reward": aux["reward"], "wm_valid": jnp.sum(clean["mask"])}  # fmt: skip
+    return params, opt_state, metrics
 
 
 # ----------------------------------------------------------------------- split passes

@@ -94,6 +94,10 @@ def test_metrics_follow_the_schema(sweep):
         assert m["variant"] == v and m["seeds"] == [0, 1, 2, 3] and m["config"]["eval_episodes"] == 16
         for p in m["per_seed"]:
             assert {"ece_scaled", "nll_scaled", "variance_scale"} <= set(p["eval"])
+            assert set(p["eval_sampled"]) == set(results.SAMPLED_EVAL_KEYS)
+            for block in (p["eval"], p["eval_sampled"]):  # GridNav: every failure is a timeout
+                assert block["success_rate"] + block["timeout_rate"] == pytest.approx(1.0, abs=1e-6)
+        assert set(m["summary_sampled"]) == set(results.SAMPLED_EVAL_KEYS)
         assert set(m["references"]) == {"random", "oracle"}
         assert m["timing"]["total_s"] > 0 and m["timing"]["env_steps"] == 4 * 4 * 16 * 4
     refs = load(out / "runs" / "references.json")
@@ -157,6 +161,10 @@ def test_tables_mark_rows_not_run_and_match_the_metrics(sweep):
     m = load(out / "runs" / "shwm-nm" / "metrics.json")
     rows = {r["row"]: r for r in report.table3(report.load_run(out))[1]}
     assert rows["shwm-nm"]["success_rate_mean"] == pytest.approx(m["summary"]["success_rate"]["mean"])
+    sampled = m["summary_sampled"]["success_rate"]["mean"]
+    assert rows["shwm-nm"]["sampled_success_rate_mean"] == pytest.approx(sampled)
+    assert rows["random"]["sampled_success_rate_mean"] is None  # a reference policy: one evaluation
+    assert "Sampled success %" in md3 and "`eval_sampled`" in md3
     assert rows["random"]["status"] == "ok" and rows["no-ensemble"]["status"] == "not run"
     text = (out / "report.md").read_text()
     assert e_cmd(out) in text and "Total wall-clock" in text and "## Table 5" in text
@@ -192,7 +200,10 @@ def test_recorded_episode_is_consistent(sweep):
     visited[cells[:, 0], cells[:, 1]] = True
     u = ep["map_uncertainty"][-1]
     assert np.all(u[visited] < 1.0) and np.all(u[~visited] == 1.0)
-    assert np.all((ep["u_total"] >= 0) & (ep["u_total"] <= 1))
+    # the empty map reads U_map = 1 on the first step; afterwards the (pooled) read is live
+    assert ep["u_total"][0] == pytest.approx(1.0)
+    if t > 2:
+        assert ep["u_total"][1:].min() < 0.95
     assert ep["obs"].shape == ep["recon"].shape and ep["obs"].shape[0] == min(8, t)
 
 

@@ -65,3 +65,14 @@ def test_two_processes_write_their_own_seeds_and_process_0_merges(tmp_path):
     results.validate_metrics(m)
     hist = (out / "history.csv").read_text().splitlines()
     assert {line.split(",")[1] for line in hist[1:]} == {"0", "1"}
+    # the trained agent of every seed (rows gathered from both processes), written by process 0
+    import jax
+    import numpy as np
+
+    from shwm_jax import load_run
+
+    run = load_run(out)
+    assert run.seeds == [0, 1]
+    kernel = np.asarray(run.agent_params["policy"]["Dense_0"]["kernel"])
+    assert kernel.shape[0] == 2 and not np.array_equal(kernel[0], kernel[1])
+    assert all(bool(np.all(np.isfinite(x))) for x in jax.tree.leaves(run.wm_params))

@@ -15,6 +15,7 @@ def _random_state(rng: np.random.Generator, h=5, f=4) -> nm.MapState:
     return nm.MapState(
         features=jnp.asarray(rng.normal(size=(h, h, f)), jnp.float32),
         uncertainty=jnp.asarray(rng.uniform(size=(h, h)), jnp.float32),
+        written=jnp.ones((h, h), bool),  # every cell written: "pooled" and "literal" agree
     )
 
 
@@ -90,9 +91,10 @@ def test_cell_index_start_relative_frame():
 def test_write_hand_computed_one_cell():
     rng = np.random.default_rng(0)
     s = _random_state(rng, h=3, f=2)
-    s = nm.MapState(
+    s = s.replace(
         features=s.features.at[1, 2].set(jnp.array([2.0, -4.0])),
         uncertainty=s.uncertainty.at[1, 2].set(0.5),
+        written=s.written.at[1, 2].set(False),
     )
     out = jax.jit(nm.write)(s, jnp.array([1, 2]), jnp.array([1.0, 3.0]), 0.2, 0.5, 0.3)
     # Eq. 17: 0.5*[2, -4] + 0.5*(1-0.2)*[1, 3] = [1.4, -0.8];  Eq. 18: 0.3*0.5 + 0.7*0.2 = 0.29
@@ -102,6 +104,7 @@ def test_write_hand_computed_one_cell():
     mask[1, 2] = False
     np.testing.assert_array_equal(np.asarray(out.features)[mask], np.asarray(s.features)[mask])
     np.testing.assert_array_equal(np.asarray(out.uncertainty)[mask], np.asarray(s.uncertainty)[mask])
+    assert bool(out.written[1, 2]) and not bool(s.written[1, 2])
     assert out.features.dtype == jnp.float32 and out.uncertainty.dtype == jnp.float32
 
 
@@ -165,7 +168,7 @@ def test_read_prefers_low_uncertainty_as_gamma_grows():
 # ------------------------------------------------------ write-uncertainty fixed point
 
 
-def _walk_scan(mode: str, steps=50, u_local=0.2, seed=3):
+def _walk_scan(mode: str, steps=50, u_local=0.2, seed=3, read_mode="pooled"):
     cfg = Config()
     map_size, f = cfg.resolved_map_size(8), cfg.feature_dim
     rng = np.random.default_rng(seed)
@@ -175,7 +178,7 @@ def _walk_scan(mode: str, steps=50, u_local=0.2, seed=3):
 
     def step(state, inp):
         cell, v, q = inp
-        _, u_map, _ = nm.read(state, q, cfg.map_gamma)
+        _, u_map, _ = nm.read(state, q, cfg.map_gamma, read_mode)
         u_total = jnp.clip(u_local + u_map, 0.0, 1.0)  # Eq. 15 with U_local = U_enc/10 + U_dyn/10
         u_write = u_total if mode == "total" else jnp.asarray(u_local, jnp.float32)
         return nm.write(state, cell, v, u_write, cfg.map_alpha, cfg.map_beta), (u_map, u_total)
@@ -188,8 +191,9 @@ def _walk_scan(mode: str, steps=50, u_local=0.2, seed=3):
     return state, visited, np.asarray(u_maps), np.asarray(u_totals)
 
 
-def test_literal_total_write_is_stuck_at_initial_uncertainty():
-    state, visited, _, u_totals = _walk_scan("total")
+@pytest.mark.parametrize("read_mode", nm.MAP_READS)
+def test_literal_total_write_is_stuck_at_initial_uncertainty(read_mode):
+    state, visited, _, u_totals = _walk_scan("total", read_mode=read_mode)
     assert visited.sum() >= 5  # the walk went somewhere
     np.testing.assert_array_equal(np.asarray(state.uncertainty), 1.0)  # U never leaves 1
     np.testing.assert_array_equal(np.asarray(state.features), 0.0)  # (1 - U_total) = 0: nothing written
@@ -197,13 +201,14 @@ def test_literal_total_write_is_stuck_at_initial_uncertainty():
 
 
 def test_local_write_lowers_uncertainty_on_visited_cells():
-    state, visited, u_maps, _ = _walk_scan("local")
+    state, visited, u_maps, _ = _walk_scan("local", read_mode="pooled")
     u = np.asarray(state.uncertainty)
     assert u[visited].max() < u[~visited].min()
     np.testing.assert_array_equal(u[~visited], 1.0)
     feats = np.abs(np.asarray(state.features)).sum(-1)
     assert np.all(feats[visited] > 0) and np.all(feats[~visited] == 0)
-    assert u_maps[-1] < u_maps[0]  # the read sees the learned certainty
+    assert u_maps[0] == pytest.approx(1.0, abs=1e-5)  # the empty map reads U_map = 1
+    assert u_maps[-1] < 0.6  # the pooled read sees the visited cells' certainty (0.3 + 0.7 * 0.2 = 0.44)
 
 
 # ------------------------------------------------------------------------ smoothness
@@ -214,10 +219,10 @@ def test_smoothness_loss_matches_numpy_and_is_zero_for_constant_map():
     s = _random_state(rng, h=5, f=3)
     s = s.replace(features=s.features[:, :4])  # non-square, to pin the axes (H=5, W=4)
     np.testing.assert_allclose(jax.jit(nm.smoothness_loss)(s), _np_smoothness(s.features), rtol=1e-5)
-    const = nm.MapState(features=jnp.full((5, 5, 3), 0.7), uncertainty=jnp.ones((5, 5)))
+    const = nm.MapState(jnp.full((5, 5, 3), 0.7), jnp.ones((5, 5)), jnp.ones((5, 5), bool))
     assert float(nm.smoothness_loss(const)) == 0.0
     # hand-computed: 2x2x1 map [[0, 1], [0, 0]] -> pairs (0,0)-(0,1)=1, (0,1)-(1,1)=1, others 0; N=4
-    tiny = nm.MapState(features=jnp.array([[[0.0], [1.0]], [[0.0], [0.0]]]), uncertainty=jnp.ones((2, 2)))
+    tiny = nm.MapState(jnp.array([[[0.0], [1.0]], [[0.0], [0.0]]]), jnp.ones((2, 2)), jnp.ones((2, 2), bool))
     np.testing.assert_allclose(nm.smoothness_loss(tiny), 2.0 / 4.0)
 
 
@@ -313,41 +318,165 @@ def test_reset_where_under_vmap():
         nm.reset_where(states[0], True, 5, 8)
 
 
-def _dense_segment(values, u, cells, first, q, gamma, alpha, beta, m):
-    """Step-by-step reference: reset -> read -> write (v already scaled) -> smoothness."""
+def _dense_segment(values, u, cells, first, q, gamma, alpha, beta, m, mode="pooled", init=None, post_q=None):
+    """Step-by-step reference: reset -> read -> write (v already scaled) -> smoothness -> post read."""
+    post_q = q if post_q is None else post_q
 
     def step(ms, x):
-        v, uu, c, f, qq = x
+        v, uu, c, f, qq, pq = x
         ms = nm.reset_where(ms, f)
-        ctx, um, _ = nm.read(ms, qq, gamma)
+        ctx, um, _ = nm.read(ms, qq, gamma, mode)
         feats = ms.features.at[c[0], c[1]].set(alpha * ms.features[c[0], c[1]] + v)
         unc = ms.uncertainty.at[c[0], c[1]].set(beta * ms.uncertainty[c[0], c[1]] + (1 - beta) * uu)
-        ms = nm.MapState(feats, unc)
-        return ms, (ctx, um, nm.smoothness_loss(ms))
+        ms = nm.MapState(feats, unc, ms.written.at[c[0], c[1]].set(True))
+        pctx, pum, _ = nm.read(ms, pq, gamma, mode)
+        return ms, (ctx, um, nm.smoothness_loss(ms), pctx, pum)
 
-    _, out = jax.lax.scan(step, nm.init(m, values.shape[-1]), (values, u, cells, first, q))
+    ms0 = nm.init(m, values.shape[-1]) if init is None else init
+    _, out = jax.lax.scan(step, ms0, (values, u, cells, first, q, post_q))
     return out
 
 
-def test_segment_replay_equals_the_step_by_step_map_and_its_gradients():
-    t_len, f, m = 40, 8, 7
-    k = jax.random.split(jax.random.PRNGKey(0), 5)
+def _segment_inputs(t_len=40, f=8, m=7, seed=0, first0=True):
+    k = jax.random.split(jax.random.PRNGKey(seed), 6)
     values = jax.random.normal(k[0], (t_len, f))
     u = jax.random.uniform(k[1], (t_len,))
     walk = jax.random.randint(k[2], (t_len, 2), -1, 2)
     cells = jnp.clip(jnp.cumsum(walk, 0) + 3, 0, m - 1)  # revisits and the map border
-    first = (jax.random.uniform(k[3], (t_len,)) < 0.1).at[0].set(True)
+    first = (jax.random.uniform(k[3], (t_len,)) < 0.1).at[0].set(first0)
     q = jax.random.normal(k[4], (t_len, f)) * 2
+    post_q = jax.random.normal(k[5], (t_len, f)) * 2
+    return values, u, cells, first, q, post_q
+
+
+def _init_map(m, f, seed=1, n_written=9):
+    """A map carried in from an earlier segment: some written cells with features and U < 1."""
+    rng = np.random.default_rng(seed)
+    written = np.zeros((m, m), bool)
+    written.flat[rng.choice(m * m, n_written, replace=False)] = True
+    feats = np.where(written[..., None], rng.normal(size=(m, m, f)), 0.0)
+    unc = np.where(written, rng.uniform(0.2, 0.9, size=(m, m)), 1.0)
+    return nm.MapState(jnp.asarray(feats, jnp.float32), jnp.asarray(unc, jnp.float32), jnp.asarray(written))
+
+
+def _read_fields(out):
+    return [np.asarray(x) for x in out]
+
+
+@pytest.mark.parametrize("mode", nm.MAP_READS)
+@pytest.mark.parametrize("carried", [False, True])
+def test_segment_replay_equals_the_step_by_step_map_and_its_gradients(mode, carried):
+    t_len, f, m = 40, 8, 7
+    values, u, cells, first, q, post_q = _segment_inputs(t_len, f, m, first0=not carried)
+    init = _init_map(m, f) if carried else None
     args = (2.0, 0.5, 0.3, m)
-    dense = _dense_segment(values, u, cells, first, q, *args)
-    closed = nm.segment_replay(values, u, cells, first, q, *args)
+    dense = _dense_segment(values, u, cells, first, q, *args, mode=mode, init=init, post_q=post_q)
+    kw = dict(mode=mode, init=init, max_init_cells=12, post_queries=post_q)
+    closed = nm.segment_replay(values, u, cells, first, q, *args, **kw)
     assert int(jnp.sum(first)) >= 2  # the segment spans several episodes
+    if carried:
+        assert not bool(first[0]) and int(jnp.argmax(first)) > 3  # the carried episode lasts a while
+        # the carried map matters: a fresh-map replay reads other values before the first reset
+        fresh = nm.segment_replay(values, u, cells, first, q, *args, mode=mode, post_queries=post_q)
+        assert float(jnp.abs(fresh.u_map[:3] - closed.u_map[:3]).max()) > 1e-3
     for a, b in zip(dense, closed, strict=True):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5)
-    loss_d = lambda v, qq: sum(o.sum() for o in _dense_segment(v, u, cells, first, qq, *args))
-    loss_c = lambda v, qq: sum(o.sum() for o in nm.segment_replay(v, u, cells, first, qq, *args))
-    gd = jax.grad(loss_d, argnums=(0, 1))(values, q)
-    gc = jax.grad(loss_c, argnums=(0, 1))(values, q)
+
+    def loss_d(v, qq, pq):
+        return sum(
+            o.sum() for o in _dense_segment(v, u, cells, first, qq, *args, mode=mode, init=init, post_q=pq)
+        )
+
+    def loss_c(v, qq, pq):
+        out = nm.segment_replay(v, u, cells, first, qq, *args, **{**kw, "post_queries": pq})
+        return sum(o.sum() for o in out)
+
+    gd = jax.grad(loss_d, argnums=(0, 1, 2))(values, q, post_q)
+    gc = jax.grad(loss_c, argnums=(0, 1, 2))(values, q, post_q)
     for a, b in zip(gd, gc, strict=True):
         assert float(jnp.abs(a).max()) > 0
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-4)
+
+
+# ------------------------------------------------------------- pooled vs literal read
+
+
+def _hand_read(feats, unc, written, q, gamma, mode):
+    """NumPy float64: Eq. 20-22 over cells, unwritten cells pooled into one slot for "pooled"."""
+    m = np.asarray(feats, np.float64).reshape(-1, feats.shape[-1])
+    u = np.asarray(unc, np.float64).reshape(-1)
+    wr = np.asarray(written).reshape(-1)
+    logits = (m @ np.asarray(q, np.float64) - gamma * u) / np.sqrt(m.shape[1])
+    if mode == "pooled" and (~wr).any():
+        logits = np.where(wr, logits, logits - np.log((~wr).sum()))
+    a = np.exp(logits - logits.max())
+    a /= a.sum()
+    return a @ m, float(a @ u), a
+
+
+def test_pooled_read_by_hand_on_a_small_written_map():
+    # 3x3 map, F = 2; two written cells (0, 0) and (1, 2); q = [1, 0]; gamma = 2
+    s = nm.init(3, 2)
+    s = nm.write(s, jnp.array([0, 0]), jnp.array([2.0, 0.0]), 0.2, 0.5, 0.3)  # M = 0.5*0.8*[2,0] = [0.8, 0]
+    s = nm.write(s, jnp.array([1, 2]), jnp.array([0.0, 4.0]), 0.5, 0.5, 0.3)  # M = [0, 1], U = 0.3 + 0.35
+    np.testing.assert_allclose(s.features[0, 0], [0.8, 0.0], rtol=1e-6)
+    np.testing.assert_allclose(s.uncertainty[0, 0], 0.3 + 0.7 * 0.2, rtol=1e-6)
+    q = jnp.array([1.0, 0.0])
+    # pooled by hand: logits (0.8 - 2*0.44)/sqrt2, (0 - 2*0.65)/sqrt2, and one unknown slot -2/sqrt2
+    l1, l2, lu = (0.8 - 0.88) / np.sqrt(2), -1.3 / np.sqrt(2), -2 / np.sqrt(2)
+    e = np.exp([l1, l2, lu])
+    a = e / e.sum()
+    want_c = a[0] * np.array([0.8, 0.0]) + a[1] * np.array([0.0, 1.0])
+    want_u = a[0] * 0.44 + a[1] * 0.65 + a[2] * 1.0
+    c, u_map, attn = nm.read(s, q, 2.0, "pooled")
+    np.testing.assert_allclose(c, want_c, rtol=1e-5)
+    np.testing.assert_allclose(u_map, want_u, rtol=1e-5)
+    np.testing.assert_allclose(float(attn.sum()), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(float(np.asarray(attn)[~np.asarray(s.written)].sum()), a[2], rtol=1e-5)
+    # literal: the 7 unwritten cells each carry the logit lu
+    e7 = np.exp([l1, l2] + [lu] * 7)
+    a7 = e7 / e7.sum()
+    _, u_lit, _ = nm.read(s, q, 2.0, "literal")
+    np.testing.assert_allclose(u_lit, a7[0] * 0.44 + a7[1] * 0.65 + a7[2:].sum(), rtol=1e-5)
+    for mode in nm.MAP_READS:
+        ref = _hand_read(s.features, s.uncertainty, s.written, q, 2.0, mode)
+        got = nm.read(s, q, 2.0, mode)
+        for g, r in zip(got, ref, strict=True):
+            np.testing.assert_allclose(np.asarray(g).reshape(-1), np.asarray(r).reshape(-1), rtol=1e-5)
+
+
+def test_empty_map_reads_u_map_one_and_no_context_in_both_modes():
+    for mode in nm.MAP_READS:
+        c, u_map, attn = nm.read(nm.init(17, 64), jnp.ones(64), 2.0, mode)
+        assert float(u_map) == pytest.approx(1.0, abs=1e-6)
+        assert float(jnp.abs(c).max()) == 0.0
+        np.testing.assert_allclose(attn, np.full((17, 17), 1 / 289), rtol=1e-5)
+
+
+def test_u_map_falls_under_pooled_and_stays_near_one_under_literal():
+    """The saturation this read fixes: 15 writes on the 17x17 map (U = 0.3 + 0.7 * 0.12 each)."""
+    rng = np.random.default_rng(11)
+    q = jnp.asarray(rng.normal(size=64), jnp.float32) * 0.1
+    s = nm.init(17, 64)
+    u_pooled, u_literal, mass_pooled, mass_literal = [], [], [], []
+    for cell in _random_walk(rng, 40, 17):
+        for mode, us, ms in (("pooled", u_pooled, mass_pooled), ("literal", u_literal, mass_literal)):
+            _, u_map, attn = nm.read(s, q, 2.0, mode)
+            us.append(float(u_map))
+            ms.append(float(np.asarray(attn)[np.asarray(s.written)].sum()))
+        v = jnp.asarray(rng.normal(size=64), jnp.float32)
+        s = nm.write(s, jnp.asarray(cell), v, 0.12, 0.5, 0.3)
+        if int(s.written.sum()) >= 15:
+            break
+    assert int(s.written.sum()) == 15 and len(u_pooled) >= 15
+    # after the first write the pooled read falls well below 1; the literal one stays near it
+    assert u_pooled[0] == pytest.approx(1.0) and u_literal[0] == pytest.approx(1.0)
+    assert max(u_pooled[2:]) < 0.8 and u_pooled[-1] < 0.55
+    assert min(u_literal) > 0.93
+    # attention mass on the visited cells: most of it pooled, a few percent literally
+    assert mass_pooled[-1] > 0.75 and mass_literal[-1] < 0.08
+
+
+def test_read_mode_is_checked():
+    with pytest.raises(ValueError, match="allowed: pooled, literal"):
+        nm.read(nm.init(5, 4), jnp.ones(4), 2.0, "pool")

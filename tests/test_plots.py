@@ -24,6 +24,7 @@ EXPECTED_PX = {
     "fig6": (450, 1000),
     "fig7": (500, 1200),
     "fig8": (600, 600),
+    "fig9": (450, 800),
 }
 
 
@@ -118,7 +119,15 @@ def _make(name: str, out: str) -> str:
         return plots.fig7_reconstructions(*_obs(), out)
     if name == "fig8":
         return plots.fig8_reliability(*_calib(), out)
+    if name == "fig9":
+        return plots.fig9_u_total_histogram(_u_total_hist(), out)
     raise KeyError(name)
+
+
+def _u_total_hist():
+    frac = _rng().dirichlet(np.ones(11), size=(S, T))  # [seeds, updates, 11 bins]
+    keys = [f"u_total_hist_{i}" for i in range(10)] + ["u_total_hist_clip"]
+    return {k: frac[..., i] for i, k in enumerate(keys)}
 
 
 def _check_png(path: str, name: str) -> np.ndarray:
@@ -286,6 +295,16 @@ def _bad_cases():
         ),
         ("negative var", lambda o: plots.fig8_reliability(-np.ones(5), np.ones(5), o), r">= 0"),
         ("num_bins", lambda o: plots.fig8_reliability(np.ones(5), np.ones(5), o, num_bins=0), r"num_bins"),
+        (
+            "hist key",
+            lambda o: plots.fig9_u_total_histogram({"u_total_hist_0": np.ones((2, 3))}, o),
+            r"lacks.*u_total_hist_clip",
+        ),
+        (
+            "hist shapes",
+            lambda o: plots.fig9_u_total_histogram({**_u_total_hist(), "u_total_hist_3": np.ones((S, 2))}, o),
+            r"share one shape",
+        ),
     ]
 
 

@@ -79,21 +79,32 @@ def test_sample_action_frequencies_follow_the_mixture():
     np.testing.assert_allclose(freq, expect, atol=0.015)
 
 
+def _next_values(state, init_map, traj, cfg=CFG):
+    post = ppo.post_step(state.wm_params, traj, jax.random.PRNGKey(9), cfg)
+    return ppo.replay(state.agent_params, init_map, traj, state.updates_done, cfg, post)[3]
+
+
 @pytest.fixture(scope="module")
 def rollout_data():
     obs_shape = (8, 8, 3)
     wm = world_model.init_world_model(jax.random.PRNGKey(3), CFG, obs_shape)
     state = ppo.init_ppo(jax.random.PRNGKey(4), wm, CFG)
     init_map = state.actor.map_state
-    state2, traj, last = jax.jit(ppo.rollout)(state, CFG)
-    return state, init_map, traj, last, state2
+    state2, traj = jax.jit(ppo.rollout)(state, CFG)
+    next_values = _next_values(state, init_map, traj)
+    return state, init_map, traj, next_values, state2
 
 
 def test_rollout_shapes_and_map_is_written(rollout_data):
-    state, init_map, traj, last, state2 = rollout_data
+    state, init_map, traj, next_values, state2 = rollout_data
     assert traj.z.shape == (CFG.rollout_steps, CFG.num_envs, CFG.latent_dim)
-    assert last.shape == (CFG.num_envs,)
-    assert np.all(np.asarray(traj.u_total) >= 0) and np.all(np.asarray(traj.u_total) <= 1)
+    assert next_values.shape == (CFG.rollout_steps, CFG.num_envs)
+    raw = np.asarray(traj.u_total_raw)
+    np.testing.assert_array_equal(np.asarray(traj.u_total), np.clip(raw, 0, 1))
+    first = np.asarray(traj.first)
+    # the pooled read: an empty map reads U_map = 1, a written one far less (literally ~0.99)
+    np.testing.assert_allclose(np.asarray(traj.u_map)[first], 1.0, atol=1e-5)
+    assert np.asarray(traj.u_map)[~first].max() < 0.9
     assert float(jnp.abs(state2.actor.map_state.features).sum()) > 0  # the map is written
     # U_dyn is zero exactly on the first step of an episode.
     first = np.asarray(traj.first)
@@ -103,21 +114,27 @@ def test_rollout_shapes_and_map_is_written(rollout_data):
 
 def test_replay_reproduces_the_rollout(rollout_data):
     """Replaying the map recursion from the stored map gives the rollout's logits and values."""
-    state, init_map, traj, last, _ = rollout_data
-    logits, values, _ = ppo.replay(state.agent_params, init_map, traj, state.updates_done, CFG)
+    state, init_map, traj, next_values, _ = rollout_data
+    logits, values, _, _ = ppo.replay(state.agent_params, init_map, traj, state.updates_done, CFG)
     blp = agent.behaviour_log_prob(logits, traj.action, traj.eps)
     np.testing.assert_allclose(np.asarray(blp), np.asarray(traj.behav_logp), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(np.asarray(values), np.asarray(traj.value), rtol=1e-4, atol=1e-5)
+    # the bootstrap value of s_{t+1} (map after the write at t) is the rollout's value at t+1
+    cont = ~np.asarray(traj.terminated | traj.truncated)[:-1]
+    assert cont.sum() > 0
+    np.testing.assert_allclose(
+        np.asarray(next_values)[:-1][cont], np.asarray(traj.value)[1:][cont], rtol=1e-4, atol=1e-5
+    )
 
 
 def test_ppo_loss_gradients_reach_projection_and_query(rollout_data):
-    state, init_map, traj, last, _ = rollout_data
+    state, init_map, traj, next_values, _ = rollout_data
     rewards = traj.reward + CFG.eta * traj.u_total
     adv, targets = ppo.gae(
         rewards,
         traj.value,
-        traj.final_value,
-        last,
+        next_values,
+        next_values[-1],
         traj.terminated,
         traj.truncated,
         CFG.discount,
@@ -148,7 +165,7 @@ def test_clipped_objective_improves_a_bandit():
     fields.update(z=z, cell=cells, first=jnp.ones((t_len, n), bool), action=actions, eps=eps)
     fields.update(terminated=zeros > 0, truncated=zeros > 0)
     traj0 = ppo.Transition(**fields)
-    logits, values, _ = ppo.replay(params, maps, traj0, 0, cfg)
+    logits, values, _, _ = ppo.replay(params, maps, traj0, 0, cfg)
     blp = agent.behaviour_log_prob(logits, actions, eps)
     traj = traj0._replace(behav_logp=blp, value=values)
     adv = jnp.where(actions == 2, 1.0, -1.0)
@@ -156,7 +173,7 @@ def test_clipped_objective_improves_a_bandit():
     opt_state = opt.init(params)
 
     def prob2(p):
-        lg, _, _ = ppo.replay(p, maps, traj, 0, cfg)
+        lg = ppo.replay(p, maps, traj, 0, cfg)[0]
         return float(jnp.mean(jax.nn.softmax(lg)[..., 2]))
 
     before = prob2(params)
@@ -177,7 +194,7 @@ def test_variant_changes_what_it_says(variant, rollout_data):
     cfg = CFG.for_variant(variant).validate()
     wm = world_model.init_world_model(jax.random.PRNGKey(3), cfg, (8, 8, 3))
     state = ppo.init_ppo(jax.random.PRNGKey(4), wm, cfg)
-    _, traj, _ = jax.jit(ppo.rollout)(state, cfg)
+    _, traj = jax.jit(ppo.rollout)(state, cfg)
     u_map, u_dyn, u_enc, eps = (np.asarray(x) for x in (traj.u_map, traj.u_dyn, traj.u_enc, traj.eps))
     first = np.asarray(traj.first)
     if variant == "no-map":
@@ -203,9 +220,9 @@ def test_policy_latent_is_the_same_kind_in_training_and_evaluation(mode, rollout
     """``policy_latent`` picks the z of the policy input in the rollout and in greedy evaluation."""
     state = rollout_data[0]
     cfg = CFG.replace(policy_latent=mode)
-    _, traj, _ = jax.jit(ppo.rollout)(state, cfg)
-    # the rollout's first observations are the fresh reset's: re-encode them to compare
-    actor = ppo.init_actor(jax.random.split(state.key, 4)[1], cfg, cfg.num_envs)
+    _, traj = jax.jit(ppo.rollout)(state, cfg)
+    # the rollout starts from the carried runner state: re-encode its observations to compare
+    actor = state.actor
     mean = world_model.encode(state.wm_params, actor.obs, cfg).z
     z0 = np.asarray(traj.z[0])
     if mode == "mean":
@@ -231,29 +248,158 @@ def test_policy_latent_is_validated():
         CFG.replace(policy_latent="median").validate()
 
 
-def test_episode_stats_count_each_segments_first_episode():
+def test_episode_stats_count_an_episode_once_in_the_segment_where_it_ends():
     from collections import namedtuple
 
     Segment = namedtuple("Segment", "terminated truncated episode_return episode_length")
-    t, n = 6, 4
-    term = np.zeros((t, n), bool)
-    trunc = np.zeros((t, n), bool)
-    ret = np.zeros((t, n), np.float32)
-    length = np.zeros((t, n), np.float32)
-    term[1, 0], ret[1, 0], length[1, 0] = True, 10.0, 2  # success, then a new episode cut by the end
-    trunc[2, 1], ret[2, 1], length[2, 1] = True, -0.03, 3  # first episode times out ...
-    term[4, 1], ret[4, 1], length[4, 1] = True, 9.0, 2  # ... the second succeeds: not the first
-    # env 2 never finishes (cut); env 3 succeeds on the segment's last step
-    term[5, 3], ret[5, 3], length[5, 3] = True, 8.0, 6
-    traj = Segment(
-        terminated=jnp.asarray(term),
-        truncated=jnp.asarray(trunc),
-        episode_return=jnp.asarray(ret),
-        episode_length=jnp.asarray(length),
+
+    def segment(ends):
+        t, n = 4, 3
+        arr = {k: np.zeros((t, n), d) for k, d in (("term", bool), ("trunc", bool), ("ret", np.float32))}
+        length = np.zeros((t, n), np.float32)
+        for (tt, e), (kind, ret, ln) in ends.items():
+            arr[kind][tt, e], arr["ret"][tt, e], length[tt, e] = True, ret, ln
+        return Segment(*(jnp.asarray(x) for x in (arr["term"], arr["trunc"], arr["ret"], length)))
+
+    # segment 1: env 0 succeeds at t=1 (2 steps); env 1's episode runs on; env 2 times out at t=3
+    s1 = segment({(1, 0): ("term", 10.0, 2), (3, 2): ("trunc", -0.04, 4)})
+    # segment 2: env 1's episode, begun in segment 1, succeeds at t=2 after 7 steps in all
+    s2 = segment({(2, 1): ("term", 9.94, 7)})
+    a, b = (jax.jit(ppo.episode_stats)(x) for x in (s1, s2))
+    assert int(a["episodes"]) == 2 and int(a["episodes_cut"]) == 2  # envs 0 (new episode) and 1 run on
+    assert float(a["success_rate"]) == pytest.approx(1 / 2)
+    assert float(a["episode_length"]) == pytest.approx(3.0)
+    assert int(b["episodes"]) == 1 and float(b["success_rate"]) == 1.0  # counted once, where it ends
+    assert float(b["episode_return"]) == pytest.approx(9.94, rel=1e-6) and float(b["episode_length"]) == 7
+
+
+def test_u_total_health_counts_only_clipped_steps_after_the_first():
+    raw = jnp.array([[1.3, 0.95], [1.0, 0.42], [1.2, 0.05]])  # [T=3, E=2]
+    first = jnp.array([[True, True], [False, False], [False, False]])
+    h = ppo.u_total_health(ppo.Transition(**{**dict.fromkeys(ppo.Transition._fields), "u_total_raw": raw,
+                                              "first": first}))  # fmt: skip
+    # non-first steps: 1.0 (exact, not clipped), 0.42, 1.2 (clipped), 0.05 -> 1 of 4
+    assert float(h["u_total_clip_frac"]) == pytest.approx(0.25)
+    assert float(h["u_total_hist_clip"]) == pytest.approx(0.25)
+    assert float(h["u_total_hist_9"]) == pytest.approx(0.25)  # the exact 1.0 falls in the top bin
+    assert float(h["u_total_hist_4"]) == pytest.approx(0.25) and float(h["u_total_hist_0"]) == pytest.approx(
+        0.25
     )
-    s = jax.jit(ppo.episode_stats)(traj)
-    assert float(s["success_rate"]) == pytest.approx(2 / 4)
-    assert float(s["completed_success_rate"]) == pytest.approx(3 / 4)
-    assert int(s["episodes"]) == 4 and int(s["episodes_cut"]) == 3
-    assert float(s["episode_return"]) == pytest.approx((10 - 0.03 + 9 + 8) / 4, rel=1e-6)
-    assert float(s["episode_length"]) == pytest.approx(13 / 4)
+    total = sum(float(h[f"u_total_hist_{i}"]) for i in range(ppo.U_TOTAL_BINS)) + float(
+        h["u_total_hist_clip"]
+    )
+    assert total == pytest.approx(1.0)
+
+
+@pytest.fixture(scope="module")
+def two_segments():
+    """Two consecutive rollouts of 2 envs x 6 steps on Rooms-13x13 (100-step episodes): every
+    episode of the first segment runs on into the second."""
+    cfg = get_preset("smoke", env_id="GridNav-Rooms-13x13", num_envs=2, rollout_steps=6,
+                     num_minibatches=1).validate()  # fmt: skip
+    wm = world_model.init_world_model(jax.random.PRNGKey(3), cfg, (13, 13, 4))
+    s0 = ppo.init_ppo(jax.random.PRNGKey(5), wm, cfg)
+    roll = jax.jit(ppo.rollout, static_argnums=1)
+    s1, t1 = roll(s0, cfg)
+    s2, t2 = roll(s1, cfg)
+    return cfg, s0, s1, t1, s2, t2
+
+
+def test_runner_state_carries_episodes_across_segments(two_segments):
+    cfg, s0, s1, t1, s2, t2 = two_segments
+    assert not np.any(np.asarray(t1.terminated | t1.truncated))  # nothing ends in 6 of 100 steps
+    assert np.all(np.asarray(t2.first)[0] == False)  # noqa: E712  the episode goes on
+    np.testing.assert_array_equal(np.asarray(s1.actor.env_state.time), cfg.rollout_steps)
+    np.testing.assert_array_equal(np.asarray(s2.actor.env_state.time), 2 * cfg.rollout_steps)
+    assert int(s1.actor.map_state.written.sum()) > 0
+    # U_dyn of segment 2's first step is the ensemble's prediction from segment 1's last step
+    np.testing.assert_allclose(np.asarray(t2.u_dyn[0]), np.asarray(t1.u_dyn_next[-1]), rtol=1e-6)
+
+
+def _dense_replay(params, init_map, traj, cfg):
+    """Step-by-step reference: agent.map_step on the dense map, from the stored map."""
+    nets = agent.make_nets(cfg)
+
+    def one(ms, x):
+        ms = neural_map.reset_where(ms, x.first)
+        ms, out = agent.map_step(params, nets, ms, x.cell, x.z, x.u_enc, x.u_dyn, 0, cfg)
+        return ms, (out.logits, out.value)
+
+    _, (logits, values) = jax.lax.scan(lambda ms, x: jax.vmap(one)(ms, x), init_map, traj)
+    return logits, values
+
+
+def test_segment_spanning_episode_replays_like_the_dense_scan_with_gradients(two_segments):
+    cfg, s0, s1, t1, s2, t2 = two_segments
+    init_map = s1.actor.map_state  # what segment 2 starts from
+    logits, values, _, _ = ppo.replay(s1.agent_params, init_map, t2, 0, cfg)
+    d_logits, d_values = _dense_replay(s1.agent_params, init_map, t2, cfg)
+    blp = agent.behaviour_log_prob(logits, t2.action, t2.eps)
+    np.testing.assert_allclose(np.asarray(blp), np.asarray(t2.behav_logp), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(values), np.asarray(t2.value), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(logits), np.asarray(d_logits), rtol=1e-4, atol=1e-5)
+    # a fresh map would read differently: the carried one matters
+    fresh = jax.tree.map(jnp.zeros_like, init_map).replace(uncertainty=jnp.ones_like(init_map.uncertainty))
+    assert float(jnp.abs(ppo.replay(s1.agent_params, fresh, t2, 0, cfg)[1] - values).max()) > 1e-4
+    w = jax.random.normal(jax.random.PRNGKey(0), logits.shape)
+
+    def loss_closed(p):
+        lg, v, _, _ = ppo.replay(p, init_map, t2, 0, cfg)
+        return jnp.sum(lg * w) + jnp.sum(v)
+
+    def loss_dense(p):
+        lg, v = _dense_replay(p, init_map, t2, cfg)
+        return jnp.sum(lg * w) + jnp.sum(v)
+
+    gc, gd = jax.grad(loss_closed)(s1.agent_params), jax.grad(loss_dense)(s1.agent_params)
+    for name in ("proj", "query", "policy", "value"):
+        assert float(optax.tree.norm(gd[name])) > 0, name
+    for a, b in zip(jax.tree.leaves(gd), jax.tree.leaves(gc), strict=True):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=2e-3, atol=2e-5)
+
+
+def test_a_segment_that_ends_every_episode_starts_the_next_like_a_reset():
+    """The paper preset (one env, rollout = max_steps): when the segment's last step ends the
+    episode, the carried runner state starts the next segment exactly as the old per-update reset
+    did: a fresh episode and an empty map, whatever the stored map holds."""
+    cfg = get_preset("smoke", num_envs=2, rollout_steps=6, num_minibatches=1).validate()
+    wm = world_model.init_world_model(jax.random.PRNGKey(3), cfg, (8, 8, 3))
+    s0 = ppo.init_ppo(jax.random.PRNGKey(6), wm, cfg)
+    # every episode is 44 steps old: it times out on the segment's last step unless it succeeds earlier
+    env_state = s0.actor.env_state.replace(time=jnp.full((2,), 50 - cfg.rollout_steps, jnp.int32))
+    s0 = s0.replace(actor=s0.actor.replace(env_state=env_state, first=jnp.zeros((2,), bool)))
+    roll = jax.jit(ppo.rollout, static_argnums=1)
+    s1, t1 = roll(s0, cfg)
+    s2, t2 = roll(s1, cfg)
+    ended = np.asarray(t1.truncated[-1])
+    assert ended.any() and int(s1.actor.map_state.written.sum()) > 0  # the stored map is not empty
+    np.testing.assert_array_equal(np.asarray(t2.first[0]), ended)
+    np.testing.assert_allclose(np.asarray(t2.u_map[0])[ended], 1.0, atol=1e-5)  # an empty map
+    fresh = ppo.fresh_maps(cfg, cfg.num_envs)
+    carried = ppo.replay(s1.agent_params, s1.actor.map_state, t2, 0, cfg)
+    reset = ppo.replay(s1.agent_params, fresh, t2, 0, cfg)
+    for a, b in zip(carried[:3], reset[:3], strict=True):
+        np.testing.assert_array_equal(np.asarray(a)[:, ended], np.asarray(b)[:, ended])
+
+
+@pytest.mark.parametrize("joint", [False, True])
+def test_joint_training_trains_the_world_model_only_when_on(joint):
+    cfg = CFG.replace(joint_training=joint).validate()
+    wm = world_model.init_world_model(jax.random.PRNGKey(3), cfg, (8, 8, 3))
+    s0 = ppo.init_ppo(jax.random.PRNGKey(4), wm, cfg)
+    s1, metrics = jax.jit(ppo.update, static_argnums=1)(s0, cfg)
+    changed = {
+        name: float(optax.tree.norm(jax.tree.map(lambda a, b: a - b, s1.wm_params[name], wm[name])))
+        for name in wm
+    }
+    if joint:
+        assert all(v > 0 for v in changed.values()), changed  # encoder, decoder, ensemble, reward head
+        n = min(cfg.wm_batch_size, cfg.rollout_steps * cfg.num_envs)
+        assert np.isfinite(float(metrics["wm_loss"])) and float(metrics["wm_valid"]) == n
+        # and the next rollout encodes with the updated world model
+        s2, traj = jax.jit(ppo.rollout, static_argnums=1)(s1, cfg)
+        z_new = world_model.encode(s1.wm_params, s1.actor.obs, cfg).z
+        np.testing.assert_allclose(np.asarray(traj.z[0]), np.asarray(z_new), rtol=1e-5, atol=1e-6)
+    else:
+        assert all(v == 0 for v in changed.values()), changed
+        assert "wm_loss" not in metrics and s1.wm_opt_state is None

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import math
+import shutil
 import zlib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,16 +28,35 @@ SUCCESS = {
     "random": [0.47, 0.50, 0.49, 0.48],
     "oracle": [1.0, 1.0, 1.0, 1.0],
 }
+# success rate per seed of the sampled evaluation (actions drawn from pi) of the trained rows
+SAMPLED_SUCCESS = {
+    "shwm-nm": [0.80, 0.85, 0.90, 0.75],
+    "no-map": [0.60, 0.65, 0.70, 0.55],
+    "no-uncertainty-propagation": [0.70, 0.72, 0.68, 0.74],
+    "no-ensemble": [0.66, 0.62, 0.64, 0.60],
+    "no-bonus": [0.78, 0.70, 0.74, 0.72],
+    "deterministic-latent": [0.50, 0.52, 0.48, 0.54],
+}
+
+
+def _nav(succ: float) -> dict:
+    length = 50 - 35 * succ
+    return {
+        "avg_reward": 10 * succ - 0.01 * length, "success_rate": succ, "trajectory_length": length,
+        "optimal_length": 5.0, "path_efficiency": 0.5 * succ, "timeout_rate": 1.0 - succ,
+    }  # fmt: skip
+
+
+def fake_sampled_eval(row: str, i: int) -> dict:
+    rng = np.random.default_rng(zlib.crc32(f"{row}/{i}/sampled".encode()))
+    ev = _nav(SAMPLED_SUCCESS[row][i])
+    ev.update({k: float(rng.uniform(0.01, 0.2)) for k in results.SAMPLED_EVAL_KEYS if k not in ev})
+    return ev
 
 
 def fake_eval(row: str, i: int) -> dict:
     rng = np.random.default_rng(zlib.crc32(f"{row}/{i}".encode()))
-    succ = SUCCESS[row][i]
-    length = 50 - 35 * succ
-    ev = {
-        "avg_reward": 10 * succ - 0.01 * length, "success_rate": succ, "trajectory_length": length,
-        "optimal_length": 5.0, "path_efficiency": 0.5 * succ,
-    }  # fmt: skip
+    ev = _nav(SUCCESS[row][i])
     if row in report.REFERENCES:
         return ev
     ev.update({k: float(rng.uniform(0.01, 0.2)) for k in results.EVAL_KEYS if k not in ev})
@@ -48,10 +70,26 @@ def fake_eval(row: str, i: int) -> dict:
     return ev
 
 
-def fake_metrics(variant: str) -> dict:
-    per_seed = [{"seed": s, "eval": fake_eval(variant, i)} for i, s in enumerate(SEEDS)]
+def _without_timeout(ev: dict) -> dict:
+    return {k: v for k, v in ev.items() if k != "timeout_rate"}
+
+
+def fake_metrics(variant: str, legacy: bool = False) -> dict:
+    """A metrics.json of ``variant``; ``legacy``: as written before the sampled evaluation existed
+    (no ``eval_sampled``, ``summary_sampled`` or ``timeout_rate``)."""
+    per_seed = [
+        {"seed": s, "eval": fake_eval(variant, i), "eval_sampled": fake_sampled_eval(variant, i)}
+        for i, s in enumerate(SEEDS)
+    ]
+    if legacy:
+        per_seed = [{"seed": p["seed"], "eval": _without_timeout(p["eval"])} for p in per_seed]
     summary = results.summarize_seeds(per_seed)
     timing = {k: 1.0 for k in results.TIMING_KEYS}
+    extra = (
+        {}
+        if legacy
+        else {"summary_sampled": results.summarize_seeds(per_seed, results.SAMPLED_EVAL_KEYS, "eval_sampled")}
+    )
     return {
         "config": {"env_id": "GridNav-Paper-8x8", "preset": "smoke", "variant": variant, "num_updates": 4},
         "env": "GridNav-Paper-8x8",
@@ -60,19 +98,24 @@ def fake_metrics(variant: str) -> dict:
         "per_seed": per_seed,
         "summary": summary,
         "timing": timing,
+        **extra,
     }
 
 
-def write_fixture(root, variants=VARIANTS, failed=None, figures=()):
+def write_fixture(root, variants=VARIANTS, failed=None, figures=(), legacy=()):
+    """An experiment directory; the variants in ``legacy`` have old-style metrics.json files."""
     (root / "runs").mkdir(parents=True)
     for v in variants:
-        m = fake_metrics(v)
-        results.validate_metrics(m)  # the fixture itself follows DESIGN §5
+        m = fake_metrics(v, legacy=v in legacy)
+        if v not in legacy:
+            results.validate_metrics(m)  # the fixture itself follows DESIGN §5
         (root / "runs" / v).mkdir()
         results.write_json(root / "runs" / v / "metrics.json", m)
     refs = {}
     for name in report.REFERENCES:
         per_seed = [{"seed": s, "eval": fake_eval(name, i)} for i, s in enumerate(SEEDS)]
+        if legacy:  # old reference blocks had no timeout_rate either
+            per_seed = [{"seed": p["seed"], "eval": _without_timeout(p["eval"])} for p in per_seed]
         refs[name] = {"per_seed": per_seed, "summary": results.summarize_seeds(per_seed, results.TABLE_KEYS)}
     results.write_json(root / "runs" / "references.json", refs)
     exp = {
@@ -241,3 +284,125 @@ def test_values_skip_missing_and_nan(run_dir):
     v = report.values(report.load_run(run_dir), "no-map", "ece")
     assert v.shape == (len(SEEDS) - 1,) and not any(math.isnan(x) for x in v)
     assert report.values(report.load_run(run_dir), "oracle", "latent_mse") is None
+
+
+# ----------------------------------------------------------------------------- sampled evaluation
+def _md_row(md: str, label: str) -> list[str]:
+    line = next(x for x in md.splitlines() if x.startswith(f"| {label} |"))
+    return [c.strip() for c in line.strip("|").split("|")]
+
+
+def _md_col(md: str, header: str) -> int:
+    head = next(x for x in md.splitlines() if x.startswith("| Method |"))
+    return [c.strip() for c in head.strip("|").split("|")].index(header)
+
+
+def test_tables_3_and_4_show_the_sampled_success_beside_the_greedy_one(run_dir):
+    report.write_report(run_dir)
+    for n in (3, 4):
+        by = {r["row"]: r for r in read_csv(run_dir / f"table{n}.csv")}
+        for v in ("shwm-nm", "no-map"):
+            s = stats.summarize(SAMPLED_SUCCESS[v])
+            assert float(by[v]["sampled_success_rate_mean"]) == pytest.approx(s["mean"])
+            assert float(by[v]["sampled_success_rate_ci_hi"]) == pytest.approx(s["ci95"][1])
+            assert float(by[v]["success_rate_mean"]) == pytest.approx(np.mean(SUCCESS[v]))  # greedy unchanged
+        md = (run_dir / f"table{n}.md").read_text()
+        col = _md_col(md, "Sampled success %")
+        assert _md_col(md, "Success %") < col  # beside the greedy success
+        s = stats.summarize(SAMPLED_SUCCESS["shwm-nm"])
+        pct = {"mean": 100 * s["mean"], "std": 100 * s["std"], "iqm": 100 * s["iqm"]}
+        pct["ci95"] = [100 * c for c in s["ci95"]]
+        label = "SHWM-NM (`shwm-nm`)" if n == 3 else "Full SHWM-NM"
+        assert _md_row(md, label)[col].startswith(stats.format_mean_ci(pct, digits=1))
+        assert "**greedy**" in md and "`eval_sampled`" in md and "Sampled success %" in md
+        if n == 3:  # the reference policies have no sampled evaluation
+            assert (
+                by["random"]["sampled_success_rate_mean"] == ""
+                and by["oracle"]["sampled_success_rate_mean"] == ""
+            )
+            assert _md_row(md, "Random policy")[col] == "–"
+    head = (run_dir / "headline.md").read_text()
+    assert "Sampled success %" in head and "sampled from π" in head
+    text = (run_dir / "report.md").read_text()
+    assert "**Greedy vs sampled.** `shwm-nm` reaches 67.5% success greedily" in text
+    assert "82.5% with its actions drawn from π" in text
+
+
+def test_runs_without_the_sampled_evaluation_still_render(tmp_path):
+    old = write_fixture(tmp_path / "old", legacy=VARIANTS)
+    report.write_report(old)
+    for n in (3, 4):
+        rows = read_csv(old / f"table{n}.csv")
+        assert all(r["sampled_success_rate_mean"] == "" for r in rows)
+        assert all(r["success_rate_mean"] != "" for r in rows)
+        md = (old / f"table{n}.md").read_text()
+        col = _md_col(md, "Sampled success %")
+        lines = md.splitlines()
+        start = next(i for i, x in enumerate(lines) if x.startswith("| Method |")) + 2
+        body = [x for x in lines[start:] if x.startswith("| ")]
+        assert len(body) == (6 if n == 3 else len(VARIANTS))
+        for line in body:
+            assert line.strip("|").split("|")[col].strip() == "–", line
+    text = (old / "report.md").read_text()
+    assert "Greedy vs sampled" not in text and "as many with actions sampled" not in text
+    # mixed: an old-style row beside new ones (e.g. an --append to an old directory)
+    mixed = write_fixture(tmp_path / "mixed", legacy=("no-map",))
+    report.write_tables(mixed)
+    by = {r["row"]: r for r in read_csv(mixed / "table4.csv")}
+    assert (
+        by["no-map"]["sampled_success_rate_mean"] == "" and by["shwm-nm"]["sampled_success_rate_mean"] != ""
+    )
+
+
+@pytest.mark.parametrize("name", ["full-po", "full-rooms"])
+def test_committed_results_of_the_old_code_still_render(tmp_path, name):
+    src = Path(__file__).resolve().parents[1] / "results" / name
+    if not (src / "runs").is_dir():
+        pytest.skip(f"results/{name} is not in this checkout")
+    dst = tmp_path / name
+    shutil.copytree(src, dst)  # never rewrite the committed directory
+    assert report.main([str(dst)]) == 0
+    md = (dst / "table3.md").read_text()
+    col = _md_col(md, "Sampled success %")
+    assert _md_row(md, "SHWM-NM (`shwm-nm`)")[col] == "–"
+    old_csv = read_csv(src / "table3.csv")
+    new_csv = {r["row"]: r for r in read_csv(dst / "table3.csv")}
+    for r in old_csv:  # the greedy numbers are those of the committed tables
+        assert new_csv[r["row"]]["success_rate_mean"] == r["success_rate_mean"]
+
+
+def test_validate_metrics_checks_the_sampled_block():
+    good = fake_metrics("shwm-nm")
+    results.validate_metrics(good)
+
+    def bad(edit, match):
+        m = copy.deepcopy(good)
+        edit(m)
+        with pytest.raises(ValueError, match=match):
+            results.validate_metrics(m)
+
+    def set_sampled(k, v, seed=1):
+        return lambda m: m["per_seed"][seed]["eval_sampled"].__setitem__(k, v)
+
+    bad(set_sampled("success_rate", 1.5), r"per_seed\[1\]\.eval_sampled\.success_rate 1\.5 not in \[0, 1\]")
+    bad(set_sampled("timeout_rate", -0.1), r"eval_sampled\.timeout_rate -0\.1 not in \[0, 1\]")
+    bad(
+        set_sampled("timeout_rate", 0.9, 0),
+        r"per_seed\[0\]\.eval_sampled: success_rate 0\.8 \+ timeout_rate 0\.9 > 1",
+    )
+    bad(set_sampled("avg_reward", "high"), r"eval_sampled\.avg_reward must be a number")
+    bad(
+        lambda m: m["per_seed"][2]["eval_sampled"].pop("timeout_rate"),
+        r"eval_sampled lacks \['timeout_rate'\]",
+    )
+    bad(lambda m: m["per_seed"][0].pop("eval_sampled"), "per_seed\\[0\\] lacks eval_sampled")
+    bad(lambda m: m.pop("summary_sampled"), "summary_sampled")
+    bad(lambda m: m["summary_sampled"]["success_rate"].pop("ci95"), "summary_sampled.success_rate needs")
+    bad(
+        lambda m: m["per_seed"][0]["eval"].__setitem__("timeout_rate", 1.2),
+        r"per_seed\[0\]\.eval\.timeout_rate",
+    )
+    bad(lambda m: m["per_seed"][0]["eval"].pop("timeout_rate"), r"eval lacks \['timeout_rate'\]")
+    # an old-style file (no sampled evaluation) is not DESIGN §5's schema any more
+    with pytest.raises(ValueError, match="lacks"):
+        results.validate_metrics(fake_metrics("shwm-nm", legacy=True))

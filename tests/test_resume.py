@@ -47,6 +47,15 @@ def test_killed_and_interrupted_run_resumes_to_the_same_metrics(tmp_path, refere
     got, want = load(run / "metrics.json"), load(reference / "metrics.json")
     assert without_timing(got) == without_timing(want)
     assert (run / "history.csv").read_bytes() == (reference / "history.csv").read_bytes()
+    # ... and the same saved agent (bit for bit)
+    import jax
+    import numpy as np
+
+    from shwm_jax import load_run
+
+    a, b = load_run(run), load_run(reference)
+    for x, y in ((a.agent_params, b.agent_params), (a.wm_params, b.wm_params)):
+        assert all(jax.tree.leaves(jax.tree.map(np.array_equal, x, y)))
 
 
 @pytest.fixture()

@@ -73,6 +73,15 @@ def test_three_seeds_on_two_devices_are_padded_and_the_padding_dropped(
         [e["eval"]["success_rate"] for e in m["per_seed"]],
         [e["eval"]["success_rate"] for e in one_device["per_seed"][:3]],
     )
+    # the saved agent holds the 3 real rows, the padding row dropped; they equal the 4-seed run's first 3
+    import jax
+
+    from shwm_jax import load_run
+
+    agent3 = load_run(run).agent_params
+    agent4 = load_run(run.parent / "d2-s4").agent_params
+    assert all(x.shape[0] == 3 for x in jax.tree.leaves(agent3))
+    assert all(jax.tree.leaves(jax.tree.map(lambda a, b: np.array_equal(a, b[:3]), agent3, agent4)))
 
 
 def test_padding_layout_helpers():

@@ -48,6 +48,25 @@ def test_sweep_of_two_values_and_two_seeds_compiles_once_and_gives_four_results(
     assert h[0] != h[1]
 
 
+def test_every_sweep_point_saves_its_agent(sweep_run):
+    """points/<p>/agent/ per point (a point directory loads like a run); the sweep root has none."""
+    import jax
+    import numpy as np
+
+    from shwm_jax import load_run
+    from shwm_jax.saved_agent import AgentLoadError
+
+    points = load(sweep_run / "sweep.json")["points"]
+    runs = [load_run(sweep_run / p["dir"]) for p in points]
+    for run, p in zip(runs, points, strict=True):
+        assert run.seeds == [0, 1] and run.config.policy_lr == p["assign"]["policy_lr"]
+    same = jax.tree.map(np.array_equal, runs[0].agent_params, runs[1].agent_params)
+    assert not all(jax.tree.leaves(same["policy"]))  # trained with their own learning rates
+    assert not (sweep_run / "agent").exists()
+    with pytest.raises(AgentLoadError, match="is a sweep of 2 points"):
+        load_run(sweep_run)
+
+
 def test_a_sweep_point_equals_the_plain_run_of_its_config(sweep_run, tmp_path_factory):
     """Point 0 (the default lr) for seeds 0, 1 sits in rows 0, 1 of the same 4-row program as the plain
     4-seed run: bitwise equal."""

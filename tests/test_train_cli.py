@@ -30,7 +30,11 @@ def run_train(*args, check=True):
 
 
 def numbers(metrics):
-    return [e["eval"] for e in metrics["per_seed"]], metrics["summary"]
+    return (
+        [(e["eval"], e["eval_sampled"]) for e in metrics["per_seed"]],
+        metrics["summary"],
+        metrics["summary_sampled"],
+    )
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +63,49 @@ def test_smoke_run_writes_schema_valid_metrics(two_runs):
     assert phases.count("pretrain") == 2 * cfg["wm_epochs"]
     assert phases.count("policy") == 2 * cfg["num_updates"]
     assert {"u_total", "u_map", "eps", "wm_u_enc", "wm_u_dyn"} <= set(rows[0])
-    assert "| shwm-nm |" in p1.stdout and "| random |" in p1.stdout and "| oracle |" in p1.stdout
+    assert "| random |" in p1.stdout and "| oracle |" in p1.stdout
+    assert "| shwm-nm (greedy) |" in p1.stdout and "| shwm-nm (sampled) |" in p1.stdout
+    assert "(sampled) = actions drawn from π" in p1.stdout and "(greedy) = argmax of π" in p1.stdout
+    # the trained agent is saved, and the run ends with the next commands, run directory filled in
+    assert (run / "agent" / "0").is_dir()
+    assert f"python -m shwm_jax.evaluate {run}" in p1.stdout and f"--replay {run / 'replay.gif'}" in p1.stdout
+    assert "--env GridNav-PO-8x8" in p1.stdout and "preset paper reproduces" not in p1.stdout
+
+
+def test_default_is_the_full_preset_and_paper_is_one_flag_away():
+    sys.path.insert(0, str(ROOT))
+    import train
+
+    assert train.Args().preset == "full" and train.Args().num_seeds == 5
+    assert train.Args().env == "GridNav-Paper-8x8" and train.Args().variant == "shwm-nm"
+    assert train.parse_args(["--preset", "paper"]).preset == "paper"
+    note = train.PAPER_PRESET_NOTE
+    assert "paper's own budget" in note and "below the random policy" in note
+
+
+def test_smoke_run_records_greedy_and_sampled_evaluations(two_runs):
+    base, _, _ = two_runs
+    metrics = json.loads((base / "a" / "metrics.json").read_text())
+    eps = 16
+    for entry in metrics["per_seed"]:
+        ev, ev_s = entry["eval"], entry["eval_sampled"]
+        assert set(ev_s) == set(results.SAMPLED_EVAL_KEYS)
+        assert set(results.EVAL_KEYS) <= set(ev)
+        for block in (ev, ev_s):
+            # GridNav episodes end at the goal or at the step limit: every failure is a timeout
+            assert block["success_rate"] + block["timeout_rate"] == pytest.approx(1.0, abs=1e-6)
+            # fractions of 16 episodes
+            assert block["success_rate"] * eps == pytest.approx(round(block["success_rate"] * eps), abs=1e-4)
+            assert 0.0 < block["u_enc"] and 0.0 <= block["u_map"] <= 1.0
+        assert ev_s != {k: ev[k] for k in ev_s}  # an evaluation of its own
+    assert set(metrics["summary_sampled"]) == set(results.SAMPLED_EVAL_KEYS)
+    assert "timeout_rate" in metrics["summary"]
+    for name in ("random", "oracle"):
+        ref = metrics["references"][name]
+        assert "timeout_rate" in ref["summary"]
+        for e in ref["per_seed"]:
+            assert e["eval"]["success_rate"] + e["eval"]["timeout_rate"] == pytest.approx(1.0)
+    assert metrics["references"]["oracle"]["summary"]["timeout_rate"]["mean"] == 0.0
 
 
 def test_same_command_twice_gives_identical_numbers(two_runs):

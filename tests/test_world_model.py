@@ -203,6 +203,143 @@ def test_encoder_reparameterization_gradient(params0, batch):
     assert float(jnp.sum(jnp.abs(g_mean["encoder"]["logvar"]["kernel"]))) == 0.0  # s = mu without a key
 
 
+def test_free_bits_term_by_hand():
+    """sum_j max(lambda, masked batch mean of KL_j); dims below lambda get no gradient."""
+    mu = jnp.array([[0.1, 1.0, 0.0], [0.3, -2.0, 0.0], [9.0, 9.0, 9.0]])
+    logvar = jnp.array([[0.0, -1.0, -3.0], [0.2, 0.0, -2.0], [5.0, 5.0, 5.0]])
+    mask = jnp.array([1.0, 1.0, 0.0])  # the third row is padding
+    per = 0.5 * (mu**2 + jnp.exp(logvar) - 1.0 - logvar)
+    kl_dim = np.asarray((per[0] + per[1]) / 2)  # ~ [0.035, 1.43, 0.76]
+    for lam in (0.0, 0.5, 1.0, 2.0):
+        got = wm.kl_free_bits_term(mu, logvar, mask, lam)
+        np.testing.assert_allclose(got, np.maximum(kl_dim, lam).sum(), rtol=1e-5)
+    closed = jax.vmap(lambda m, v: 0.5 * jnp.sum(m**2 + jnp.exp(v) - 1 - v))(mu[:2], logvar[:2])
+    np.testing.assert_allclose(wm.kl_free_bits_term(mu, logvar, mask, 0.0), jnp.mean(closed), rtol=1e-5)
+    g_mu, g_lv = jax.grad(wm.kl_free_bits_term, argnums=(0, 1))(mu, logvar, mask, 1.0)
+    below = kl_dim < 1.0  # dims 0 and 2
+    assert np.all(np.asarray(g_mu)[:, below] == 0.0) and np.all(np.asarray(g_lv)[:, below] == 0.0)
+    assert np.all(np.asarray(g_mu)[:2, ~below] != 0.0)
+    assert np.all(np.asarray(g_mu)[2] == 0.0) and np.all(np.asarray(g_lv)[2] == 0.0)  # padding
+    assert float(wm.kl_free_bits_term(mu, logvar, jnp.zeros(3), 1.0)) == 0.0  # nothing valid
+
+
+def test_free_bits_in_the_loss(params0, batch):
+    """kl_free_bits = 0 is the plain KL; above every dim's KL the KL term has no gradient (traced)."""
+
+    @jax.jit
+    def run(p, cfg):
+        (total, aux), g = jax.value_and_grad(lambda p: wm.wm_loss(p, batch, KEY, cfg), has_aux=True)(p)
+        g_kl = jax.grad(lambda p: wm.wm_loss(p, batch, KEY, cfg)[1]["kl_loss"])(p)
+        return total, aux, g_kl
+
+    total0, aux0, g0 = run(params0, CFG.replace(kl_free_bits=0.0))
+    np.testing.assert_allclose(aux0["kl_loss"], aux0["kl"], rtol=1e-5)
+    np.testing.assert_allclose(
+        total0, aux0["recon"] + CFG.kl_weight * aux0["kl"] + aux0["dyn"] + aux0["reward"], rtol=1e-6
+    )
+    assert float(jnp.sum(jnp.abs(g0["encoder"]["logvar"]["kernel"]))) > 0
+    lam = 1e3
+    total1, aux1, g1 = run(params0, CFG.replace(kl_free_bits=lam))
+    assert run._cache_size() == 1
+    np.testing.assert_allclose(aux1["kl"], aux0["kl"], rtol=1e-6)  # the reported KL is Eq. 30's
+    np.testing.assert_allclose(aux1["kl_loss"], CFG.sto_dim * lam, rtol=1e-6)
+    assert all(float(jnp.max(jnp.abs(x))) == 0.0 for x in jax.tree.leaves(g1))
+    # phases 1-2 read it, so pre-trainings are shared only between equal values
+    from shwm_jax import pipeline
+
+    assert "kl_free_bits" in pipeline.PRETRAIN_FIELDS
+    assert pipeline.pretrain_signature(CFG) != pipeline.pretrain_signature(CFG.replace(kl_free_bits=0.0))
+
+
+# ----------------------------------------------------------------- joint training (phase 3)
+def _masked_rows(b, mask, value):
+    """``b`` with the rows where ``mask`` is False replaced by ``value``."""
+    out = {}
+    for k, x in b.items():
+        if k == "mask":
+            continue
+        m = mask.reshape(mask.shape + (1,) * (x.ndim - 1))
+        out[k] = jnp.where(m, x, jnp.asarray(value).astype(x.dtype))
+    return dict(out, mask=mask.astype(jnp.float32))
+
+
+@pytest.fixture(scope="module")
+def joint_update_jit():
+    return jax.jit(wm.joint_update)
+
+
+def test_joint_update_trains_every_subtree_and_lowers_the_loss(params0, batch, joint_update_jit):
+    opt = wm.joint_init(params0, CFG)
+    p1, o1, met = joint_update_jit(params0, opt, batch, KEY, CFG)
+    for k in wm.JOINT_METRICS + ("wm_valid",):
+        assert met[k].shape == () and math.isfinite(float(met[k])), k
+    assert float(met["wm_valid"]) == 32.0
+    loss0, aux0 = wm.wm_loss(
+        params0, batch, KEY, CFG
+    )  # the metrics are wm_loss on the batch, before the step
+    np.testing.assert_allclose(met["wm_loss"], loss0, rtol=1e-5)
+    for k in ("recon", "kl", "dyn", "reward"):
+        np.testing.assert_allclose(met[f"wm_{k}"], aux0[k], rtol=1e-5, atol=1e-8)
+    for sub in ("encoder", "decoder", "ensemble", "reward"):  # every leaf the loss reaches moves
+        flat0 = jax.tree_util.tree_leaves_with_path(params0[sub])
+        for (path, a), b in zip(flat0, jax.tree.leaves(p1[sub]), strict=True):
+            assert not np.array_equal(np.asarray(a), np.asarray(b)), (sub, jax.tree_util.keystr(path))
+    ensemble_kernel = np.asarray(
+        p1["ensemble"]["members"]["fc1"]["kernel"] - params0["ensemble"]["members"]["fc1"]["kernel"]
+    )
+    assert all(np.any(ensemble_kernel[m] != 0) for m in range(CFG.ensemble_size))  # every member
+    p, o = p1, o1
+    for i in range(1, 6):
+        p, o, _ = joint_update_jit(p, o, batch, jax.random.fold_in(KEY, i), CFG)
+    loss_k, aux_k = wm.wm_loss(p, batch, KEY, CFG)
+    assert float(loss_k) < float(loss0)
+    for k in ("recon", "dyn", "reward"):
+        assert float(aux_k[k]) < float(aux0[k]), k
+    # numeric config leaves are traced: another learning rate does not recompile
+    joint_update_jit(params0, opt, batch, KEY, CFG.replace(wm_lr=1e-3, kl_free_bits=0.1))
+    assert joint_update_jit._cache_size() == 1
+
+
+def test_joint_update_masked_rows_have_no_effect(params0, batch, joint_update_jit):
+    opt = wm.joint_init(params0, CFG)
+    mask = jnp.arange(32) % 3 != 1  # rows 1, 4, 7, ... are masked out
+    zeros = _masked_rows(batch, mask, 0)
+    junk = _masked_rows(batch, mask, 7)
+    junk["next_obs"] = jnp.where(mask[:, None, None, None], batch["next_obs"], jnp.nan)
+    junk["reward"] = jnp.where(mask, batch["reward"], jnp.inf)
+    junk["action"] = jnp.where(mask, batch["action"], 12345)
+    junk["mask"] = mask  # bool is accepted
+    r_zero = joint_update_jit(params0, opt, zeros, KEY, CFG)
+    r_junk = joint_update_jit(params0, opt, junk, KEY, CFG)
+    for a, b in zip(jax.tree.leaves(r_zero), jax.tree.leaves(r_junk), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert float(r_junk[2]["wm_valid"]) == float(jnp.sum(mask))
+    # the same loss as on the valid rows alone (the noise differs per row, so compare to wm_loss)
+    loss, _ = wm.wm_loss(params0, zeros, KEY, CFG)
+    np.testing.assert_allclose(r_junk[2]["wm_loss"], loss, rtol=1e-5)
+    # no valid transition: nothing moves (not even by Adam's momentum)
+    p1, o1, _ = joint_update_jit(params0, opt, batch, KEY, CFG)
+    none = dict(batch, mask=jnp.zeros(32, jnp.float32))
+    p2, o2, met = joint_update_jit(p1, o1, none, KEY, CFG)
+    for a, b in zip(jax.tree.leaves((p1, o1)), jax.tree.leaves((p2, o2)), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert float(met["wm_valid"]) == 0.0 and float(met["wm_loss"]) == 0.0
+
+
+def test_joint_update_vmaps_over_seeds(runs, batch):
+    (p_a, _, _, _), (p_b, _, _, _) = runs[0]
+    stack = lambda *xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)
+    keys = jax.random.split(KEY, 2)
+    b2 = dict(batch, reward=batch["reward"][::-1])  # a different batch for the second seed
+    opts = [wm.joint_init(p, CFG) for p in (p_a, p_b)]
+    vm = jax.jit(jax.vmap(wm.joint_update, in_axes=(0, 0, 0, 0, None)))
+    pv, ov, mv = vm(stack(p_a, p_b), stack(*opts), stack(batch, b2), keys, CFG)
+    for i, (p, o, b) in enumerate(((p_a, opts[0], batch), (p_b, opts[1], b2))):
+        ps, os_, ms = jax.jit(wm.joint_update)(p, o, b, keys[i], CFG)
+        for a, c in zip(jax.tree.leaves((pv, ov, mv)), jax.tree.leaves((ps, os_, ms)), strict=True):
+            np.testing.assert_allclose(np.asarray(a[i]), np.asarray(c), rtol=1e-4, atol=1e-6)
+
+
 # ---------------------------------------------------------------------------- pre-training
 def test_history_and_epochs(runs):
     params, hist, ds, _ = runs[0][0]
@@ -229,12 +366,24 @@ def test_same_key_gives_bitwise_identical_history(runs, pretrain_jit):
     assert not np.array_equal(np.asarray(h0["train_loss"]), np.asarray(h1["train_loss"]))
 
 
-def test_vmap_over_seeds_equals_seed_by_seed(runs):
+def test_vmap_over_seeds_equals_seed_by_seed(runs, pretrain_jit):
+    """Parameters at kl_free_bits = 0; histories at the default too.
+
+    The free-bits hinge max(lambda, KL_j) is not smooth: a dim whose batch KL equals lambda to float
+    rounding can take the KL gradient in one program and not in the other (seen at 0.5: 3 weights
+    off by 5e-4 in one of two seeds, all others within 1e-7), so the tight parameter check runs on
+    the smooth loss, where the batched program matches to float rounding."""
     per_seed, keys = runs
-    params_v, hist_v = jax.jit(jax.vmap(lambda k: _seed_run(k, CFG)))(keys)
-    for i, (p, h, _, _) in enumerate(per_seed):
+    vm = jax.jit(jax.vmap(_seed_run, in_axes=(0, None)))
+    cfg0 = CFG.replace(kl_free_bits=0.0)
+    params_v, hist_v = vm(keys, cfg0)
+    _, hist_d = vm(keys, CFG)
+    for i, (_, h_d, ds, k_p) in enumerate(per_seed):
+        p, h = pretrain_jit(k_p, ds, cfg0)
         for k in h:
             np.testing.assert_allclose(np.asarray(hist_v[k][i]), np.asarray(h[k]), rtol=2e-3, atol=1e-5,
+                                       err_msg=k)  # fmt: skip
+            np.testing.assert_allclose(np.asarray(hist_d[k][i]), np.asarray(h_d[k]), rtol=2e-3, atol=1e-5,
                                        err_msg=k)  # fmt: skip
         for a, b in zip(jax.tree.leaves(jax.tree.map(lambda x, i=i: x[i], params_v)), jax.tree.leaves(p),
                         strict=True):  # fmt: skip
@@ -243,7 +392,7 @@ def test_vmap_over_seeds_equals_seed_by_seed(runs):
 
 def test_numeric_sweep_does_not_recompile(runs, pretrain_jit):
     _, h1, ds0, k_p0 = runs[0][0]
-    cfg2 = CFG.replace(wm_lr=1e-3, kl_weight=0.05, reward_encoder_grad=0.5, logvar_min=-8.0)
+    cfg2 = CFG.replace(wm_lr=1e-3, kl_weight=0.05, reward_encoder_grad=0.5, logvar_min=-8.0, kl_free_bits=0.1)
     _, h2 = pretrain_jit(k_p0, ds0, cfg2)
     assert pretrain_jit._cache_size() == 1
     assert not np.allclose(np.asarray(h1["train_loss"]), np.asarray(h2["train_loss"]))
@@ -331,7 +480,8 @@ BAD_FIELDS = [
     ("wm_lr", 0.0), ("wm_lr", float("inf")), ("policy_lr", -1e-4),
     ("kl_weight", -0.01), ("map_smooth_weight", -1.0), ("u_enc_scale", -0.1), ("u_dyn_scale", float("nan")),
     ("vf_coef", -0.5), ("ent_coef", -0.01), ("eta", -0.01), ("map_gamma", -2.0),
-    ("reward_encoder_grad", -0.1), ("reward_encoder_grad", 1.5),
+    ("reward_encoder_grad", -0.1), ("reward_encoder_grad", 1.5), ("kl_free_bits", -0.1),
+    ("kl_free_bits", float("inf")), ("joint_training", 1),
     ("max_grad_norm", 0.0), ("map_alpha", 1.5), ("map_beta", -0.1), ("discount", 1.01), ("gae_lambda", -0.1),
     ("eps_max", 1.5), ("eps_min", -0.1), ("eps_decay", 1.1), ("clip_eps", 0.0), ("clip_eps", 1.0),
     ("eps_min", 0.5), ("logvar_min", 5.0), ("num_minibatches", 3), ("collect_episodes", 1),

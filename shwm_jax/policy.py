@@ -1,0 +1,204 @@
+"""A trained agent as a policy object: ``load_policy(run_dir, seed=0)``.
+
+    import gymnasium as gym, jax, envs
+    from shwm_jax import load_policy
+
+    policy = load_policy("runs/full-shwm-nm-GridNav-Paper-8x8", seed=0)   # greedy; sampled=True: a ~ pi
+    env = gym.make("shwm/GridNav-Paper-8x8-v0")
+    obs, _ = env.reset(seed=0)
+    state = policy.reset(jax.random.key(0))
+    key = jax.random.key(1)
+    done = False
+    while not done:
+        key, k = jax.random.split(key)
+        action, state = policy.act(k, obs, state)
+        obs, reward, terminated, truncated, _ = env.step(action)
+        done = terminated or truncated
+
+``Policy.reset(key) -> PolicyState`` and ``Policy.act(key, obs, state) -> (action, state)`` are pure
+and jittable (``act`` is jitted already; ``jax.jit``/``jax.vmap`` of either works).  ``act`` takes one
+observation ``[N, N, C]`` or a batch ``[B, N, N, C]`` (then ``state`` is batched too:
+``reset(key, num_envs=B)``, and ``key`` is split into one key per row).  With
+``envs.gym_adapter.GridNavVectorEnv`` (same-step autoreset: the observation returned on the step an
+episode ends is the next episode's first) call ``state = policy.reset_done(state, terminated |
+truncated)`` after every step.
+
+The step is exactly the functional evaluation's (``evaluate.agent_act_fn``: the DESIGN §3 order,
+no epsilon, the latent of ``config.policy_latent``); greedy = argmax of pi (metrics.json ``eval``),
+``sampled=True`` = a ~ pi (``eval_sampled``).  It needs only the observation: the agent's cell is
+the argmax of observation channel 0 (the agent one-hot, never masked by the view radius, DESIGN
+§2), and the start cell of the start-relative map frame (``neural_map.cell_index``) is the agent's
+cell at the episode's first observation, kept in the state.  ``PolicyState`` holds the map
+(``neural_map.MapState``: features, uncertainty, written), the previous latent and action, the
+start cell, whether the next observation is an episode's first, and the uncertainty components
+U_enc, U_dyn, U_map, U_total of the latest step.
+
+A policy works on any env whose observations have the trained shape (``Policy.obs_shape``): trained
+on GridNav-Paper-8x8, it runs on GridNav-PO-8x8 (both 8x8x3), not on GridNav-Rooms-13x13 (13x13x4).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+import envs
+from shwm_jax import neural_map
+from shwm_jax.config import Config
+
+__all__ = ["Policy", "PolicyState", "agent_cell", "from_params", "load_policy"]
+
+
+@struct.dataclass
+class PolicyState:
+    """The policy's per-episode recurrent state (a pytree; a leading axis for batches)."""
+
+    map: neural_map.MapState
+    prev_z: jax.Array  # float32[latent_dim], z of the previous step
+    prev_action: jax.Array  # int32, the previous action
+    start: jax.Array  # int32[2], the agent's cell at the episode's first observation
+    first: jax.Array  # bool, the next observation is an episode's first
+    u_enc: jax.Array  # float32, uncertainty components of the latest step (0 before the first)
+    u_dyn: jax.Array
+    u_map: jax.Array
+    u_total: jax.Array
+
+
+def agent_cell(obs: jax.Array) -> jax.Array:
+    """int32[2] (row, col) of the agent in one observation ``[N, N, C]``: the argmax of channel 0."""
+    n = obs.shape[-2]
+    flat = jnp.argmax(obs[..., 0].reshape(-1))
+    return jnp.stack([flat // n, flat % n]).astype(jnp.int32)
+
+
+def _fake_env_state(pos, start, n: int) -> envs.EnvState:
+    """An ``EnvState`` with the two fields the agent's step reads (``agent_pos``, ``start_pos``: the
+    map cell, ``ppo.agent_forward``); the others are zeros and never read (the policy is not privileged)."""
+    zero_i = jnp.int32(0)
+    return envs.EnvState(
+        agent_pos=pos,
+        goal_pos=jnp.zeros((2,), jnp.int32),
+        start_pos=start,
+        walls=jnp.zeros((n, n), jnp.bool_),
+        time=zero_i,
+        episode_return=jnp.float32(0.0),
+        episode_optimal_steps=zero_i,
+    )
+
+
+def _fresh(config: Config) -> PolicyState:
+    from shwm_jax import evaluate
+
+    map_state, prev_z, prev_action = evaluate.agent_carry_init(config)
+    zero = jnp.float32(0.0)
+    return PolicyState(
+        map=map_state,
+        prev_z=prev_z.astype(jnp.float32),
+        prev_action=prev_action,
+        start=jnp.zeros((2,), jnp.int32),
+        first=jnp.bool_(True),
+        u_enc=zero,
+        u_dyn=zero,
+        u_map=zero,
+        u_total=zero,
+    )
+
+
+def _act_one(policy: Policy, key, obs, state: PolicyState):
+    from shwm_jax import evaluate
+
+    obs = jnp.asarray(obs, jnp.float32)
+    pos = agent_cell(obs)
+    start = jnp.where(state.first, pos, state.start)
+    env_state = _fake_env_state(pos, start, obs.shape[-2])
+    act = evaluate.agent_act_fn(policy.agent_params, policy.wm_params, policy.config, sampled=policy.sampled)
+    carry = (state.map, state.prev_z, state.prev_action)
+    action, (map_after, z, _), aux = act(carry, key, obs, env_state, state.first)
+    new = PolicyState(
+        map=map_after,
+        prev_z=z,
+        prev_action=action,
+        start=start,
+        first=jnp.bool_(False),
+        u_enc=aux["u_enc"],
+        u_dyn=aux["u_dyn"],
+        u_map=aux["u_map"],
+        u_total=aux["u_total"],
+    )
+    return action, new
+
+
+def _act(policy: Policy, key, obs, state: PolicyState):
+    obs = jnp.asarray(obs)
+    if obs.shape[-3:] != tuple(policy.obs_shape) or obs.ndim not in (3, 4):
+        raise ValueError(
+            f"observation shape {tuple(obs.shape)} does not fit this policy; allowed: "
+            f"{tuple(policy.obs_shape)} (one observation) or [B, *{tuple(policy.obs_shape)}] (a batch)"
+        )
+    if obs.ndim == 3:
+        return _act_one(policy, key, obs, state)
+    keys = jax.random.split(key, obs.shape[0])
+    return jax.vmap(lambda k, o, s: _act_one(policy, k, o, s))(keys, obs, state)
+
+
+_act_jit = jax.jit(_act)
+
+
+@struct.dataclass
+class Policy:
+    """A trained SHWM-NM agent of one seed (module docstring).  A pytree: ``jax.jit`` takes it as an
+    argument (the numeric config leaves stay traced, as in training)."""
+
+    agent_params: Any
+    wm_params: Any
+    config: Config
+    sampled: bool = struct.field(pytree_node=False, default=False)
+    seed: int = struct.field(pytree_node=False, default=0)
+    obs_shape: tuple = struct.field(pytree_node=False, default=(8, 8, 3))
+
+    def reset(self, key: jax.Array | None = None, num_envs: int | None = None) -> PolicyState:
+        """The state at an episode's start (``num_envs``: a batch of them).  ``key`` is accepted for the
+        gymnax-style signature; the initial state is deterministic."""
+        del key
+        one = _fresh(self.config)
+        if num_envs is None:
+            return one
+        return jax.tree.map(lambda x: jnp.broadcast_to(x, (int(num_envs), *jnp.shape(x))), one)
+
+    def act(self, key: jax.Array, obs, state: PolicyState) -> tuple[jax.Array, PolicyState]:
+        """``(action int32, new state)`` for one observation ``[N, N, C]`` or a batch ``[B, N, N, C]``."""
+        return _act_jit(self, key, obs, state)
+
+    def reset_done(self, state: PolicyState, done) -> PolicyState:
+        """``state`` with the rows where ``done`` (bool ``[B]``, or a scalar) back at an episode's start."""
+        done = jnp.asarray(done, jnp.bool_)
+        fresh = self.reset(num_envs=done.shape[0] if done.ndim else None)
+
+        def sel(a, b):
+            m = done.reshape(done.shape + (1,) * (a.ndim - done.ndim))
+            return jnp.where(m, a, b)
+
+        return jax.tree.map(sel, fresh, state)
+
+    @property
+    def greedy(self) -> bool:
+        return not self.sampled
+
+
+def from_params(agent_params, wm_params, config: Config, *, sampled: bool = False, seed: int = 0) -> Policy:
+    """A ``Policy`` from one seed's parameters (e.g. ``TrainOutput`` rows, or ``SavedRun.params``)."""
+    obs_shape = tuple(int(s) for s in envs.PRESETS[config.env_id].obs_shape)
+    return Policy(agent_params, wm_params, config, sampled=bool(sampled), seed=int(seed), obs_shape=obs_shape)
+
+
+def load_policy(run_dir, seed: int = 0, sampled: bool = False) -> Policy:
+    """The saved agent of ``seed`` in a run directory (``saved_agent.load_run``), greedy by default,
+    actions drawn from pi with ``sampled=True``.  Raises ``saved_agent.AgentLoadError`` (one line)."""
+    from shwm_jax import saved_agent
+
+    run = saved_agent.load_run(run_dir)
+    agent_params, wm_params = run.params(seed)
+    return from_params(agent_params, wm_params, run.config, sampled=sampled, seed=seed)
