@@ -35,13 +35,18 @@ import numpy as np
 from shwm_jax import stats
 from shwm_jax.config import Config
 
-EVAL_KEYS = (
+TABLE_KEYS = (  # the navigation metrics of an evaluation (agent or reference policy)
     "avg_reward",
     "success_rate",
     "trajectory_length",
     "optimal_length",
     "path_efficiency",
     "timeout_rate",
+)
+# The navigation and uncertainty keys of ``eval_sampled`` (no world-model or calibration metrics:
+# those do not depend on how the actions are chosen and stay in ``eval``).
+SAMPLED_EVAL_KEYS = TABLE_KEYS + ("u_enc", "u_dyn", "u_map", "u_total")
+EVAL_KEYS = TABLE_KEYS + (
     "latent_mse",
     "recon_mse",
     "reward_mse",
@@ -63,28 +68,6 @@ TIMING_KEYS = (
     "eval_s",
     "total_s",
     "env_steps",
-)
-# The navigation and uncertainty keys of ``eval_sampled`` (no world-model or calibration metrics:
-# those do not depend on how the actions are chosen and stay in ``eval``).
-SAMPLED_EVAL_KEYS = (
-    "avg_reward",
-    "success_rate",
-    "trajectory_length",
-    "optimal_length",
-    "path_efficiency",
-    "timeout_rate",
-    "u_enc",
-    "u_dyn",
-    "u_map",
-    "u_total",
-)
-TABLE_KEYS = (
-    "avg_reward",
-    "success_rate",
-    "trajectory_length",
-    "optimal_length",
-    "path_efficiency",
-    "timeout_rate",
 )
 FRACTION_KEYS = ("success_rate", "timeout_rate", "path_efficiency")
 
