@@ -34,6 +34,7 @@ __all__ = [
     "summarize",
     "welch_t_test",
     "permutation_test",
+    "holm",
     "format_mean_ci",
     "markdown_table",
     "write_csv",
@@ -144,6 +145,30 @@ def permutation_test(a, b, *, n_resamples: int = 10_000, seed: int = 0) -> float
         rng=np.random.default_rng(seed),
     )
     return float(min(1.0, res.pvalue))
+
+
+def holm(p_values) -> np.ndarray:
+    """Holm-Bonferroni adjusted p-values of a family (step-down; Holm 1979).
+
+    With the m finite p-values sorted ascending, p_(1) <= ... <= p_(m), the adjusted value is
+    ``max_{j <= i} min(1, (m - j + 1) p_(j))``, returned in the input's order; rejecting where the
+    adjusted value is <= alpha controls the family-wise error rate at alpha.  NaN entries (a test
+    that could not be made) stay NaN and do not count towards m.  Values outside [0, 1] raise
+    ``ValueError``.
+    """
+    p = np.asarray(p_values, dtype=np.float64).reshape(-1)
+    finite = ~np.isnan(p)
+    if np.any((p[finite] < 0) | (p[finite] > 1)):
+        raise ValueError(f"holm: p-values must lie in [0, 1]; got {p[finite].tolist()}")
+    out = np.full(p.shape, np.nan)
+    idx = np.nonzero(finite)[0]
+    m = idx.size
+    if m == 0:
+        return out
+    order = idx[np.argsort(p[idx], kind="stable")]
+    scaled = np.minimum(1.0, (m - np.arange(m)) * p[order])
+    out[order] = np.maximum.accumulate(scaled)
+    return out
 
 
 def _fixed(v, digits: int) -> str:

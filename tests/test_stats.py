@@ -127,3 +127,18 @@ def test_markdown_table_and_csv(tmp_path):
         {"variant": "shwm-nm", "success": "0.91234", "n": "5", "ci": "[0.1, 0.2]"},
         {"variant": "no|map", "success": "0.5", "n": "", "ci": ""},
     ]
+
+
+def test_holm_adjusts_by_hand():
+    from shwm_jax import stats as st
+
+    # m = 4, sorted 0.01 0.02 0.03 0.04: times 4 3 2 1 = 0.04 0.06 0.06 0.04, then the running max
+    got = st.holm([0.03, 0.01, 0.04, 0.02])
+    np.testing.assert_allclose(got, [0.06, 0.04, 0.06, 0.06])
+    # capped at 1, NaN kept and not counted (m = 2): 2*0.3=0.6, 1*0.8=0.8
+    got = st.holm([0.8, float("nan"), 0.3])
+    np.testing.assert_allclose(got, [0.8, np.nan, 0.6])
+    np.testing.assert_allclose(st.holm([0.6, 0.7]), [1.0, 1.0])
+    assert st.holm([]).shape == (0,)
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        st.holm([0.5, 1.5])
