@@ -226,7 +226,7 @@ def agent_act_fn(agent_params, wm_params, config, sampled: bool = False):
 
     def act(carry, key, obs, env_state, first):
         map_state, prev_z, prev_action = carry
-        c = ppo.ActorCarry(env_state, obs, map_state, prev_z, prev_action, first, jnp.float32(0), obs)
+        c = ppo.ActorCarry(env_state, obs, map_state, prev_z, prev_action, first, jnp.float32(0))
         if sampled:
             k_z, k_act = jax.random.split(key)
         else:

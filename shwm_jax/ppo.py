@@ -41,7 +41,6 @@ class ActorCarry:
     prev_action: jax.Array
     first: jax.Array  # the current obs is an episode's first
     u_dyn: jax.Array  # U_dyn of the current obs, from the ensemble's prediction at the previous step
-    final_obs: jax.Array  # the pre-reset observation of the latest step (for bootstrapping)
 
 
 class Transition(NamedTuple):
@@ -106,7 +105,6 @@ def init_actor(key: jax.Array, config: Config, num_envs: int) -> ActorCarry:
         prev_action=jnp.zeros((num_envs,), jnp.int32),
         first=jnp.ones((num_envs,), bool),
         u_dyn=jnp.zeros((num_envs,)),
-        final_obs=obs,
     )
 
 
@@ -178,7 +176,7 @@ def rollout(state: PPOState, config: Config) -> tuple[PPOState, Transition]:
         # goes on, and the bootstrap value's of the pre-reset observation either way.
         u_dyn_next = uncertainty.u_dyn(world_model.predict_next(state.wm_params, z, action, config))
         done = term | trunc
-        new_c = ActorCarry(env_state2, obs2, map_after, z, action, done, u_dyn_next, info["final_obs"])
+        new_c = ActorCarry(env_state2, obs2, map_after, z, action, done, u_dyn_next)
         tr = Transition(
             z, u_enc, u_dyn, cell, c.first, action, blp, out.eps, out.value, reward, term, trunc,
             out.u_map, out.u_total, out.u_total_raw, out.map_norm, info["episode_return"],

@@ -184,7 +184,7 @@ def _old_greedy_act_fn(agent_params, wm_params, config):
 
     def act(carry, key, obs, env_state, first):
         map_state, prev_z, prev_action = carry
-        c = ppo.ActorCarry(env_state, obs, map_state, prev_z, prev_action, first, jnp.float32(0), obs)
+        c = ppo.ActorCarry(env_state, obs, map_state, prev_z, prev_action, first, jnp.float32(0))
         z, u_enc, u_dyn, _, map_after, out = ppo.agent_forward(
             agent_params, wm_params, c, key, jnp.int32(0), config
         )
