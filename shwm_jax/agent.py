@@ -209,11 +209,13 @@ def _heads(params, nets, z, context, u_tot, config: Config):
 
 
 class PostStep(NamedTuple):
-    """The observation after each step of a segment (its value bootstraps GAE): [T, ...]."""
+    """The observation after each step of a segment (its value bootstraps GAE): [T, ...], or after
+    the steps ``index`` int[P] only ([P, ...])."""
 
     z: jax.Array
     u_enc: jax.Array
     u_dyn: jax.Array
+    index: jax.Array | None = None
 
 
 def replay_segment(
@@ -252,6 +254,7 @@ def replay_segment(
             values, u_write, cells, first, q, gamma, config.map_alpha, config.map_beta, map_size,
             init=init_map, max_init_cells=max_init_cells, mode=config.map_read,
             post_queries=None if post is None else nets.query.apply({"params": params["query"]}, post.z),
+            post_index=None if post is None else post.index,
         )  # fmt: skip
         context, u_map, smooth = reads.context, reads.u_map, reads.smooth
         post_ctx, post_u_map = reads.post_context, reads.post_u_map

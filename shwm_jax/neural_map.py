@@ -201,13 +201,15 @@ def segment_replay(
     max_init_cells: int | None = None,
     mode: str = "pooled",
     post_queries=None,
+    post_index=None,
 ) -> SegmentReads:
     """All reads of one segment in closed form (Eq. 17-23), without a per-step map carry.
 
     Equals, for t = 0..T-1 from ``init`` (a fresh map if None): ``reset_where(first[t])`` ->
     ``read(queries[t])`` -> write ``values[t]`` (already ``(1-alpha)(1-u) f(z)``) with
     ``u_write[t]`` at ``cells[t]`` -> Eq. 23, plus a read with ``post_queries[t]`` after the
-    write (for bootstrap values).  Valid when the written values do not depend on the reads
+    write (for bootstrap values; with ``post_index`` int[P], ``post_queries`` [P, F] are read after
+    the writes at those steps).  Valid when the written values do not depend on the reads
     (``map_write_uncertainty="local"``).  ``init`` is stop-gradiented (truncated BPTT) and may
     hold at most ``max_init_cells`` written cells (default H*W).
 
@@ -277,7 +279,7 @@ def segment_replay(
     context, u_map = attend(queries, visible)
     post_context = post_u_map = None
     if post_queries is not None:
-        post_context, post_u_map = attend(post_queries, held)
+        post_context, post_u_map = attend(post_queries, held if post_index is None else held[post_index])
     i, j = cl[:, 0], cl[:, 1]
     deg = (i > 0).astype(dt) + (i < map_size - 1) + (j > 0) + (j < map_size - 1)
     adj = (jnp.abs(i[:, None] - i[None, :]) + jnp.abs(j[:, None] - j[None, :])) == 1

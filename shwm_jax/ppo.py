@@ -194,18 +194,63 @@ def rollout(state: PPOState, config: Config) -> tuple[PPOState, Transition]:
     return state.replace(actor=actor, key=key), traj
 
 
-def post_step(wm_params, traj: Transition, key, config: Config) -> agent.PostStep:
-    """z, U_enc and U_dyn of every step's next observation [T, E] (batched encoder pass)."""
-    t, e = traj.reward.shape
-    flat = traj.next_obs.reshape((t * e, *traj.next_obs.shape[2:]))
-    k = jax.random.split(key, t * e) if config.policy_latent == "sample" else None
+def bootstrap_slots(config: Config) -> int:
+    """How many next observations per env a segment's GAE needs valued: its truncations (at most
+    ceil(T / max_steps): they are max_steps apart) and the segment end."""
+    env, env_params = env_and_params(config)
+    return -(-config.rollout_steps // int(env_params.max_steps)) + 1
 
-    def enc(obs, kk):
-        latent = world_model.encode(wm_params, obs, config, kk)
+
+def post_step(wm_params, traj: Transition, key, config: Config, index=None) -> agent.PostStep:
+    """z, U_enc and U_dyn of the steps' next observations (batched encoder pass): all [T, E], or
+    the steps ``index`` int[P, E] of every env ([P, E], ``PostStep.index`` set)."""
+    t, e = traj.reward.shape
+    obs, u_dyn = traj.next_obs, traj.u_dyn_next
+    keys = None
+    if config.policy_latent == "sample":  # one key per (t, env), whichever steps are encoded
+        keys = jax.random.split(key, t * e)
+        keys = keys.reshape((t, e, *keys.shape[1:]))
+    if index is not None:
+        cols = jnp.arange(e)[None, :]
+        obs, u_dyn = obs[index, cols], u_dyn[index, cols]
+        keys = None if keys is None else keys[index, cols]
+    rows = obs.shape[0]
+    flat = obs.reshape((rows * e, *obs.shape[2:]))
+
+    def enc(o, kk):
+        latent = world_model.encode(wm_params, o, config, kk)
         return latent.z, world_model.latent_u_enc(latent, config)
 
-    z, u_enc = jax.vmap(enc)(flat, k) if k is not None else jax.vmap(lambda o: enc(o, None))(flat)
-    return agent.PostStep(z.reshape(t, e, -1), u_enc.reshape(t, e), traj.u_dyn_next)
+    if keys is None:
+        z, u_enc = jax.vmap(lambda o: enc(o, None))(flat)
+    else:
+        z, u_enc = jax.vmap(enc)(flat, keys.reshape((rows * e, *keys.shape[2:])))
+    return agent.PostStep(z.reshape(rows, e, -1), u_enc.reshape(rows, e), u_dyn, index)
+
+
+def bootstrap_values(agent_params, wm_params, init_map, traj: Transition, key, updates_done, config):
+    """V(s_{t+1}) of every step [T, E], the map after the write at t (GAE's next values).
+
+    A step whose episode goes on is followed by s_{t+1} itself, whose value the rollout computed
+    (``traj.value[t + 1]``), so only the truncations and the segment end are encoded and read
+    (``bootstrap_slots`` per env, one closed-form replay); a terminated step's entry is unused.
+    The literal "total" write replays densely and values every step's next observation.
+    """
+    if agent.sequential_writes(config):
+        post = post_step(wm_params, traj, key, config)
+        return replay(agent_params, init_map, traj, updates_done, config, post)[3]
+    t, e = traj.reward.shape
+    p = bootstrap_slots(config)
+
+    def pick(trunc):  # [T] -> [P]: the truncated steps (padded with T - 1), then T - 1
+        idx = jnp.nonzero(trunc, size=p - 1, fill_value=t - 1)[0]
+        return jnp.concatenate([idx, jnp.full((1,), t - 1, idx.dtype)])
+
+    index = jax.vmap(pick, in_axes=1, out_axes=1)(traj.truncated)
+    post = post_step(wm_params, traj, key, config, index)
+    post_values = replay(agent_params, init_map, traj, updates_done, config, post)[3]  # [P, E]
+    shifted = jnp.concatenate([traj.value[1:], traj.value[-1:]], axis=0)
+    return shifted.at[index, jnp.arange(e)[None, :]].set(post_values)
 
 
 def gae(rewards, values, final_values, last_value, terminated, truncated, discount, lam):
@@ -322,8 +367,9 @@ def update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
     init_map = state.actor.map_state  # the maps at the segment start (the loss replays from them)
     k_post, k_wm = jax.random.split(jax.random.fold_in(state.key, 1))
     state, traj = rollout(state, config)
-    post = post_step(state.wm_params, traj, k_post, config)
-    _, _, _, next_values = replay(state.agent_params, init_map, traj, state.updates_done, config, post)
+    next_values = bootstrap_values(
+        state.agent_params, state.wm_params, init_map, traj, k_post, state.updates_done, config
+    )
     rewards = traj.reward + config.eta * traj.u_total
     adv, targets = gae(
         rewards,

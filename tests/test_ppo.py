@@ -403,3 +403,26 @@ def test_joint_training_trains_the_world_model_only_when_on(joint):
     else:
         assert all(v == 0 for v in changed.values()), changed
         assert "wm_loss" not in metrics and s1.wm_opt_state is None
+
+
+@pytest.mark.parametrize("rollout_steps", [6, 120])
+def test_bootstrap_values_equal_the_value_of_every_next_observation(rollout_steps):
+    """GAE's next values come from the rollout's own values where the episode goes on, and from
+    encoding + reading only the truncations and the segment end (``bootstrap_slots``): the same
+    numbers as valuing every step's next observation.  120 steps of 50-step episodes truncate up to
+    3 times per env; the 6-step segment truncates mid-segment in one env only."""
+    cfg = get_preset("smoke", num_envs=2, rollout_steps=rollout_steps, num_minibatches=1).validate()
+    assert ppo.bootstrap_slots(cfg) == (2 if rollout_steps == 6 else 4)
+    wm = world_model.init_world_model(jax.random.PRNGKey(3), cfg, (8, 8, 3))
+    s0 = ppo.init_ppo(jax.random.PRNGKey(7), wm, cfg)
+    if rollout_steps == 6:  # env 0 is 47 steps old: it times out at step 2 unless it succeeds first
+        env_state = s0.actor.env_state.replace(time=jnp.array([47, 0], jnp.int32))
+        s0 = s0.replace(actor=s0.actor.replace(env_state=env_state, first=jnp.zeros((2,), bool)))
+    s1, traj = jax.jit(ppo.rollout, static_argnums=1)(s0, cfg)
+    trunc = np.asarray(traj.truncated)
+    assert trunc[:-1].any()  # a truncation before the segment end is exercised
+    key = jax.random.PRNGKey(9)
+    sparse = ppo.bootstrap_values(s0.agent_params, wm, s0.actor.map_state, traj, key, 0, cfg)
+    full = _next_values(s0, s0.actor.map_state, traj, cfg)
+    keep = ~np.asarray(traj.terminated)
+    np.testing.assert_allclose(np.asarray(sparse)[keep], np.asarray(full)[keep], rtol=1e-4, atol=1e-5)
