@@ -30,8 +30,10 @@ a fresh ``runs/<preset>-<variant>-<env>[-k]`` name is chosen).
 
 Exit status: 0 done; 2 bad command-line/config value or unusable checkpoint (one line on stderr,
 nothing written); 3 non-finite loss or parameters (the message names phase, update and loss
-terms; the last good checkpoint is kept); 130 interrupted by Ctrl-C (a checkpoint is saved first;
-continue with ``--resume``).
+terms; the last good checkpoint is kept); 130 interrupted by Ctrl-C, 143 by SIGTERM (a cluster
+scheduler's preemption): the current phase or chunk (phase 2 runs in chunks of
+``pretrain_checkpoint_every`` epochs) is finished and its checkpoint saved first; continue with
+``--resume``.
 
 Multi-host: start one process per host with the same arguments plus ``--coordinator HOST:PORT
 --num-processes N --process-id I`` (``jax.distributed.initialize``); the seed mesh spans every
@@ -55,8 +57,6 @@ from typing import Annotated, NamedTuple
 
 import numpy as np
 import tyro
-
-PRESETS = ("paper", "full", "smoke")  # = shwm_jax.config.PRESETS (importing it here would import JAX)
 
 
 @dataclasses.dataclass
@@ -84,12 +84,13 @@ class Args:
     sweep: tuple[str, ...] = ()
     """Sweep axes KEY=V1,V2 ... (one quoted string or several words); runs the Cartesian product x seeds."""
     devices: int | None = None
-    """Devices per process for the seed mesh; on CPU sets JAX_NUM_CPU_DEVICES (default: one CPU device per
-    core, at most --num-seeds, unless JAX_NUM_CPU_DEVICES is set; on accelerators all devices)."""
+    """Devices per process for the seed mesh, capped at the rows (seeds x sweep points); on CPU sets
+    JAX_NUM_CPU_DEVICES (default: one CPU device per core, at most --num-seeds, unless
+    JAX_NUM_CPU_DEVICES is set; on accelerators all devices)."""
     resume: str | None = None
     """Continue the run in this directory from its latest checkpoint (its saved arguments)."""
     checkpoints: bool = True
-    """Save a checkpoint after phases 1 and 2 and after every phase-3 chunk."""
+    """Save a checkpoint after phase 1, every pre-training chunk and every phase-3 chunk."""
     coordinator: str | None = None
     """Multi-host: HOST:PORT of process 0 (jax.distributed.initialize)."""
     num_processes: int = 1
@@ -167,7 +168,9 @@ def parse_args(argv: list[str] | None = None) -> Args:
 
 
 def check_args(args: Args) -> None:
-    """Checks that need no JAX."""
+    """Checks of the arguments alone (no config is built, no JAX backend is started)."""
+    from shwm_jax.config import PRESETS
+
     if args.preset not in PRESETS:
         fail(f"--preset {args.preset!r} is not a preset; allowed: {', '.join(PRESETS)}")
     if args.num_seeds < 1:
@@ -193,11 +196,17 @@ def check_args(args: Args) -> None:
         fail(f"Config.eval_episodes={args.eval_episodes} is invalid; allowed: an integer >= 1")
 
 
-def setup_jax(args: Args) -> None:
-    """Device count and multi-host setup; must run before the first JAX operation."""
+def setup_jax(args: Args, rows: int | None = None) -> None:
+    """Device count and multi-host setup; must run before the first JAX operation.
+
+    ``--devices`` above ``rows`` (``plan_rows``) is capped at it, with a notice (``sharding.cap_devices``):
+    more devices would only run padding rows.
+    """
 
     from shwm_jax import sharding
 
+    if rows is not None:
+        args.devices = sharding.cap_devices(args.devices, rows, args.num_processes)
     if args.devices is not None or args.num_processes <= 1:  # multi-process default: all devices
         try:
             sharding.configure_cpu_devices(args.devices, args.num_seeds)
@@ -242,8 +251,13 @@ def build_config(args: Args, overrides: dict | None = None, assign: dict | None 
     return cfg.validate()
 
 
+def plan_rows(plan: Plan) -> int:
+    """The most rows (sweep points x seeds) one ``SeedRunner`` of the plan shards over the devices."""
+    return max(len(g) for g in plan.groups) * len(plan.seeds)
+
+
 def make_plan(args: Args) -> Plan:
-    """Validate everything and choose the run directory; writes nothing."""
+    """Validate everything and choose the run directory; writes nothing and starts no JAX backend."""
     from shwm_jax import sweep
 
     check_args(args)
@@ -332,8 +346,7 @@ class Progress:
 
     def chunk(self, runner, done, metrics) -> None:
         c = self.cfg
-        n = next(iter(metrics.values())).shape[1]
-        steps = len(runner.local_real) * n * c.rollout_steps * c.num_envs
+        steps = runner.env_steps(updates=next(iter(metrics.values())).shape[1])
         rate = f"{steps / runner.last_chunk_s:,.0f}" if runner.last_chunk_s > 0 else "-"
         ret = float(np.mean(metrics["episode_return"][:, -1]))
         succ = float(np.mean(metrics["success_rate"][:, -1]))
@@ -354,16 +367,20 @@ class Progress:
 
 # --------------------------------------------------------------------------- running
 def run_fingerprint(plan: Plan, group: list[int]) -> str:
-    """Checkpoint fingerprint of one group: its configs, the seeds, the sweep assignments and the code
-    version (``SHWM_CODE_VERSION`` overrides the latter: a test hook, so that tests running beside
-    edits of the source tree can resume their own checkpoints)."""
+    """Checkpoint fingerprint of one group: its configs (less ``config.HOST_ONLY_FIELDS``, which change
+    no number and so may differ on ``--resume``), the seeds, the sweep assignments and the code version
+    (``SHWM_CODE_VERSION`` overrides the latter: a test hook, so that tests running beside edits of
+    the source tree can resume their own checkpoints)."""
     import os
 
     from shwm_jax import checkpoint
+    from shwm_jax.config import HOST_ONLY_FIELDS
 
     version = os.environ.get("SHWM_CODE_VERSION") or checkpoint.code_version()
     payload = {
-        "configs": [plan.configs[i].to_dict() for i in group],
+        "configs": [
+            {k: v for k, v in plan.configs[i].to_dict().items() if k not in HOST_ONLY_FIELDS} for i in group
+        ],
         "seeds": plan.seeds,
         "points": [plan.points[i].assign for i in group],
     }
@@ -389,33 +406,56 @@ def quiet_closed_loop_noise() -> None:
 
 
 class Interrupt:
-    """Ctrl-C: the first sets a flag (the runner saves a checkpoint and stops); the second aborts."""
+    """Ctrl-C (SIGINT) or SIGTERM (how a cluster scheduler preempts a job): the first sets a flag (the
+    runner finishes the current phase or chunk, saves its checkpoint and stops; the exit status is
+    then ``status``: 130 after Ctrl-C, 143 after SIGTERM); a second signal aborts at once."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self):
-        self.flag = False
-        self._old = signal.signal(signal.SIGINT, self._handle)
+        self.signum: int | None = None
+        self._old = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+
+    @property
+    def flag(self) -> bool:
+        return self.signum is not None
+
+    @property
+    def status(self) -> int:
+        """128 + the signal number: 143 after SIGTERM, else 130 (Ctrl-C)."""
+        return 128 + int(signal.SIGTERM if self.signum == signal.SIGTERM else signal.SIGINT)
+
+    def describe(self) -> str:
+        return "terminated (SIGTERM)" if self.signum == signal.SIGTERM else "interrupted"
 
     def _handle(self, signum, frame):
         if self.flag:
-            raise KeyboardInterrupt
-        self.flag = True
-        print(
-            "\ninterrupt: finishing the current step and saving a checkpoint (Ctrl-C again to abort)",
-            file=sys.stderr,
-            flush=True,
-        )
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            import os
+
+            signal.signal(signum, signal.SIG_DFL)  # a second SIGTERM: die as if unhandled (status 143)
+            os.kill(os.getpid(), signum)
+            return
+        self.signum = signum
+        if signum == signal.SIGTERM:
+            notice = "\nSIGTERM: finishing the current step and saving a checkpoint (a second SIGTERM aborts)"
+        else:
+            notice = "\ninterrupt: finishing the current step and saving a checkpoint (Ctrl-C again to abort)"
+        print(notice, file=sys.stderr, flush=True)
 
     def __call__(self) -> bool:
         return self.flag
 
     def restore(self):
-        signal.signal(signal.SIGINT, self._old)
+        for s, old in self._old.items():
+            signal.signal(s, old)
 
 
 def main(args: Args) -> dict:
-    check_args(args)
-    setup_jax(args)
-    return execute(make_plan(args))
+    plan = make_plan(args)  # check_args included
+    setup_jax(args, plan_rows(plan))
+    return execute(plan)
 
 
 def execute(plan: Plan) -> dict:
@@ -479,10 +519,13 @@ def execute(plan: Plan) -> dict:
             label = f"[group {g + 1}/{len(plan.groups)}]" if len(plan.groups) > 1 else ""
             prog = Progress(args.quiet, runner.config, label)
             if restored[g] is not None:
-                prog.log(
-                    f"resuming from checkpoint step {restored[g].step} ({restored[g].phase}, "
-                    f"{restored[g].updates_done} updates done)"
+                rs = restored[g]
+                done = (
+                    f"pretrain, {rs.epochs_done} of {runner.config.wm_epochs} epochs done"
+                    if rs.phase == "pretrain_epochs"
+                    else f"{rs.phase}, {rs.updates_done} updates done"
                 )
+                prog.log(f"resuming from checkpoint step {rs.step} ({done})")
             try:
                 tout = runner.run(
                     on_phase=prog.phase,
@@ -513,10 +556,10 @@ def execute(plan: Plan) -> dict:
             else "no checkpoint was saved (checkpoints are off)"
         )
         print(
-            f"interrupted after {e.phase}: {where}; continue with: python train.py --resume {out}",
+            f"{interrupt.describe()} after {e.phase}: {where}; continue with: python train.py --resume {out}",
             file=sys.stderr,
         )
-        raise SystemExit(130) from None
+        raise SystemExit(interrupt.status) from None
     except CheckpointError as e:
         fail(f"checkpointing failed: {e}", 1)
     finally:
@@ -675,6 +718,8 @@ def write_config_json(plan: Plan, mesh, results) -> None:
 
 
 def write_results(plan: Plan, rows: list[dict], timing: dict, shards: list[dict], results) -> dict:
+    from shwm_jax.pipeline import ppo_env_steps
+
     out = plan.out
     per_point = {}
     for p in plan.points:
@@ -690,9 +735,7 @@ def write_results(plan: Plan, rows: list[dict], timing: dict, shards: list[dict]
                 "summary": results.summarize_seeds(ref_rows, results.TABLE_KEYS),
             }
         t = dict(timing)  # of the whole run (every point)
-        t["env_steps"] = sum(
-            len(plan.seeds) * c.num_updates * c.rollout_steps * c.num_envs for c in plan.configs
-        )
+        t["env_steps"] = sum(ppo_env_steps(c, len(plan.seeds)) for c in plan.configs)
         metrics = results.build_metrics(cfg, seeds, per_seed, t, refs)
         d = out / "points" / p.dirname if plan.is_sweep else out
         d.mkdir(parents=True, exist_ok=True)

@@ -55,6 +55,7 @@ import numpy as np  # noqa: E402
 from jax.sharding import NamedSharding  # noqa: E402
 from jax.sharding import PartitionSpec as P  # noqa: E402
 
+import envs  # noqa: E402
 from shwm_jax import data, get_preset, networks  # noqa: E402
 from shwm_jax import world_model as wm  # noqa: E402
 
@@ -102,7 +103,7 @@ def step_flops(config, obs_shape) -> dict[str, int]:
         f, g = _mm(b * h * h, cin, taps * ch)
         fw, bw, h, cin = fw + f, bw + g, 2 * h, ch
     out["decoder"] = (fw, bw)
-    dims = [config.latent_dim + networks.NUM_ACTIONS, 256, 256, config.latent_dim]
+    dims = [config.latent_dim + envs.NUM_ACTIONS, 256, 256, config.latent_dim]
     fw = bw = 0
     for i in range(3):
         f, g = _mm(b, dims[i], dims[i + 1], dx=i > 0)

@@ -121,6 +121,14 @@ def _one_hot_cell(pos: jax.Array, size: int) -> jax.Array:
     return ((idx == pos[0])[:, None] & (idx == pos[1])[None, :]).astype(jnp.float32)
 
 
+def _view_mask(pos: jax.Array, size: int, radius: int) -> jax.Array:
+    """bool[N, N]: the (2k+1)^2 window of radius ``k`` around ``pos`` (cells outside the grid cut)."""
+    idx = jnp.arange(size)
+    rows = jnp.abs(idx - pos[0]) <= radius
+    cols = jnp.abs(idx - pos[1]) <= radius
+    return rows[:, None] & cols[None, :]
+
+
 def _sample_cell(key: jax.Array, mask: jax.Array) -> jax.Array:
     """Uniform cell among ``mask`` (bool[N, N], at least one True) -> int32[2]."""
     n = mask.shape[0]
@@ -222,11 +230,7 @@ class GridNav:
         goal = _one_hot_cell(state.goal_pos, n)
         walls = state.walls.astype(jnp.float32)
         if params.view_radius is not None:
-            idx = jnp.arange(n)
-            k = params.view_radius
-            rows = jnp.abs(idx - state.agent_pos[0]) <= k
-            cols = jnp.abs(idx - state.agent_pos[1]) <= k
-            visible = (rows[:, None] & cols[None, :]).astype(jnp.float32)
+            visible = _view_mask(state.agent_pos, n, params.view_radius).astype(jnp.float32)
             goal = goal * visible
             walls = walls * visible
         chans = [agent, goal, noise.astype(jnp.float32)]
@@ -304,11 +308,6 @@ class GridNav:
         dist = layouts.distance_map(state.walls, state.goal_pos)
         return dist[state.agent_pos[0], state.agent_pos[1]]
 
-    def distance_to_goal(self, state: EnvState, params: EnvParams | None = None) -> jax.Array:
-        """int32[N, N] BFS distance of every cell to the goal (walls: N*N)."""
-        params = self.default_params() if params is None else params
-        return layouts.distance_map(state.walls, state.goal_pos)
-
     def render(self, state: EnvState, params: EnvParams | None = None, tile: int = 16) -> jax.Array:
         """uint8 RGB image of shape (N*tile, N*tile, 3).
 
@@ -319,12 +318,7 @@ class GridNav:
         n = params.size
         img = jnp.ones((n, n, 3), jnp.float32)
         if params.view_radius is not None:
-            idx = jnp.arange(n)
-            k = params.view_radius
-            rows = jnp.abs(idx - state.agent_pos[0]) <= k
-            cols = jnp.abs(idx - state.agent_pos[1]) <= k
-            vis = rows[:, None] & cols[None, :]
-            img = jnp.where(vis[..., None], img, 0.85)
+            img = jnp.where(_view_mask(state.agent_pos, n, params.view_radius)[..., None], img, 0.85)
         img = jnp.where(state.walls[..., None], jnp.array([0.25, 0.25, 0.25]), img)
         for pos, colour in (
             (state.start_pos, (0.6, 0.8, 1.0)),

@@ -13,9 +13,10 @@ of Algorithm 1 and the variant switches of DESIGN §4, in one frozen dataclass.
 Inside jitted code always read numeric hyperparameters from the config argument (do
 not close over Python floats) so they stay traced.
 
-Presets: ``paper`` (Algorithm 1 as written), ``full`` (more envs and updates),
-``smoke`` (seconds, for tests).  ``Config.validate()`` rejects out-of-range values
-with a message naming the field, the value and the allowed range.
+Presets: ``paper`` (Algorithm 1 as written), ``full`` (more envs and updates), ``rooms``
+(``full``'s pre-training, a phase 3 tuned for GridNav-Rooms-13x13), ``smoke`` (seconds, for
+tests).  ``Config.validate()`` rejects out-of-range values with a message naming the field, the
+value and the allowed range.
 """
 
 from __future__ import annotations
@@ -38,7 +39,12 @@ REFERENCE_POLICIES = ("random", "oracle")
 MAP_WRITE_UNCERTAINTY = ("local", "total")
 MAP_READ = ("pooled", "literal")
 POLICY_LATENT = ("mean", "sample")
-PRESETS = ("paper", "full", "smoke")
+LR_SCHEDULES = ("constant", "linear", "cosine")
+PRESETS = ("paper", "full", "rooms", "smoke")
+# Static fields only the host-side driver reads (``pipeline.SeedRunner``'s checkpoint cadence): the
+# programs see them at their defaults (``Config.without_host_only``) and the resume fingerprint
+# (``train.run_fingerprint``) leaves them out.
+HOST_ONLY_FIELDS = ("pretrain_checkpoint_every",)
 
 
 def static(default: Any):
@@ -75,6 +81,12 @@ class Config:
     # 0 = the plain Eq. 30 KL, with which s collapsed to the prior (test U_enc 1.000); 0.5 gives
     # U_enc 0.25 at the paper preset (paper: 0.241), recon unchanged (world_model docstring).
     kl_free_bits: float = 0.5
+    # Pre-training runs in compiled chunks of this many epochs, with a checkpoint of the partial state
+    # (world-model parameters, Adam state, epochs done, history so far) after every chunk but the
+    # last, so a preempted run (SIGTERM, Ctrl-C, SIGKILL) loses at most this many epochs on --resume.
+    # Host-only (HOST_ONLY_FIELDS): it changes no number and no compiled program except the chunk
+    # length, and is not part of the resume fingerprint, so it may differ on --resume.
+    pretrain_checkpoint_every: int = static(5)
 
     # ------------------------------------------------------ neural map (Eq. 16-23)
     map_size: int = static(0)  # 0 -> 2N+1 (17 for the 8x8 env), start-relative frame
@@ -106,6 +118,9 @@ class Config:
     num_minibatches: int = static(1)  # minibatches split environments, not time
     updates_per_chunk: int = static(10)  # phase 3 runs as compiled chunks of updates
     policy_lr: float = 1e-4
+    # optax schedule of policy_lr over phase 3's num_updates * ppo_epochs * num_minibatches Adam
+    # steps: "constant", "linear" (to 0, PureJaxRL's anneal_lr) or "cosine" (to 0).
+    lr_schedule: str = static("constant")
     discount: float = 0.99
     gae_lambda: float = 0.95
     clip_eps: float = 0.2
@@ -158,6 +173,11 @@ class Config:
             cfg = cfg.replace(map_gamma=0.0)
         return cfg
 
+    def without_host_only(self) -> Config:
+        """This config with the ``HOST_ONLY_FIELDS`` at their defaults: what compiled programs see."""
+        defaults = {f.name: f.default for f in dataclasses.fields(self)}
+        return self.replace(**{name: defaults[name] for name in HOST_ONLY_FIELDS})
+
     def to_dict(self) -> dict[str, Any]:
         out = {}
         for f in dataclasses.fields(self):
@@ -198,9 +218,12 @@ class Config:
             bad("map_read", ", ".join(MAP_READ))
         if self.policy_latent not in POLICY_LATENT:
             bad("policy_latent", ", ".join(POLICY_LATENT))
+        if self.lr_schedule not in LR_SCHEDULES:
+            bad("lr_schedule", ", ".join(LR_SCHEDULES))
         positive_ints = (
             "collect_episodes wm_epochs wm_batch_size det_dim sto_dim ensemble_size feature_dim "
-            "num_envs rollout_steps num_updates ppo_epochs num_minibatches updates_per_chunk eval_episodes"
+            "num_envs rollout_steps num_updates ppo_epochs num_minibatches updates_per_chunk eval_episodes "
+            "pretrain_checkpoint_every"
         ).split()
         for name in positive_ints:
             v = getattr(self, name)
@@ -281,7 +304,7 @@ def _num(v) -> float:
 
 
 def get_preset(name: str, **overrides) -> Config:
-    """``paper`` (Algorithm 1 as written), ``full`` or ``smoke``, with field overrides."""
+    """``paper`` (Algorithm 1 as written), ``full``, ``rooms`` or ``smoke``, with field overrides."""
     if name == "paper":
         cfg = Config(preset="paper")
     elif name == "full":
@@ -296,6 +319,18 @@ def get_preset(name: str, **overrides) -> Config:
             num_minibatches=2,
             updates_per_chunk=25,
             policy_lr=5e-4,
+        )
+    elif name == "rooms":  # full's pre-training, phase 3 tuned on GridNav-Rooms-13x13 (docs/rooms-tuning.md)
+        cfg = get_preset("full").replace(
+            preset="rooms",
+            num_envs=128,
+            rollout_steps=100,
+            num_updates=100,
+            num_minibatches=4,
+            updates_per_chunk=10,
+            policy_lr=1e-3,
+            lr_schedule="linear",
+            ent_coef=0.003,
         )
     elif name == "smoke":
         cfg = Config(

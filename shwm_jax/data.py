@@ -18,12 +18,11 @@ not).
 
 Minibatches without a host round-trip: ``epoch_orders`` draws random orders of a split's
 transitions with the valid ones first (one per consumer); step k of an epoch takes positions
-``[k*B, (k+1)*B)`` of an order (``take``, a ``dynamic_slice``), for k < ``num_batches(n_valid,
-B)`` = ceil(n_valid / B).  So an epoch visits each valid transition exactly once per order, only
-the last batch can be partial (its padding has mask 0), and no fully padded batch is computed.
-``minibatches`` runs a function over one such epoch inside ``lax.while_loop``;
-``world_model.pretrain`` uses the same pieces, with a further per-member permutation inside each
-block of M batches.
+``[k*B, (k+1)*B)`` of an order (a ``dynamic_slice``), for k < ``num_batches(n_valid, B)`` =
+ceil(n_valid / B).  So an epoch visits each valid transition exactly once per order, only the last
+batch can be partial (its padding has mask 0), and no fully padded batch is computed.
+``world_model.pretrain`` takes its minibatches this way, with a further per-member permutation
+inside each block of M batches.
 """
 
 from __future__ import annotations
@@ -185,30 +184,5 @@ def epoch_orders(key: jax.Array, mask: jax.Array, num_orders: int, batch_size: i
     return jnp.pad(order, ((0, 0), (0, padded - cap)))
 
 
-def take(order: jax.Array, step: jax.Array, batch_size: int) -> jax.Array:
-    """Indices of minibatch ``step``: ``order[..., step*B : (step+1)*B]`` (dynamic, no host round-trip)."""
-    start = (step * batch_size).astype(jnp.int32)
-    return jax.lax.dynamic_slice_in_dim(order, start, batch_size, axis=-1)
-
-
 def gather(flat: dict[str, jax.Array], idx: jax.Array) -> dict[str, jax.Array]:
     return {k: v[idx] for k, v in flat.items()}
-
-
-def minibatches(key: jax.Array, ds: Dataset, batch_size: int, fn, carry):
-    """Run ``carry = fn(carry, batch)`` over one shuffled epoch of ``ds`` inside ``lax.while_loop``.
-
-    ``batch`` is a dict of [B, ...] transitions with a float ``mask`` (the last batch may be
-    partial).  Generic helper (``pretrain`` uses the same pieces with one order per member).
-    """
-    flat = flatten_transitions(ds)
-    order = epoch_orders(key, flat["mask"], 1, batch_size)[0]
-    steps = num_batches(jnp.sum(flat["mask"], dtype=jnp.int32), batch_size)
-
-    def body(state):
-        k, c = state
-        b = gather(flat, take(order, k, batch_size))
-        b["mask"] = b["mask"].astype(jnp.float32)
-        return k + 1, fn(c, b)
-
-    return jax.lax.while_loop(lambda s: s[0] < steps, body, (jnp.int32(0), carry))[1]

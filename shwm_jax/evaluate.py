@@ -73,6 +73,48 @@ def _select(mask: jax.Array, new: Any, old: Any) -> Any:
     return jax.tree.map(sel, new, old)
 
 
+class Step(NamedTuple):
+    """One step of ``scan_episodes`` as its ``observe`` sees it (before finished episodes are frozen)."""
+
+    obs: jax.Array  # the observation the action responds to
+    state: EnvState  # the env state before the step
+    action: jax.Array
+    new_carry: Any  # the policy's carry after the step (not yet frozen for finished episodes)
+    reward: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+    alive: jax.Array  # the episode was still running at this step
+    aux: dict[str, jax.Array]
+
+
+def scan_episodes(policy, step, env_params, obs, state, carry, keys, split_key, observe, acc):
+    """The masked episode scan of ``run_episodes`` and ``trajectory.record_episodes``.
+
+    ``policy(carry, k_act, obs, state, first) -> (action, new_carry, aux)`` and ``step(k_env, state,
+    action, env_params)`` (``env.step_env``) act on one episode or, vmapped, on a batch; ``obs``,
+    ``state`` and ``carry`` start the episodes (alive, first step).  One step per key of ``keys``;
+    ``split_key(k) -> (k_act, k_env)``.  After an episode ends its observation, env state and carry
+    are frozen.  ``observe(acc, Step) -> (acc, y)`` folds every step into ``acc`` and emits ``y``
+    (stacked over steps).  Returns ``(final env state, acc, ys)``.
+    """
+    alive0 = jnp.ones(jnp.shape(state.time), jnp.bool_)
+
+    def body(c, k):
+        obs, state, carry, alive, first, acc = c
+        k_act, k_env = split_key(k)
+        action, new_carry, aux = policy(carry, k_act, obs, state, first)
+        new_obs, new_state, reward, terminated, truncated, _ = step(k_env, state, action, env_params)
+        acc, y = observe(acc, Step(obs, state, action, new_carry, reward, terminated, truncated, alive, aux))
+        obs = _select(alive, new_obs, obs)
+        state = _select(alive, new_state, state)
+        carry = _select(alive, new_carry, carry)
+        alive = alive & ~(terminated | truncated)
+        return (obs, state, carry, alive, jnp.zeros_like(first), acc), y
+
+    (_, final, _, _, _, acc), ys = jax.lax.scan(body, (obs, state, carry, alive0, alive0, acc), keys)
+    return final, acc, ys
+
+
 def run_episodes(
     key: jax.Array,
     env: GridNav,
@@ -104,27 +146,25 @@ def run_episodes(
         if s.shape != (e,):
             raise ValueError(f"act_fn aux[{name!r}] must be a scalar per episode; got shape {s.shape[1:]}")
 
-    def body(c, k):
-        obs, state, carry, alive, first, ret, success, timed_out, aux_sum = c
+    def split_key(k):
         ks = jax.random.split(k, (e, 2))
-        k_act, k_env = ks[:, 0], ks[:, 1]
-        action, new_carry, aux = policy(carry, k_act, obs, state, first)
-        new_obs, new_state, reward, terminated, truncated, _ = step(k_env, state, action, env_params)
-        alive_f = alive.astype(jnp.float32)
-        ret = ret + reward * alive_f
-        success = success | (terminated & alive)
-        timed_out = timed_out | (truncated & alive)
-        aux_sum = jax.tree.map(lambda s, a: s + a.astype(jnp.float32) * alive_f, aux_sum, aux)
-        obs = _select(alive, new_obs, obs)
-        state = _select(alive, new_state, state)
-        carry = _select(alive, new_carry, carry)
-        alive = alive & ~(terminated | truncated)
-        return (obs, state, carry, alive, jnp.zeros_like(first), ret, success, timed_out, aux_sum), None
+        return ks[:, 0], ks[:, 1]
+
+    def observe(acc, s: Step):
+        ret, success, timed_out, aux_sum = acc
+        alive_f = s.alive.astype(jnp.float32)
+        ret = ret + s.reward * alive_f
+        success = success | (s.terminated & s.alive)
+        timed_out = timed_out | (s.truncated & s.alive)
+        aux_sum = jax.tree.map(lambda t, a: t + a.astype(jnp.float32) * alive_f, aux_sum, s.aux)
+        return (ret, success, timed_out, aux_sum), None
 
     zeros_f, zeros_b = jnp.zeros((e,), jnp.float32), jnp.zeros((e,), jnp.bool_)
-    init = (obs, state, carry, first0, first0, zeros_f, zeros_b, zeros_b, aux0)
     step_keys = jax.random.split(k_run, env_params.max_steps)
-    (_, final, _, _, _, ret, success, timed_out, aux_sum), _ = jax.lax.scan(body, init, step_keys)
+    final, (ret, success, timed_out, aux_sum), _ = scan_episodes(
+        policy, step, env_params, obs, state, carry, step_keys, split_key, observe,
+        (zeros_f, zeros_b, zeros_b, aux0),
+    )  # fmt: skip
     # Every episode has ended: truncation fires at time == max_steps, so time is the length.
     length = final.time.astype(jnp.int32)
     optimal = final.episode_optimal_steps.astype(jnp.int32)
@@ -138,22 +178,30 @@ run_episodes_jit = jax.jit(run_episodes, static_argnames=("env", "act_fn", "num_
 run_episodes_jit.__doc__ = "``jax.jit(run_episodes)`` with ``env``, ``act_fn`` and ``num_episodes`` static."
 
 
+# DESIGN §5's name of each per-episode mean -> the ``EpisodeMetrics`` field it averages.
+SUMMARY_FIELDS = {
+    "avg_reward": "episode_return",
+    "success_rate": "success",
+    "trajectory_length": "length",
+    "optimal_length": "optimal_length",
+    "path_efficiency": "path_efficiency",
+    "timeout_rate": "timed_out",
+}
+
+
+def _means(metrics: EpisodeMetrics, mean: Callable) -> dict:
+    return {name: mean(getattr(metrics, field)) for name, field in SUMMARY_FIELDS.items()}
+
+
 def summarize(metrics: EpisodeMetrics, aux: dict[str, jax.Array] | None = None) -> dict[str, float]:
     """Means over episodes with DESIGN §5's names (plus the mean of every aux key, if given).
 
     ``avg_reward`` (undiscounted return), ``success_rate`` (fraction in [0, 1]),
     ``trajectory_length``, ``optimal_length``, ``path_efficiency``, ``timeout_rate`` (fraction
-    of episodes truncated at the step limit without success).
+    of episodes truncated at the step limit without success).  Host numpy means (of bools and
+    integers in float64); ``summarize_jnp`` is the traceable float32 twin.
     """
-    m = jax.device_get(metrics)
-    out = {
-        "avg_reward": float(np.mean(m.episode_return)),
-        "success_rate": float(np.mean(m.success)),
-        "trajectory_length": float(np.mean(m.length)),
-        "optimal_length": float(np.mean(m.optimal_length)),
-        "path_efficiency": float(np.mean(m.path_efficiency)),
-        "timeout_rate": float(np.mean(m.timed_out)),
-    }
+    out = _means(jax.device_get(metrics), lambda x: float(np.mean(x)))
     for name, value in (jax.device_get(aux) or {}).items():
         out[name] = float(np.mean(value))
     return out
@@ -203,6 +251,7 @@ __all__ = [
     "evaluate_reference",
     "run_episodes",
     "run_episodes_jit",
+    "scan_episodes",
     "summarize",
     "summarize_jnp",
 ]
@@ -278,15 +327,8 @@ def evaluate_agent(
 
 
 def summarize_jnp(metrics: EpisodeMetrics) -> dict:
-    """``summarize`` in jnp (traceable)."""
-    return {
-        "avg_reward": jnp.mean(metrics.episode_return),
-        "success_rate": jnp.mean(metrics.success.astype(jnp.float32)),
-        "trajectory_length": jnp.mean(metrics.length.astype(jnp.float32)),
-        "optimal_length": jnp.mean(metrics.optimal_length.astype(jnp.float32)),
-        "path_efficiency": jnp.mean(metrics.path_efficiency),
-        "timeout_rate": jnp.mean(metrics.timed_out.astype(jnp.float32)),
-    }
+    """``summarize`` in jnp (traceable; float32 means, without aux)."""
+    return _means(metrics, lambda x: jnp.mean(x.astype(jnp.float32)))
 
 
 if __name__ == "__main__":  # python -m shwm_jax.evaluate RUN_DIR ...: re-evaluate or replay a saved agent

@@ -67,7 +67,7 @@ from pathlib import Path
 import numpy as np
 
 from shwm_jax import report
-from shwm_jax.config import VARIANTS
+from shwm_jax.config import PRESETS, VARIANTS
 
 TABLE_VARIANTS = {
     3: ("deterministic-latent", "no-ensemble", "no-map", "shwm-nm"),
@@ -77,7 +77,6 @@ TABLE_VARIANTS = {
 RUN_ORDER = VARIANTS  # shwm-nm first: the variants sharing its pre-training reuse it
 PACKAGES = ("jax", "jaxlib", "flax", "optax", "distrax", "chex", "numpy", "scipy", "matplotlib", "gymnasium")
 EXTRA_CALIBRATION_KEYS = ("ece_scaled", "nll_scaled", "variance_scale")
-PRESETS = ("paper", "full", "smoke")
 OUTPUT_FILES = (
     "experiment.json",
     "report.md",
@@ -157,8 +156,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--devices",
         type=int,
         default=None,
-        help="CPU devices for the seed mesh (default: one per core, at most --num-seeds; "
-        "JAX_NUM_CPU_DEVICES wins if set)",
+        help="CPU devices for the seed mesh, capped at --num-seeds (default: one per core, at most "
+        "--num-seeds; JAX_NUM_CPU_DEVICES wins if set)",
     )
     return p
 
@@ -649,7 +648,7 @@ def _run_append(args, t_start, configs, seeds, first) -> Path:
 def _train_variants(args, out, experiment, configs, seeds, refs, main_variant, save_experiment) -> None:
     """Train each variant of ``configs`` in turn and write its run directory (see ``run``)."""
     from shwm_jax import results
-    from shwm_jax.pipeline import NonFiniteError, pretrain_signature
+    from shwm_jax.pipeline import NonFiniteError, ppo_env_steps, pretrain_signature
 
     world_models = {}  # pretrain_signature -> (variant, phase-2 results): shared by the variants
     for k, (v, cfg) in enumerate(configs.items()):
@@ -674,7 +673,7 @@ def _train_variants(args, out, experiment, configs, seeds, refs, main_variant, s
         d = out / "runs" / v
         d.mkdir(parents=True, exist_ok=True)
         per_seed = per_seed_rows(tout, seeds)
-        env_steps = len(seeds) * cfg.num_updates * cfg.rollout_steps * cfg.num_envs
+        env_steps = ppo_env_steps(cfg, len(seeds))
         mt = {**timing, "devices": _devices(), "total_s": wall, "env_steps": env_steps}
         metrics = results.build_metrics(cfg, seeds, per_seed, mt, refs)
         metrics["summary"].update(
@@ -754,6 +753,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     from shwm_jax import sharding
 
+    args.devices = sharding.cap_devices(args.devices, args.num_seeds)  # each variant: num_seeds rows
     try:
         sharding.configure_cpu_devices(args.devices, args.num_seeds)
     except RuntimeError as e:

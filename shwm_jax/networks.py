@@ -54,7 +54,6 @@ import jax
 import jax.numpy as jnp
 from flax import linen as nn
 
-NUM_ACTIONS = 4
 # He (fan-in, ReLU gain) init for the convolutions: every one of them feeds a ReLU (or the sigmoid
 # output).  With LeCun init the autoencoder sat ~2x longer on the "mean image" plateau.
 CONV_INIT = nn.initializers.he_normal()

@@ -31,20 +31,28 @@ numeric leaves share one compilation and can be vmapped together (sweeps).
   device is a one-device mesh (same code path).  Multi-host: each process reports (``host``)
   the rows on its own devices; loss checks and checkpoints see all rows (``gather``).
 * **Checkpoints.**  With a ``shwm_jax.checkpoint.Checkpointer``, ``run`` saves the carry after
-  phase 1 (step 0: the dataset), after phase 2 (step 1: world-model parameters, pre-training
-  history and test metrics) and after every phase-3 chunk (step 1+k: the whole ``PPOState`` —
-  agent and world-model parameters, optimizer state, env and map states, PRNG key, update
-  counter — plus the pre-training results and the PPO history so far).  Saved are the real
+  phase 1 (step 0: the dataset), after every phase-2 chunk of ``config.pretrain_checkpoint_every``
+  epochs but the last (phase ``pretrain_epochs``: world-model parameters, Adam state and the
+  pre-training history so far, ``epochs_done`` in ``meta``; the epochs' PRNG keys are a function
+  of the seed and the epoch, and the dataset is not saved again: a resume recomputes phase 1),
+  after phase 2 (world-model parameters, pre-training history and test metrics) and after every
+  phase-3 chunk (the whole ``PPOState`` — agent and world-model parameters, optimizer state, env
+  and map states, PRNG key, update counter — plus the pre-training results and the PPO history
+  so far).  Steps are numbered 0, 1, ... in that order (with ``wm_epochs <=
+  pretrain_checkpoint_every``: 0 collect, 1 pretrain, 1+k policy chunk k).  Saved are the real
   rows (host numpy; padding is rebuilt on restore, so a run may resume on another device
   count); with several processes the rows are gathered and process 0 writes (see
   ``sharding.checkpointer``).  ``meta`` records the phase, ``updates_done`` and the row count.
   Since every phase and chunk is a deterministic function of its inputs, a resumed run computes
-  bit-for-bit what the uninterrupted run does (on the same device count).
+  bit-for-bit what the uninterrupted run does (on the same device count), and so does a run
+  with other chunk sizes: phase 2 in chunks computes what one ``world_model.pretrain`` does
+  (``world_model.pretrain_epochs``).
 * **Failures.**  After phase 2 its loss history and a jitted all-finite flag of the parameters
   are checked; after every chunk its per-update losses and the parameters' flag.  A non-finite
   value raises ``NonFiniteError`` (phase, update/epoch, loss terms, seeds) *before* the bad carry
-  would be saved, so the latest checkpoint is the last good one.  ``should_stop()`` (e.g. a
-  Ctrl-C flag) is polled after every checkpoint; when true, ``Interrupted`` is raised.
+  would be saved, so the latest checkpoint is the last good one.  ``should_stop()`` (e.g. the
+  Ctrl-C / SIGTERM flag of train.py) is polled after every checkpoint (also after every chunk when
+  checkpoints are off); when true, ``Interrupted`` is raised.
 * **Test hooks** (environment variables, read when the runner is built):
   ``SHWM_DEBUG_NAN=policy:<u>`` makes PPO update ``u`` (1-based) use eta = NaN, i.e. a NaN
   reward bonus, so that update's value and policy losses are NaN (the selection is always
@@ -68,7 +76,7 @@ import numpy as np
 
 from shwm_jax import calibration, data, evaluate, ppo, world_model
 from shwm_jax.config import Config
-from shwm_jax.sharding import SeedMesh, all_finite
+from shwm_jax.sharding import SeedMesh, all_finite, pad_rows
 
 
 class TrainOutput(NamedTuple):
@@ -98,9 +106,14 @@ def phase1(key, config: Config):
 
 def phase2(key, dataset, config: Config):
     params, history = world_model.pretrain(key, dataset, config)
+    return params, history, phase2_metrics(params, dataset, config)
+
+
+def phase2_metrics(params, dataset, config: Config) -> dict:
+    """The test-split metrics (Eq. 33-35) and calibration inputs of the pre-trained world model."""
     metrics = world_model.world_model_metrics(params, dataset, config, "test")
     metrics.update(calibration.calibration_inputs(params, dataset, config))
-    return params, history, metrics
+    return metrics
 
 
 def phase3_init(key, wm_params, config: Config) -> ppo.PPOState:
@@ -166,9 +179,22 @@ def _collect_row(key, cfg):
     return phase1(key, cfg)
 
 
-def _pretrain_row(key, dataset, cfg):
-    params, hist, metrics = phase2(key, dataset, cfg)
-    return params, hist, metrics, all_finite(params)
+def _pretrain_init_row(key, dataset, cfg):
+    return world_model.pretrain_init(key, dataset, cfg)
+
+
+def _pretrain_epochs_row(n: int):
+    """Phase 2 as chunks: ``n`` epochs from epoch ``start`` (``world_model.pretrain_epochs``)."""
+
+    def _pretrain_epochs_fn(key, dataset, params, opt_state, start, cfg):
+        params, opt_state, hist = world_model.pretrain_epochs(key, dataset, params, opt_state, start, n, cfg)
+        return params, opt_state, hist, all_finite(params)
+
+    return _pretrain_epochs_fn
+
+
+def _pretrain_metrics_row(params, dataset, cfg):
+    return phase2_metrics(params, dataset, cfg)
 
 
 def _init_row(key, wm_params, cfg):
@@ -247,9 +273,14 @@ class Interrupted(Exception):
 
 class Restored(NamedTuple):
     step: int
-    phase: str  # "collect" | "pretrain" | "policy"
+    phase: str  # one of CHECKPOINT_PHASES
     updates_done: int
     carry: dict  # host numpy, this process's real rows
+    epochs_done: int = 0  # phase "pretrain_epochs": pre-training epochs done
+
+
+# The phases a checkpoint can end, in run order ("pretrain_epochs": pre-training partly done).
+CHECKPOINT_PHASES = ("collect", "pretrain_epochs", "pretrain", "policy")
 
 
 def _first_nonfinite(hist: dict[str, np.ndarray], order: Sequence[str]):
@@ -294,7 +325,8 @@ class SeedRunner:
     sweep); rows are ``[(p, s) for p in points for s in seeds]``.  ``devices`` is the number of
     devices per process for the ``"seed"`` mesh (default all), or pass a ``mesh``.  ``timing``
     records compile and run seconds per phase; ``compiles`` counts compilations per program.
-    Methods ``collect``/``pretrain``/``init_policy``/``chunk``/``evaluate`` take and return global
+    Methods ``collect``/``pretrain`` (or ``pretrain_init``/``pretrain_epochs``/``pretrain_metrics``,
+    the chunked phase 2 that ``run`` uses)/``init_policy``/``chunk``/``evaluate`` take and return global
     row-sharded arrays; ``host`` turns them into numpy arrays of this process's real rows,
     ``gather`` into numpy arrays of all real rows (on every process).
     """
@@ -331,8 +363,11 @@ class SeedRunner:
 
         keys = np.asarray(jax.vmap(phase_keys)(seed_keys([s for _, s in self.rows])))  # [4, R, 2]
         self.keys = PhaseKeys(*[self.mesh.put(self._pad(k)) for k in keys])
+        # The programs see the host-only fields (config.HOST_ONLY_FIELDS) at their defaults, so those
+        # change no compiled program (and share the persistent compilation cache).
+        traced = [c.without_host_only() for c in configs]
         cfg_rows = jax.tree.map(
-            lambda *xs: np.stack([_canon_row_leaf(x) for x in xs]), *[configs[p] for p, _ in self.rows]
+            lambda *xs: np.stack([_canon_row_leaf(x) for x in xs]), *[traced[p] for p, _ in self.rows]
         )
         self.cfg_rows = self.mesh.put(self._pad(cfg_rows))
 
@@ -360,10 +395,7 @@ class SeedRunner:
     # ------------------------------------------------------------------ rows and host views
     def _pad(self, tree):
         """Host arrays of the real rows -> of the padded rows (repeat the last row)."""
-        extra = self.padded_rows - self.num_rows
-        if extra == 0:
-            return tree
-        return jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], extra, axis=0)], axis=0), tree)
+        return pad_rows(tree, self.padded_rows)
 
     def host(self, tree):
         """Numpy copies of this process's real rows (padding dropped)."""
@@ -430,11 +462,41 @@ class SeedRunner:
     def collect(self):
         return self._call("collect", "collect_s", _collect_row, self.keys.collect, self.cfg_rows)[0]
 
-    def pretrain(self, dataset):
-        """Returns (wm_params, history, metrics, params_finite [R'])."""
+    def pretrain_init(self, dataset):
+        """(wm_params, opt_state) before the first pre-training epoch."""
         return self._call(
-            "pretrain", "pretrain_s", _pretrain_row, self.keys.pretrain, dataset, self._pretrain_cfg
+            "pretrain_init", "pretrain_s", _pretrain_init_row, self.keys.pretrain, dataset, self._pretrain_cfg
         )[0]
+
+    def _epoch_rows(self, start: int):
+        return self.mesh.put(self._pad(np.full((self.num_rows,), start, np.int32)))
+
+    def pretrain_epochs(self, dataset, wm_params, opt_state, start: int, n: int):
+        """Pre-training epochs ``start + 1 .. start + n``; returns (wm_params, opt_state, history
+        [R', n], params_finite [R'])."""
+        return self._call(
+            f"pretrain{n}",
+            "pretrain_s",
+            _pretrain_epochs_row(n),
+            self.keys.pretrain,
+            dataset,
+            wm_params,
+            opt_state,
+            self._epoch_rows(start),
+            self._pretrain_cfg,
+        )[0]
+
+    def pretrain_metrics(self, wm_params, dataset):
+        """The test-split metrics and calibration inputs (``TrainOutput.wm_metrics``)."""
+        return self._call(
+            "pretrain_metrics", "pretrain_s", _pretrain_metrics_row, wm_params, dataset, self._pretrain_cfg
+        )[0]
+
+    def pretrain(self, dataset):
+        """All of phase 2 in one chunk; returns (wm_params, history, metrics, params_finite [R'])."""
+        params, opt_state = self.pretrain_init(dataset)
+        params, _, hist, finite = self.pretrain_epochs(dataset, params, opt_state, 0, self.config.wm_epochs)
+        return params, hist, self.pretrain_metrics(params, dataset), finite
 
     def init_policy(self, wm_params):
         return self._call("init_policy", "policy_s", _init_row, self.keys.ppo, wm_params, self.cfg_rows)[0]
@@ -457,15 +519,40 @@ class SeedRunner:
     def _rows_like(self, tree):
         return jax.tree.map(lambda s: jax.ShapeDtypeStruct((self.num_rows, *s.shape[1:]), s.dtype), tree)
 
-    def carry_like(self, phase: str, updates_done: int = 0) -> dict:
+    def carry_like(self, phase: str, updates_done: int = 0, epochs_done: int = 0) -> dict:
         """The ``like`` tree of a checkpointed carry (``jax.eval_shape``: nothing is computed)."""
         ds = self._shape("collect", _collect_row, self.keys.collect, self.cfg_rows)
         if phase == "collect":
             return {"dataset": self._rows_like(ds)}
-        wm_params, wm_hist, wm_metrics, _ = self._shape(
-            "pretrain", _pretrain_row, self.keys.pretrain, ds, self.cfg_rows
+        wm_params, opt_state = self._shape(
+            "pretrain_init", _pretrain_init_row, self.keys.pretrain, ds, self.cfg_rows
         )
-        pre = {"wm_hist": self._rows_like(wm_hist), "wm_metrics": self._rows_like(wm_metrics)}
+        k = min(self.config.pretrain_checkpoint_every, self.config.wm_epochs)
+        _, _, epoch_hist, _ = self._shape(
+            f"pretrain{k}",
+            _pretrain_epochs_row(k),
+            self.keys.pretrain,
+            ds,
+            wm_params,
+            opt_state,
+            self._epoch_rows(0),
+            self.cfg_rows,
+        )
+
+        def wm_hist(epochs):
+            return {
+                name: jax.ShapeDtypeStruct((self.num_rows, epochs, *v.shape[2:]), v.dtype)
+                for name, v in epoch_hist.items()
+            }
+
+        if phase == "pretrain_epochs":
+            return {
+                "wm_params": self._rows_like(wm_params),
+                "opt_state": self._rows_like(opt_state),
+                "wm_hist": wm_hist(epochs_done),
+            }
+        wm_metrics = self._shape("pretrain_metrics", _pretrain_metrics_row, wm_params, ds, self.cfg_rows)
+        pre = {"wm_hist": wm_hist(self.config.wm_epochs), "wm_metrics": self._rows_like(wm_metrics)}
         if phase == "pretrain":
             return {"wm_params": self._rows_like(wm_params), **pre}
         state = self._shape("init_policy", _init_row, self.keys.ppo, wm_params, self.cfg_rows)
@@ -482,15 +569,16 @@ class SeedRunner:
         if step is None:
             raise CheckpointError(f"no checkpoint found in {checkpointer.directory}; nothing to resume")
         meta = checkpointer.read_meta(step)
-        if meta.get("layout") != self.layout() or meta.get("phase") not in ("collect", "pretrain", "policy"):
+        if meta.get("layout") != self.layout() or meta.get("phase") not in CHECKPOINT_PHASES:
             raise CheckpointError(
                 f"checkpoint step {step} in {checkpointer.directory} holds {meta.get('layout')}, this run "
                 f"has {self.layout()}; resume with the arguments the run was started with"
             )
-        like = self.carry_like(meta["phase"], int(meta.get("updates_done", 0)))
+        updates, epochs = int(meta.get("updates_done", 0)), int(meta.get("epochs_done", 0))
+        like = self.carry_like(meta["phase"], updates, epochs)
         carry, meta = checkpointer.restore(like, step)
         carry = jax.tree.map(np.asarray, carry)
-        return Restored(step, meta["phase"], int(meta.get("updates_done", 0)), carry)
+        return Restored(step, meta["phase"], updates, carry, epochs)
 
     # ------------------------------------------------------------------ the whole run
     def run(
@@ -527,14 +615,18 @@ class SeedRunner:
         ckdir = None if checkpointer is None else str(checkpointer.directory)
         writer = checkpointer is not None and self.mesh.process_index == 0
         box = {"step": None if restored is None else restored.step}
-        at = -1 if restored is None else {"collect": 0, "pretrain": 1, "policy": 2}[restored.phase]
+        # -1: nothing restored, else the restored phase's index in CHECKPOINT_PHASES:
+        # 0 collect, 1 pretrain_epochs (partial pre-training), 2 pretrain, 3 policy
+        at = -1 if restored is None else CHECKPOINT_PHASES.index(restored.phase)
         n_local = len(self.local_real)
 
-        def save(phase, carry, updates_done=0):
+        def save(phase, carry, updates_done=0, epochs_done=None, label=None):
             if checkpointer is not None:
                 step = 0 if box["step"] is None else box["step"] + 1
                 if writer:
                     meta = {"phase": phase, "updates_done": int(updates_done), "layout": self.layout()}
+                    if epochs_done is not None:
+                        meta["epochs_done"] = int(epochs_done)
                     checkpointer.save(step, carry, meta=meta)
                 box["step"] = step
                 if self._pause_at is not None and step == self._pause_at:
@@ -542,10 +634,11 @@ class SeedRunner:
                     while not stop():
                         time.sleep(0.05)
             if self._any(stop()):
-                raise Interrupted(box["step"], phase)
+                raise Interrupted(box["step"], label or phase)
 
-        # ---- phase 1
-        if at < 0:
+        # ---- phase 1 (recomputed when resuming partial pre-training: its checkpoints hold no
+        # dataset, and phase 1 is a deterministic function of the seeds)
+        if at < 0 or at == 1:
             note("collect")
             dataset = self.collect()
             done_cb(
@@ -555,16 +648,47 @@ class SeedRunner:
                     "env_steps": n_local * cfg.collect_episodes * _max_steps(cfg),
                 },
             )
-            save("collect", {"dataset": self.gather(dataset)})
+            if at < 0:
+                save("collect", {"dataset": self.gather(dataset)})
         elif at == 0:
             dataset = self.put_rows(restored.carry["dataset"])
-        # ---- phase 2
-        if at < 1:
+        # ---- phase 2, in chunks of pretrain_checkpoint_every epochs (a checkpoint after each but the last)
+        if at < 2:
             note("pretrain")
-            wm_params, wm_hist, wm_metrics, finite = self.pretrain(dataset)
+            epochs_total = cfg.wm_epochs
+            if at == 1:
+                wm_params = self.put_rows(restored.carry["wm_params"])
+                opt_state = self.put_rows(restored.carry["opt_state"])
+                wm_hist_f, epochs = dict(restored.carry["wm_hist"]), restored.epochs_done
+            else:
+                wm_params, opt_state = self.pretrain_init(dataset)
+                wm_hist_f, epochs = {}, 0
+            while epochs < epochs_total:
+                n = min(cfg.pretrain_checkpoint_every, epochs_total - epochs)
+                wm_params, opt_state, wm_hist, finite = self.pretrain_epochs(
+                    dataset, wm_params, opt_state, epochs, n
+                )
+                wm_hist, finite_f = self.gather((wm_hist, finite))
+                self._check_pretrain(wm_hist, finite_f, epochs, ckdir, box["step"])
+                if wm_hist_f:
+                    wm_hist_f = {k: np.concatenate([wm_hist_f[k], wm_hist[k]], axis=1) for k in wm_hist_f}
+                else:
+                    wm_hist_f = wm_hist
+                epochs += n
+                if epochs < epochs_total:
+                    save(
+                        "pretrain_epochs",
+                        {
+                            "wm_params": self.gather(wm_params),
+                            "opt_state": self.gather(opt_state),
+                            "wm_hist": wm_hist_f,
+                        },
+                        epochs_done=epochs,
+                        label=f"pretrain epoch {epochs} of {epochs_total}",
+                    )
+            del opt_state
+            wm_metrics_f = self.gather(self.pretrain_metrics(wm_params, dataset))
             del dataset
-            wm_hist_f, wm_metrics_f, finite_f = self.gather((wm_hist, wm_metrics, finite))
-            self._check_pretrain(wm_hist_f, finite_f, ckdir, box["step"])
             done_cb(
                 "pretrain",
                 {
@@ -579,11 +703,11 @@ class SeedRunner:
             )
         else:
             wm_hist_f, wm_metrics_f = restored.carry["wm_hist"], restored.carry["wm_metrics"]
-            if at == 1:
+            if at == 2:
                 wm_params = self.put_rows(restored.carry["wm_params"])
         # ---- phase 3
         note("policy")
-        if at < 2:
+        if at < 3:
             state = self.init_policy(wm_params)
             done, hist = 0, {}
         else:
@@ -649,15 +773,16 @@ class SeedRunner:
             return
         raise NonFiniteError(phase, where, keys, self.row_labels(rows), last_step, ckdir)
 
-    def _check_pretrain(self, hist, finite, ckdir, last_step):
+    def _check_pretrain(self, hist, finite, done_before, ckdir, last_step):
         epochs = self.config.wm_epochs
+        n = next(iter(hist.values())).shape[1]
         self._raise_nonfinite(
             "phase 2 (pretrain)",
             {k: hist[k] for k in PRETRAIN_LOSS_TERMS if k in hist},
             PRETRAIN_LOSS_TERMS,
-            lambda t: f"epoch {t + 1} of {epochs}",
+            lambda t: f"epoch {done_before + t + 1} of {epochs}",
             finite,
-            f"the end of epoch {epochs}",
+            f"the end of epoch {done_before + n}",
             "world-model parameters",
             ckdir,
             last_step,
@@ -679,10 +804,16 @@ class SeedRunner:
         )
 
     # ------------------------------------------------------------------ accounting
-    def env_steps(self) -> int:
-        """PPO env steps of this process's real rows."""
-        c = self.config
-        return int(len(self.local_real) * c.num_updates * c.rollout_steps * c.num_envs)
+    def env_steps(self, updates: int | None = None) -> int:
+        """PPO env steps of this process's real rows (of ``updates`` updates; default all)."""
+        return ppo_env_steps(self.config, len(self.local_real), updates)
+
+
+def ppo_env_steps(config: Config, rows: int = 1, updates: int | None = None) -> int:
+    """Env steps of phase 3 for ``rows`` rows: rows x updates (default ``num_updates``) x rollout_steps
+    x num_envs (the ``env_steps`` of metrics.json's timing)."""
+    n = config.num_updates if updates is None else updates
+    return int(rows * n * config.rollout_steps * config.num_envs)
 
 
 def _max_steps(cfg: Config) -> int:

@@ -15,7 +15,8 @@ Devices.  On CPU, ``set_cpu_device_count(n)`` must run before JAX initialises it
 the first JAX operation); with jax 0.10 both ``JAX_NUM_CPU_DEVICES=n`` (the ``jax_num_cpu_devices``
 option) and ``XLA_FLAGS=--xla_force_host_platform_device_count=n`` work; we set the former (and
 the option itself if ``jax`` is already imported).  On accelerators ``--devices n`` selects the
-first n local devices of every process.
+first n local devices of every process.  A device count above the rows (per process) would only
+run padding rows; ``cap_devices`` lowers it to the row count, with a one-line notice.
 
 Hosts.  ``initialize_distributed`` wraps ``jax.distributed.initialize``.  The mesh then spans the
 devices of all processes; inputs are built with ``jax.make_array_from_callback`` (every process
@@ -102,6 +103,26 @@ def configure_cpu_devices(devices: int | None, rows: int) -> None:
         set_cpu_device_count(devices)
 
 
+def cap_devices(devices: int | None, rows: int, processes: int = 1) -> int | None:
+    """``devices`` (per process) capped at the rows each process can hold, ``ceil(rows / processes)``.
+
+    More devices than rows add no speed: the extra devices would run padding rows (copies of the
+    last row, dropped from every result), e.g. 2 rows on 99 devices are padded to 99 and cost about
+    50x the work.  Prints a one-line notice on stderr when it caps; None (the default device count)
+    is returned as is.
+    """
+    if devices is None:
+        return None
+    most = max(1, math.ceil(int(rows) / max(1, int(processes))))
+    if devices <= most:
+        return devices
+    what = "the number of rows"
+    if processes > 1:
+        what += f" per process: {rows} over {processes}"
+    print(f"--devices {devices} capped at {most} ({what})", file=sys.stderr, flush=True)
+    return most
+
+
 def initialize_distributed(coordinator: str, num_processes: int, process_id: int) -> None:
     """``jax.distributed.initialize`` for a multi-host run (a no-op for one process)."""
     import jax
@@ -158,16 +179,6 @@ class SeedMesh:
             if d.process_index == self.process_index:
                 out += list(range(i * b, (i + 1) * b))
         return out
-
-    def layout(self, rows: int) -> dict:
-        """What a checkpoint of this process's rows depends on (compared on resume)."""
-        return {
-            "rows": rows,
-            "padded_rows": self.padded(rows),
-            "devices": self.size,
-            "processes": self.process_count,
-            "process_index": self.process_index,
-        }
 
     # ------------------------------------------------------------- programs
     def map(self, fn: Callable, num_args: int) -> Callable:

@@ -15,9 +15,9 @@ step ``t``:
   ``neural_map.MapState`` right *after* the write of step t (start-relative frame, DESIGN §3:
   ``map cell = grid cell + map_size // 2 - start``).
 
-After the episode ends nothing changes (the env state, observation and map are frozen), like
-``evaluate.run_episodes``; ``select_episode`` cuts one episode to its own length.  Everything
-is one jitted ``lax.scan`` vmapped over episodes.
+After the episode ends nothing changes (the env state, observation and map are frozen): the
+masked scan is ``evaluate.run_episodes``' (``evaluate.scan_episodes``).  ``select_episode`` cuts
+one episode to its own length.  Everything is one jitted ``lax.scan`` vmapped over episodes.
 
 ``reconstruct(wm_params, obs, config)`` is the world model's reconstruction of observations
 (encode with the latent mean, decode), for Fig. 7.
@@ -44,29 +44,20 @@ def _record(key, agent_params, wm_params, config, num_episodes: int, sampled: bo
         k_reset, k_run = jax.random.split(key)
         obs, state = env.reset(k_reset, params)
 
-        def body(c, k):
-            obs, state, carry, alive, first = c
-            k_act, k_env = jax.random.split(k)
-            action, new_carry, aux = act(carry, k_act, obs, state, first)
-            obs2, state2, reward, term, trunc, _ = env.step_env(k_env, state, action, params)
-            map_after = new_carry[0]
+        def observe(acc, s: evaluate.Step):
+            map_after = s.new_carry[0]
             rec = {
-                "pos": state.agent_pos, "obs": obs, "action": action,
-                "reward": jnp.where(alive, reward, 0.0), "terminated": term & alive, "alive": alive,
-                "map_features": map_after.features, "map_uncertainty": map_after.uncertainty, **aux,
+                "pos": s.state.agent_pos, "obs": s.obs, "action": s.action,
+                "reward": jnp.where(s.alive, s.reward, 0.0), "terminated": s.terminated & s.alive,
+                "alive": s.alive, "map_features": map_after.features,
+                "map_uncertainty": map_after.uncertainty, **s.aux,
             }  # fmt: skip
-            keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(alive, a, b), new, old)
-            c = (
-                keep(obs2, obs),
-                keep(state2, state),
-                keep(new_carry, carry),
-                alive & ~(term | trunc),
-                jnp.bool_(False),
-            )
-            return c, rec
+            return acc, rec
 
-        init = (obs, state, carry0, jnp.bool_(True), jnp.bool_(True))
-        (_, final, _, _, _), recs = jax.lax.scan(body, init, jax.random.split(k_run, params.max_steps))
+        keys = jax.random.split(k_run, params.max_steps)
+        final, _, recs = evaluate.scan_episodes(
+            act, env.step_env, params, obs, state, carry0, keys, jax.random.split, observe, ()
+        )
         recs["pos"] = jnp.concatenate([recs["pos"], final.agent_pos[None]], axis=0)
         episode = {
             "start": state.start_pos,

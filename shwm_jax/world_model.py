@@ -79,7 +79,9 @@ Fixed-shape epochs.  An epoch takes ceil(n_valid / B) steps (n_valid traced): a
 past the count leave parameters and optimizer state unchanged.  Only the last batch is partial
 (masked) and no fully padded batch is computed.  Under ``vmap`` over seeds the loop runs the
 largest count and JAX's batching rule freezes a seed's carry once its own count is reached, so
-results equal the per-seed runs.  Epochs are a ``lax.scan``.
+results equal the per-seed runs.  Epochs are a ``lax.scan`` (``pretrain_epochs``: any consecutive
+range of them, from the parameters and Adam state the previous epoch left, which is how
+``pipeline.SeedRunner`` runs and checkpoints phase 2 in chunks with the same results).
 
 Initialisation: He-normal convolutions (``networks``), and the decoder's output bias set to the
 logit of the training data's mean pixel per channel (``init_output_bias``, data-dependent):
@@ -106,6 +108,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+import envs
 from shwm_jax import data, networks, uncertainty
 
 WMParams = dict  # {"encoder": ..., "decoder": ..., "ensemble": ..., "reward": ...}
@@ -152,7 +155,7 @@ def init_world_model(key: jax.Array, config, obs_shape) -> WMParams:
     return {
         "encoder": _encoder(config).init(ke, jnp.zeros((1,) + obs_shape, jnp.float32))["params"],
         "decoder": networks.Decoder(obs_shape).init(kd, z)["params"],
-        "ensemble": _ensemble(config).init(kt, z, jnp.zeros((1, networks.NUM_ACTIONS)))["params"],
+        "ensemble": _ensemble(config).init(kt, z, jnp.zeros((1, envs.NUM_ACTIONS)))["params"],
         "reward": _REWARD.init(kr, z)["params"],
     }
 
@@ -207,13 +210,13 @@ def latent_u_enc(latent: Latent, config) -> jax.Array:
 
 def predict_next(params: WMParams, z: jax.Array, action: jax.Array, config) -> jax.Array:
     """Eq. 12: every member's z_{t+1} from (z_t [..., 32], a_t int [...]) -> [..., M, 32]."""
-    onehot = jax.nn.one_hot(action, networks.NUM_ACTIONS, dtype=jnp.float32)
+    onehot = jax.nn.one_hot(action, envs.NUM_ACTIONS, dtype=jnp.float32)
     return _ensemble(config).apply({"params": params["ensemble"]}, z, onehot)
 
 
 def predict_next_per_member(params: WMParams, z: jax.Array, action: jax.Array, config) -> jax.Array:
     """Member m on its own input: z [M, ..., 32], action int [M, ...] -> [M, ..., 32]."""
-    onehot = jax.nn.one_hot(action, networks.NUM_ACTIONS, dtype=jnp.float32)
+    onehot = jax.nn.one_hot(action, envs.NUM_ACTIONS, dtype=jnp.float32)
     return _ensemble(config).apply({"params": params["ensemble"]}, z, onehot, per_member=True)
 
 
@@ -538,20 +541,41 @@ def pretrain(key: jax.Array, dataset: data.Dataset, config) -> tuple[WMParams, d
       ``member_seen`` [wm_epochs, M]: valid transitions visited by the world-model batches and by
       each member (each equals n_valid: every valid transition once per epoch).
     """
-    bsz, nb, m = config.wm_batch_size, block_size(config), config.ensemble_size
-    k_init, k_train = jax.random.split(key)
+    params, opt_state = pretrain_init(key, dataset, config)
+    params, _, history = pretrain_epochs(key, dataset, params, opt_state, 0, config.wm_epochs, config)
+    return params, history
+
+
+def pretrain_init(key: jax.Array, dataset: data.Dataset, config) -> tuple[WMParams, optax.OptState]:
+    """The parameters and Adam state before the first epoch of ``pretrain(key, dataset, config)``."""
+    k_init, _ = jax.random.split(key)
     flat = training_transitions(dataset, config)
     params = init_output_bias(
         init_world_model(k_init, config, dataset.obs_shape), flat["next_obs"], flat["mask"]
     )
-    opt_state = optimizer(config).init(params)
+    return params, optimizer(config).init(params)
+
+
+def pretrain_epochs(
+    key: jax.Array, dataset: data.Dataset, params: WMParams, opt_state, start, num: int, config
+) -> tuple[WMParams, optax.OptState, dict[str, jax.Array]]:
+    """Epochs ``start + 1 .. start + num`` of ``pretrain(key, dataset, config)``, from the
+    (params, opt_state) that epoch ``start`` left.
+
+    ``num`` is static, ``start`` may be traced.  Epoch e's key is entry e of the same split of
+    ``key`` that ``pretrain`` scans over, so running the epochs in consecutive pieces (the
+    checkpointed chunks of ``pipeline.SeedRunner``) computes what one ``pretrain`` call does.
+    Returns the parameters, the optimizer state and the history rows [num] of those epochs.
+    """
+    bsz, nb, m = config.wm_batch_size, block_size(config), config.ensemble_size
+    _, k_train = jax.random.split(key)
+    flat = training_transitions(dataset, config)
     val = data.split_episodes(dataset, data.VAL, config)
     n_valid = jnp.sum(flat["mask"], dtype=jnp.int32)
     steps = data.num_batches(n_valid, bsz)
     full_blocks = steps // nb  # blocks whose nb steps are all taken; then one masked block
 
-    def epoch(carry, ekey):
-        params, opt_state = carry
+    def train(params, opt_state, ekey):
         k_order, k_blocks = jax.random.split(ekey)
         order = data.epoch_orders(k_order, flat["mask"], 1, nb * bsz)[0]
 
@@ -565,21 +589,44 @@ def pretrain(key: jax.Array, dataset: data.Dataset, config) -> tuple[WMParams, d
         b, params, opt_state, acc = jax.lax.while_loop(lambda s: s[0] < full_blocks, body, init)
         # the steps % nb remaining steps (none when nb divides steps): one block with masked steps
         params, opt_state, a = train_block(b, params, opt_state, flat, order, steps, k_blocks, config)
-        acc = acc + a
+        return params, opt_state, acc + a
+
+    def record(params, acc):
         tr = acc[1:6] / jnp.maximum(acc[0], 1.0)
         ev = evaluate_split(params, val, config)
-        row = {
+        return {
             "train_loss": tr[0], "recon": tr[1], "kl": tr[2], "dyn": tr[3], "reward": tr[4],
             "val_loss": ev["loss"], "val_recon": ev["recon"], "val_kl": ev["kl"], "val_dyn": ev["dyn"],
             "val_reward": ev["reward_mse"], "val_latent_mse": ev["latent_mse"],
             "u_enc": ev["u_enc"], "u_dyn": ev["u_dyn"], "steps": steps,
             "val_target_var": ev["target_latent_total_var"], "seen": acc[0], "member_seen": acc[6:],
         }  # fmt: skip
-        return (params, opt_state), row
 
-    epoch_keys = jax.random.split(k_train, config.wm_epochs)
-    (params, _), history = jax.lax.scan(epoch, (params, opt_state), epoch_keys)
-    return params, history
+    def epoch(carry, ekey):
+        params, opt_state, acc = train(*carry, ekey)
+        return (params, opt_state), record(params, acc)
+
+    epoch_keys = jax.lax.dynamic_slice_in_dim(jax.random.split(k_train, config.wm_epochs), start, num)
+    if num == 1 and config.wm_epochs > 1:
+        # One epoch of a longer pre-training.  XLA compiles a one-trip loop as straight-line code,
+        # where it rounds differently than in the loop body of longer chunks (measured: the
+        # validation split's 1/n, loop-invariant in a loop, moved val_target_var by 1 ulp), so the
+        # epoch runs as a two-trip loop whose second trip trains nothing and whose row is dropped.
+        def trip(carry, xs):
+            j, ekey = xs
+            params, opt_state = carry
+            params, opt_state, acc = jax.lax.cond(
+                j == 0,
+                lambda: train(params, opt_state, ekey),
+                lambda: (params, opt_state, jnp.zeros((6 + m,), jnp.float32)),
+            )
+            return (params, opt_state), record(params, acc)
+
+        xs = (jnp.arange(2), jnp.concatenate([epoch_keys, epoch_keys]))
+        (params, opt_state), history = jax.lax.scan(trip, (params, opt_state), xs)
+        return params, opt_state, jax.tree.map(lambda h: h[:1], history)
+    (params, opt_state), history = jax.lax.scan(epoch, (params, opt_state), epoch_keys)
+    return params, opt_state, history
 
 
 def world_model_metrics(params: WMParams, dataset: data.Dataset, config, split="test") -> dict:
@@ -606,11 +653,3 @@ def world_model_metrics(params: WMParams, dataset: data.Dataset, config, split="
     ev["recon_mse"] = ev.pop("recon")
     ev.pop("loss")
     return ev
-
-
-def phase12(key: jax.Array, config):
-    """collect -> pretrain -> test metrics: returns (WMParams, history, metrics)."""
-    k_collect, k_pretrain = jax.random.split(key)
-    dataset = data.collect(k_collect, config)
-    params, history = pretrain(k_pretrain, dataset, config)
-    return params, history, world_model_metrics(params, dataset, config, "test")

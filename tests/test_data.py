@@ -118,22 +118,8 @@ def test_epoch_orders_put_each_valid_transition_first_once():
         assert not np.asarray(mask)[o[n_valid:203]].any()
     assert not np.array_equal(orders[0], orders[1])  # each consumer has its own order
     assert int(data.num_batches(jnp.int32(n_valid), 32)) == -(-n_valid // 32)
-    # the minibatches of an epoch: every valid index once, padding masked
-    steps = -(-n_valid // 32)
-    seen = np.concatenate(
-        [np.asarray(data.take(jnp.asarray(orders[0]), jnp.int32(k), 32)) for k in range(steps)]
-    )
+    # the minibatches of an epoch (positions [k*B, (k+1)*B) of an order, k < num_batches): every
+    # valid index once, padding masked
+    seen = orders[0][: -(-n_valid // 32) * 32]
     valid = np.asarray(mask)[seen]
     assert valid.sum() == n_valid and sorted(seen[valid].tolist()) == sorted(orders[0][:n_valid].tolist())
-
-
-def test_minibatches_helper_visits_each_valid_transition_once(ds):
-    dsj = jax.tree.map(jnp.asarray, ds)
-
-    def count(c, b):
-        return c + jnp.sum(b["mask"]), None
-
-    def run(key):
-        return data.minibatches(key, dsj, 32, lambda c, b: count(c, b)[0], jnp.float32(0))
-
-    assert float(jax.jit(run)(jax.random.PRNGKey(0))) == float(ds.mask.sum())

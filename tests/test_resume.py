@@ -1,6 +1,7 @@
-"""Checkpoint/resume and failures: SIGKILL and Ctrl-C then --resume reproduce the uninterrupted
-metrics.json; corrupt or mismatching checkpoints are refused with the run directory untouched; a NaN
-injected into a loss stops the run naming the phase, update and loss terms."""
+"""Checkpoint/resume and failures: SIGKILL, Ctrl-C and SIGTERM (also in the middle of
+pre-training) then --resume reproduce the uninterrupted metrics.json; corrupt or mismatching
+checkpoints are refused with the run directory untouched; a NaN injected into a loss stops the run
+naming the phase, update and loss terms."""
 
 import shutil
 import signal
@@ -56,6 +57,28 @@ def test_killed_and_interrupted_run_resumes_to_the_same_metrics(tmp_path, refere
     a, b = load_run(run), load_run(reference)
     for x, y in ((a.agent_params, b.agent_params), (a.wm_params, b.wm_params)):
         assert all(jax.tree.leaves(jax.tree.map(np.array_equal, x, y)))
+
+
+def test_sigterm_in_pretraining_exits_143_and_resumes_to_the_same_metrics(tmp_path, reference):
+    """A cluster scheduler's preemption: SIGTERM after the first of two one-epoch pre-training chunks
+    (pretrain_checkpoint_every=1; checkpoint step 1 holds the partial pre-training), exit 143, then
+    --resume gives the metrics of the uninterrupted run, whose pre-training was one chunk."""
+    run = tmp_path / "run"
+    proc, _ = start_paused(*ARGS, "--set", "pretrain_checkpoint_every=1", "--out", str(run), pause_at=1)
+    rc, _, err = kill(proc, signal.SIGTERM)
+    assert rc == 143, err
+    assert "SIGTERM: finishing the current step and saving a checkpoint" in err and "Traceback" not in err
+    assert "after pretrain epoch 1 of 2: checkpoint step 1 is saved" in err
+    assert err.strip().splitlines()[-1].endswith(f"continue with: python train.py --resume {run}")
+    assert (run / "checkpoints" / "1").is_dir() and not (run / "checkpoints" / "2").exists()
+    assert not (run / "metrics.json").exists()
+    p = run_train("--resume", str(run))
+    assert "resuming from checkpoint step 1 (pretrain, 1 of 2 epochs done)" in p.stderr
+    got, want = load(run / "metrics.json"), load(reference / "metrics.json")
+    assert got["config"].pop("pretrain_checkpoint_every") == 1
+    want["config"].pop("pretrain_checkpoint_every")
+    assert without_timing(got) == without_timing(want)
+    assert (run / "history.csv").read_bytes() == (reference / "history.csv").read_bytes()
 
 
 @pytest.fixture()

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 import pytest
-from train_runs import SMOKE, load, shared_run
+from train_runs import SMOKE, import_train, kill, load, shared_run, start_paused
 
 from shwm_jax import results
 
@@ -118,3 +118,37 @@ def test_default_cpu_devices_is_one_per_core_at_most_rows(rows):
     env["JAX_NUM_CPU_DEVICES"] = "3"  # an explicit choice wins
     out = subprocess.run([sys.executable, "-c", code, str(rows)], env=env, capture_output=True, text=True)
     assert out.stdout.split() == ["3", "3"], out.stderr
+
+
+def test_cap_devices_at_the_rows(capsys):
+    from shwm_jax import sharding
+
+    assert sharding.cap_devices(None, 2) is None and sharding.cap_devices(2, 2) == 2
+    assert sharding.cap_devices(1, 5) == 1 and capsys.readouterr().err == ""
+    assert sharding.cap_devices(99, 2) == 2
+    assert capsys.readouterr().err == "--devices 99 capped at 2 (the number of rows)\n"
+    assert sharding.cap_devices(8, 5, processes=2) == 3  # per process: ceil(5 / 2)
+    assert "capped at 3 (the number of rows per process: 5 over 2)" in capsys.readouterr().err
+
+
+def test_the_rows_of_a_plan_are_sweep_points_x_seeds_of_the_largest_group(tmp_path):
+    train = import_train()
+
+    def rows(*argv):
+        return train.plan_rows(train.make_plan(train.parse_args(["--preset", "smoke", *argv])))
+
+    assert rows("--num-seeds", "3", "--out", str(tmp_path / "a")) == 3
+    assert rows("--num-seeds", "3", "--sweep", "eta=0,0.1", "--out", str(tmp_path / "b")) == 6
+    # ensemble sizes are static: two groups of 2 points each
+    sweep = ["--sweep", "ensemble=2,3 eta=0,0.1"]
+    assert rows("--num-seeds", "2", *sweep, "--out", str(tmp_path / "c")) == 4
+
+
+def test_devices_beyond_the_rows_are_capped_with_a_notice(tmp_path):
+    """``--devices 99 --num-seeds 2`` runs on 2 devices (not 99, padding 2 rows to 99) and says so."""
+    run = tmp_path / "run"
+    proc, lines = start_paused(*SMOKE, "--num-seeds", "2", "--devices", "99", "--out", str(run), pause_at=0)
+    kill(proc)
+    assert "--devices 99 capped at 2 (the number of rows)\n" in lines, "".join(lines)
+    cfg = load(run / "config.json")
+    assert cfg["devices"] == 2 and cfg["args"]["devices"] == 2

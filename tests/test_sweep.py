@@ -30,11 +30,14 @@ def test_sweep_of_two_values_and_two_seeds_compiles_once_and_gives_four_results(
     assert [p["assign"] for p in s["points"]] == [{"policy_lr": 1e-4}, {"policy_lr": 3e-4}]
     assert len(s["groups"]) == 1
     compiles = s["groups"][0]["compiles"]
-    assert set(compiles) == {"collect", "pretrain", "init_policy", "chunk2", "eval"}
+    # phase 2 is pretrain_init, one chunk of the smoke preset's 2 epochs, and the test metrics
+    phase2 = {"pretrain_init", "pretrain2", "pretrain_metrics"}
+    assert set(compiles) == {"collect", *phase2, "init_policy", "chunk2", "eval"}
     assert all(n == 1 for n in compiles.values()), compiles
     # JAX's own count: every phase program was compiled exactly once for the 2 points x 2 seeds
     log = (sweep_run / "stderr.txt").read_text()
-    for fn in ("_collect_row", "_pretrain_row", "_init_row", "_chunk_fn", "_eval_row"):
+    fns = ("_collect_row", "_pretrain_init_row", "_pretrain_epochs_fn", "_pretrain_metrics_row", "_init_row")
+    for fn in (*fns, "_chunk_fn", "_eval_row"):
         assert log.count(f"Compiling jit({fn})") == 1, fn
     per_point = [load(sweep_run / p["dir"] / "metrics.json") for p in s["points"]]
     for m, lr in zip(per_point, (1e-4, 3e-4), strict=True):
