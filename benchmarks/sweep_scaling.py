@@ -34,7 +34,7 @@ DEFAULT_OUT = ROOT / "benchmarks" / "results" / "sweep_scaling.json"
 
 def parse() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--preset", default="paper", choices=("paper", "full", "smoke"))
+    p.add_argument("--preset", default="paper", choices=("paper", "full", "rooms", "smoke"))
     p.add_argument("--quick", action="store_true", help="seeds 1, 2, 4 on one device and 4 on 2 devices")
     p.add_argument(
         "--seeds", default=None, help="comma-separated seed counts on one device (default 1,2,4,8,16)"

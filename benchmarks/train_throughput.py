@@ -1,13 +1,15 @@
 """Phase-3 throughput: environment steps per second of the full ``shwm-nm`` agent (rollout +
-PPO update) at 64 envs, beside random-policy env steps/s in the same process, and optionally
-the wall-clock of ``python train.py --preset paper --num-seeds 10`` split into compile and phases.
+PPO update) at a preset's batch and env, beside random-policy env steps/s of the same env and
+batch in the same process, and optionally the wall-clock of ``python train.py --preset paper
+--num-seeds 10`` split into compile and phases.
 
-    python benchmarks/train_throughput.py            # phase-3 steps/s (+ random-policy baseline)
-    python benchmarks/train_throughput.py --paper-run # also time the 10-seed paper run (minutes)
+    python benchmarks/train_throughput.py                      # rooms preset on GridNav-Rooms-13x13
+    python benchmarks/train_throughput.py --preset full --env GridNav-Paper-8x8
+    python benchmarks/train_throughput.py --paper-run          # also time the 10-seed paper run
 
 Compile time is excluded from steps/s (one warm-up call first); the figure is the median of
-``--repeats`` runs of ``--updates`` updates each.  Targets (2-core CPU): >= 20,000 env steps/s
-in phase 3, and the 10-seed paper run in <= 6 minutes including compilation.  Writes JSON to
+``--repeats`` runs of ``--updates`` updates each.  Target (issue 12, 2-core CPU, default devices):
+>= 40,000 env steps/s for ``shwm-nm`` at the Rooms budget's batch.  Writes JSON to
 ``benchmarks/results/train_throughput.json``.
 """
 
@@ -44,8 +46,9 @@ def median_time(fn, *args, repeats):
     return statistics.median(times)
 
 
-def phase3_steps_per_s(num_envs: int, updates: int, repeats: int, variant: str = "shwm-nm") -> float:
-    cfg = get_preset("full", num_envs=num_envs).for_variant(variant).validate()
+def phase3_steps_per_s(preset: str, env_id: str, updates: int, repeats: int, variant: str = "shwm-nm"):
+    cfg = get_preset(preset, env_id=env_id).for_variant(variant).validate()
+    num_envs = cfg.num_envs
     env, params = envs.make(cfg.env_id)
     wm = world_model.init_world_model(jax.random.PRNGKey(0), cfg, params.obs_shape)
     state = ppo.init_ppo(jax.random.PRNGKey(1), wm, cfg)
@@ -59,8 +62,8 @@ def phase3_steps_per_s(num_envs: int, updates: int, repeats: int, variant: str =
     return updates * cfg.rollout_steps * num_envs / t
 
 
-def random_steps_per_s(num_envs: int, steps: int, repeats: int) -> float:
-    env, params = envs.make("GridNav-Paper-8x8")
+def random_steps_per_s(env_id: str, num_envs: int, steps: int, repeats: int) -> float:
+    env, params = envs.make(env_id)
     keys = jax.random.split(jax.random.PRNGKey(0), num_envs)
     _, state0 = jax.vmap(env.reset, in_axes=(0, None))(keys, params)
 
@@ -101,10 +104,18 @@ def paper_run(num_seeds: int) -> dict:
     return {"wall_s": wall, **timing}
 
 
+TARGET = 40_000  # env steps/s of shwm-nm at the Rooms budget's batch (issue 12)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--num-envs", type=int, default=64)
-    ap.add_argument("--updates", type=int, default=4)
+    ap.add_argument(
+        "--runs",
+        nargs="*",
+        default=["rooms:GridNav-Rooms-13x13", "full:GridNav-Paper-8x8"],
+        help="PRESET:ENV pairs to measure (the first is checked against the target)",
+    )
+    ap.add_argument("--updates", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--paper-run", action="store_true", help="also time train.py --preset paper")
     ap.add_argument("--paper-seeds", type=int, default=10)
@@ -117,38 +128,53 @@ def main():
         "machine": {
             "platform": platform.platform(),
             "cpu_count": os.cpu_count(),
+            "devices": len(jax.devices()),
             "jax": jax.__version__,
             "backend": jax.default_backend(),
         },
-        "num_envs": a.num_envs,
+        "commit": subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
+        ).stdout.strip(),
         "updates_per_run": a.updates,
         "repeats": a.repeats,
+        "runs": [],
     }
-    res["phase3_steps_per_s"] = phase3_steps_per_s(a.num_envs, a.updates, a.repeats)
-    res["random_policy_steps_per_s"] = random_steps_per_s(a.num_envs, 2000, a.repeats)
-    res["phase3_vs_random"] = res["phase3_steps_per_s"] / res["random_policy_steps_per_s"]
-    targets = {"phase3_steps_per_s >= 20000": res["phase3_steps_per_s"] >= 20000}
+    print(
+        "| preset | env | envs x steps | phase-3 env steps/s | random policy | ratio |\n"
+        "|---|---|---|---|---|---|"
+    )
+    for spec in a.runs:
+        preset, env_id = spec.split(":")
+        cfg = get_preset(preset, env_id=env_id)
+        rate = phase3_steps_per_s(preset, env_id, a.updates, a.repeats)
+        rand = random_steps_per_s(env_id, cfg.num_envs, 2000, a.repeats)
+        res["runs"].append(
+            {
+                "preset": preset,
+                "env": env_id,
+                "num_envs": cfg.num_envs,
+                "rollout_steps": cfg.rollout_steps,
+                "phase3_steps_per_s": rate,
+                "random_policy_steps_per_s": rand,
+                "phase3_vs_random": rate / rand,
+            }
+        )
+        print(
+            f"| {preset} | {env_id} | {cfg.num_envs} x {cfg.rollout_steps} | {rate:,.0f} "
+            f"| {rand:,.0f} | {rate / rand:.4f} |"
+        )
+    first = res["runs"][0]
+    targets = {f"{first['preset']} phase3_steps_per_s >= {TARGET:,}": first["phase3_steps_per_s"] >= TARGET}
     if a.paper_run:
         res["paper_run"] = paper_run(a.paper_seeds)
-        targets[f"paper run, {a.paper_seeds} seeds, <= 360 s"] = res["paper_run"]["wall_s"] <= 360
-    res["targets"] = targets
-    print("| measurement | value |\n|---|---|")
-    print(
-        f"| phase-3 env steps/s, shwm-nm, {a.num_envs} envs (rollout + update) "
-        f"| {res['phase3_steps_per_s']:,.0f} |"
-    )
-    print(
-        f"| random-policy env steps/s, {a.num_envs} envs, same process "
-        f"| {res['random_policy_steps_per_s']:,.0f} |"
-    )
-    if a.paper_run:
         p = res["paper_run"]
         print(
-            f"| paper run wall-clock, {a.paper_seeds} seeds | {p['wall_s']:.1f} s "
+            f"paper run wall-clock, {a.paper_seeds} seeds: {p['wall_s']:.1f} s "
             f"(compile {p['compile_s']:.1f}, "
             f"collect {p['collect_s']:.1f}, pretrain {p['pretrain_s']:.1f}, policy {p['policy_s']:.1f}, "
-            f"eval {p['eval_s']:.1f}) |"
+            f"eval {p['eval_s']:.1f})"
         )
+    res["targets"] = targets
     for k, v in targets.items():
         print(f"target {k}: {'PASS' if v else 'FAIL'}")
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)

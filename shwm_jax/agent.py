@@ -208,6 +208,17 @@ def _heads(params, nets, z, context, u_tot, config: Config):
     return logits, nets.value.apply({"params": params["value"]}, x)
 
 
+def segment_plan(
+    u_enc, u_dyn, cells, first, map_size: int, config: Config, init_map=None, max_init_cells=None
+):
+    """``neural_map.segment_plan`` of a segment [T] of one agent (no agent parameter enters it)."""
+    u_write = write_uncertainty(u_enc, u_dyn, None, config)
+    return neural_map.segment_plan(
+        u_write, cells, first, config.map_alpha, config.map_beta, map_size,
+        init=init_map, max_init_cells=max_init_cells,
+    )  # fmt: skip
+
+
 class PostStep(NamedTuple):
     """The observation after each step of a segment (its value bootstraps GAE): [T, ...], or after
     the steps ``index`` int[P] only ([P, ...])."""
@@ -231,8 +242,10 @@ def replay_segment(
     init_map: neural_map.MapState | None = None,
     max_init_cells: int | None = None,
     post: PostStep | None = None,
+    plan: neural_map.SegmentPlan | None = None,
 ):
-    """Steps 3-6 for a whole segment [T] of one agent at once (``neural_map.segment_replay``).
+    """Steps 3-6 for a whole segment [T] of one agent at once (``neural_map.segment_replay``;
+    ``plan`` = ``segment_plan(...)`` of the same arguments, built here if None).
 
     Same numbers as running ``map_step`` over the segment from ``init_map`` (a fresh map if
     None), for every configuration but the literal ``"total"`` write (``sequential_writes``).
@@ -250,9 +263,10 @@ def replay_segment(
         u_write = write_uncertainty(u_enc, u_dyn, None, config)
         feats = nets.proj.apply({"params": params["proj"]}, z)
         values = (1.0 - config.map_alpha) * (1.0 - u_write)[:, None] * feats
-        reads = neural_map.segment_replay(
-            values, u_write, cells, first, q, gamma, config.map_alpha, config.map_beta, map_size,
-            init=init_map, max_init_cells=max_init_cells, mode=config.map_read,
+        if plan is None:
+            plan = segment_plan(u_enc, u_dyn, cells, first, map_size, config, init_map, max_init_cells)
+        reads = neural_map.segment_reads(
+            plan, values, q, gamma, map_size, mode=config.map_read,
             post_queries=None if post is None else nets.query.apply({"params": params["query"]}, post.z),
             post_index=None if post is None else post.index,
         )  # fmt: skip
@@ -262,7 +276,8 @@ def replay_segment(
         context = jnp.zeros(z.shape[:-1] + (config.feature_dim,), z.dtype)
         u_map = smooth = jnp.zeros(z.shape[:-1], z.dtype)
         if post is not None:
-            post_ctx, post_u_map = jnp.zeros_like(context), jnp.zeros_like(u_map)
+            post_ctx = jnp.zeros(post.z.shape[:-1] + (config.feature_dim,), z.dtype)
+            post_u_map = jnp.zeros(post.z.shape[:-1], z.dtype)
     u_tot = uncertainty.u_total(u_enc, u_dyn, u_map, config)
     logits, values_out = _heads(params, nets, z, context, u_tot, config)
     post_values = None

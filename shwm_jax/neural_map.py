@@ -42,6 +42,9 @@ __all__ = [
     "MapProjection",
     "QueryMLP",
     "SegmentReads",
+    "SegmentPlan",
+    "segment_plan",
+    "segment_reads",
     "segment_replay",
 ]
 
@@ -186,6 +189,128 @@ class SegmentReads(NamedTuple):
     post_u_map: jax.Array | None  # [T]
 
 
+class SegmentPlan(NamedTuple):
+    """What ``segment_replay`` needs besides the written values and the queries: it depends only on
+    the cells, episode starts, write uncertainties and the initial map, none of which the agent's
+    parameters change, so one plan serves every gradient step of a PPO update.  n = k + T entries
+    (the initial map's written cells, then the segment's writes)."""
+
+    chain: jax.Array  # [n, n] alpha^(rank_e - rank_e') where e' precedes e in e's cell and episode
+    init_values: jax.Array  # [k, F] the initial map's written features (stop-gradient)
+    ur: jax.Array  # [n] the cell's uncertainty after entry e (Eq. 18 unrolled)
+    visible: jax.Array  # bool[T, n] entry e is the latest of its cell before the write at t
+    held: jax.Array  # bool[T, n] entry e is the latest of its cell after the write at t
+    adj: jax.Array  # [n, n] 1 where the entries' cells are 4-neighbours
+    deg: jax.Array  # [n] the entry's cell's number of in-map neighbours
+
+
+def segment_plan(
+    u_write,
+    cells,
+    first,
+    alpha,
+    beta,
+    map_size: int,
+    *,
+    init: MapState | None = None,
+    max_init_cells: int | None = None,
+) -> SegmentPlan:
+    """The parameter-free part of ``segment_replay`` (u_write [T], cells int[T, 2], first bool[T])."""
+    t_len = cells.shape[0]
+    dt = jnp.asarray(u_write).dtype
+    n_cells = map_size * map_size
+    sg = jax.lax.stop_gradient
+    steps = jnp.arange(t_len)
+    ep_t = jnp.cumsum(first.astype(jnp.int32))  # the episode carried in from init is 0
+    if init is None:
+        k = 0
+        cells0 = jnp.zeros((0, 2), cells.dtype)
+        v0, w0 = None, jnp.zeros((0,), dt)
+        ep0 = jnp.zeros((0,), jnp.int32)
+    else:
+        k = min(n_cells, max_init_cells or n_cells)
+        flat = init.written.reshape(-1)
+        idx = jnp.nonzero(flat, size=k, fill_value=0)[0]
+        valid = jnp.arange(k) < jnp.sum(flat)
+        cells0 = jnp.stack([idx // map_size, idx % map_size], axis=-1).astype(cells.dtype)
+        v0 = sg(init.features.reshape(n_cells, -1)[idx].astype(dt))
+        w0 = sg(init.uncertainty.reshape(n_cells)[idx].astype(dt))
+        ep0 = jnp.where(valid, 0, -1).astype(jnp.int32)  # padding entries match no step
+    n = k + t_len
+    is_init = jnp.arange(n) < k
+    tau = jnp.concatenate([jnp.full((k,), -1), steps])  # entry times
+    ep = jnp.concatenate([ep0, ep_t])
+    cl = jnp.concatenate([cells0, cells])
+    w_in = jnp.concatenate([w0, (1.0 - beta) * sg(u_write).astype(dt)])
+    ent = jnp.arange(n)
+    same = jnp.all(cl[:, None, :] == cl[None, :, :], axis=-1) & (ep[:, None] == ep[None, :])  # [e, e']
+    rank = jnp.sum(same & (ent[None, :] < ent[:, None]), axis=1)
+    chain = same & (ent[None, :] <= ent[:, None])
+    power = jnp.where(chain, rank[:, None] - rank[None, :], 0).astype(dt)
+    rooted = jnp.any(chain & is_init[None, :], axis=1)  # the chain starts at an init entry
+    ur = jnp.where(chain, beta**power, 0.0) @ w_in + jnp.where(rooted, 0.0, beta ** (rank + 1).astype(dt))
+    later = same & (ent[None, :] > ent[:, None])
+    next_tau = jnp.min(jnp.where(later, tau[None, :], t_len), axis=1)  # the cell's next entry (T: none)
+    same_ep = ep_t[:, None] == ep[None, :]  # [t, e]
+    visible = (tau[None, :] < steps[:, None]) & (steps[:, None] <= next_tau[None, :]) & same_ep
+    held = (tau[None, :] <= steps[:, None]) & (steps[:, None] < next_tau[None, :]) & same_ep
+    i, j = cl[:, 0], cl[:, 1]
+    deg = (i > 0).astype(dt) + (i < map_size - 1) + (j > 0) + (j < map_size - 1)
+    adj = ((jnp.abs(i[:, None] - i[None, :]) + jnp.abs(j[:, None] - j[None, :])) == 1).astype(dt)
+    if v0 is None:
+        v0 = jnp.zeros((0, 0), dt)  # no initial map (its feature width is unknown here)
+    return SegmentPlan(jnp.where(chain, alpha**power, 0.0), v0, ur, visible, held, adj, deg)
+
+
+def segment_reads(
+    plan: SegmentPlan,
+    values,
+    queries,
+    gamma,
+    map_size: int,
+    *,
+    mode: str = "pooled",
+    post_queries=None,
+    post_index=None,
+) -> SegmentReads:
+    """The reads of ``segment_replay`` from its ``plan``: differentiable in ``values`` [T, F] (the
+    written ``(1-alpha)(1-u) f(z)``), ``queries`` [T, F] and ``post_queries`` ([T, F], or [P, F] with
+    ``post_index`` int[P])."""
+    _check_mode(mode)
+    f = values.shape[-1]
+    dt = values.dtype
+    n_cells = map_size * map_size
+    sg = jax.lax.stop_gradient
+    v0 = plan.init_values if plan.init_values.shape[0] else jnp.zeros((0, f), dt)
+    r = plan.chain @ jnp.concatenate([v0, values])  # [n, F] the cell's features after entry e
+    ur = plan.ur
+    scale = jnp.sqrt(jnp.asarray(f, dt))
+    logit_u = -gamma / scale
+
+    def attend(q, vis):
+        logits = (jnp.einsum("tf,ef->te", q, r, precision=_HIGHEST) - gamma * ur[None, :]) / scale
+        n_unw = n_cells - jnp.sum(vis, axis=1)
+        pool = n_unw.astype(dt) if mode == "literal" else (n_unw > 0).astype(dt)
+        mx = sg(jnp.maximum(jnp.max(jnp.where(vis, logits, -jnp.inf), axis=1), logit_u))
+        wts = jnp.where(vis, jnp.exp(logits - mx[:, None]), 0.0)
+        w_u = pool * jnp.exp(logit_u - mx)
+        z = jnp.sum(wts, axis=1) + w_u
+        attn = wts / z[:, None]
+        return jnp.einsum("te,ef->tf", attn, r, precision=_HIGHEST), attn @ ur + w_u / z
+
+    context, u_map = attend(queries, plan.visible)
+    post_context = post_u_map = None
+    if post_queries is not None:
+        held = plan.held if post_index is None else plan.held[post_index]
+        post_context, post_u_map = attend(post_queries, held)
+    gram = jnp.einsum("sf,uf->su", r, r, precision=_HIGHEST)
+    held_f = plan.held.astype(dt)
+    # sum_{e,e'} held[t,e] held[t,e'] adj gram as a [T, n] product (no [T, n, n] tensor)
+    pair = jnp.sum((held_f @ (plan.adj * gram)) * held_f, axis=1)
+    smooth = (held_f @ (plan.deg * jnp.diagonal(gram)) - pair) / n_cells
+    return SegmentReads(context, u_map, smooth, post_context, post_u_map)
+
+
 def segment_replay(
     values,
     u_write,
@@ -203,7 +328,8 @@ def segment_replay(
     post_queries=None,
     post_index=None,
 ) -> SegmentReads:
-    """All reads of one segment in closed form (Eq. 17-23), without a per-step map carry.
+    """All reads of one segment in closed form (Eq. 17-23), without a per-step map carry:
+    ``segment_reads(segment_plan(...), ...)``.
 
     Equals, for t = 0..T-1 from ``init`` (a fresh map if None): ``reset_where(first[t])`` ->
     ``read(queries[t])`` -> write ``values[t]`` (already ``(1-alpha)(1-u) f(z)``) with
@@ -211,7 +337,7 @@ def segment_replay(
     write (for bootstrap values; with ``post_index`` int[P], ``post_queries`` [P, F] are read after
     the writes at those steps).  Valid when the written values do not depend on the reads
     (``map_write_uncertainty="local"``).  ``init`` is stop-gradiented (truncated BPTT) and may
-    hold at most ``max_init_cells`` written cells (default H*W).
+    hold at most ``max_init_cells`` written cells (default H*W); no gradient reaches ``u_write``.
 
     Exactness: entries are the init map's written cells (time -1, episode 0) and the T writes;
     a cell's value after entry e is ``R_e = sum alpha^(rank_e - rank_e') v_e'`` over earlier
@@ -222,70 +348,10 @@ def segment_replay(
     Shapes: values [T, F], u_write [T], cells int[T, 2], first bool[T], queries [T, F].
     """
     _check_mode(mode)
-    t_len, f = values.shape
-    dt = values.dtype
-    n_cells = map_size * map_size
-    sg = jax.lax.stop_gradient
-    steps = jnp.arange(t_len)
-    ep_t = jnp.cumsum(first.astype(jnp.int32))  # the episode carried in from init is 0
-    if init is None:
-        k = 0
-        cells0 = jnp.zeros((0, 2), cells.dtype)
-        v0, w0 = jnp.zeros((0, f), dt), jnp.zeros((0,), dt)
-        ep0 = jnp.zeros((0,), jnp.int32)
-    else:
-        k = min(n_cells, max_init_cells or n_cells)
-        flat = init.written.reshape(-1)
-        idx = jnp.nonzero(flat, size=k, fill_value=0)[0]
-        valid = jnp.arange(k) < jnp.sum(flat)
-        cells0 = jnp.stack([idx // map_size, idx % map_size], axis=-1).astype(cells.dtype)
-        v0 = sg(init.features.reshape(n_cells, f)[idx].astype(dt))
-        w0 = sg(init.uncertainty.reshape(n_cells)[idx].astype(dt))
-        ep0 = jnp.where(valid, 0, -1).astype(jnp.int32)  # padding entries match no step
-    n = k + t_len
-    is_init = jnp.arange(n) < k
-    tau = jnp.concatenate([jnp.full((k,), -1), steps])  # entry times
-    ep = jnp.concatenate([ep0, ep_t])
-    cl = jnp.concatenate([cells0, cells])
-    v_in = jnp.concatenate([v0, values])
-    w_in = jnp.concatenate([w0, (1.0 - beta) * u_write.astype(dt)])
-    ent = jnp.arange(n)
-    same = jnp.all(cl[:, None, :] == cl[None, :, :], axis=-1) & (ep[:, None] == ep[None, :])  # [e, e']
-    rank = jnp.sum(same & (ent[None, :] < ent[:, None]), axis=1)
-    chain = same & (ent[None, :] <= ent[:, None])
-    power = jnp.where(chain, rank[:, None] - rank[None, :], 0).astype(dt)
-    r = jnp.where(chain, alpha**power, 0.0) @ v_in  # [n, F] the cell's features after entry e
-    rooted = jnp.any(chain & is_init[None, :], axis=1)  # the chain starts at an init entry
-    ur = jnp.where(chain, beta**power, 0.0) @ w_in + jnp.where(rooted, 0.0, beta ** (rank + 1).astype(dt))
-    later = same & (ent[None, :] > ent[:, None])
-    next_tau = jnp.min(jnp.where(later, tau[None, :], t_len), axis=1)  # the cell's next entry (T: none)
-    same_ep = ep_t[:, None] == ep[None, :]  # [t, e]
-    visible = (tau[None, :] < steps[:, None]) & (steps[:, None] <= next_tau[None, :]) & same_ep
-    held = (tau[None, :] <= steps[:, None]) & (steps[:, None] < next_tau[None, :]) & same_ep
-    scale = jnp.sqrt(jnp.asarray(f, dt))
-    logit_u = -gamma / scale
-
-    def attend(q, vis):
-        logits = (jnp.einsum("tf,ef->te", q, r, precision=_HIGHEST) - gamma * ur[None, :]) / scale
-        n_unw = n_cells - jnp.sum(vis, axis=1)
-        pool = n_unw.astype(dt) if mode == "literal" else (n_unw > 0).astype(dt)
-        mx = sg(jnp.maximum(jnp.max(jnp.where(vis, logits, -jnp.inf), axis=1), logit_u))
-        wts = jnp.where(vis, jnp.exp(logits - mx[:, None]), 0.0)
-        w_u = pool * jnp.exp(logit_u - mx)
-        z = jnp.sum(wts, axis=1) + w_u
-        attn = wts / z[:, None]
-        return jnp.einsum("te,ef->tf", attn, r, precision=_HIGHEST), attn @ ur + w_u / z
-
-    context, u_map = attend(queries, visible)
-    post_context = post_u_map = None
-    if post_queries is not None:
-        post_context, post_u_map = attend(post_queries, held if post_index is None else held[post_index])
-    i, j = cl[:, 0], cl[:, 1]
-    deg = (i > 0).astype(dt) + (i < map_size - 1) + (j > 0) + (j < map_size - 1)
-    adj = (jnp.abs(i[:, None] - i[None, :]) + jnp.abs(j[:, None] - j[None, :])) == 1
-    gram = jnp.einsum("sf,uf->su", r, r, precision=_HIGHEST)
-    held_f = held.astype(dt)
-    # sum_{e,e'} held[t,e] held[t,e'] adj gram as a [T, n] product (no [T, n, n] tensor)
-    pair = jnp.sum((held_f @ (adj.astype(dt) * gram)) * held_f, axis=1)
-    smooth = (held_f @ (deg * jnp.diagonal(gram)) - pair) / n_cells
-    return SegmentReads(context, u_map, smooth, post_context, post_u_map)
+    plan = segment_plan(
+        u_write, cells, first, alpha, beta, map_size, init=init, max_init_cells=max_init_cells
+    )
+    return segment_reads(
+        plan, values, queries, gamma, map_size, mode=mode, post_queries=post_queries,
+        post_index=post_index,
+    )  # fmt: skip

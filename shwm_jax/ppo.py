@@ -81,8 +81,18 @@ class PPOState:
     wm_opt_state: optax.OptState | None = None  # joint_training only
 
 
+def learning_rate(config: Config):
+    """``policy_lr`` under ``config.lr_schedule`` (an optax schedule of the Adam step, or a number)."""
+    steps = config.num_updates * config.ppo_epochs * config.num_minibatches
+    if config.lr_schedule == "linear":
+        return optax.linear_schedule(config.policy_lr, 0.0, steps)
+    if config.lr_schedule == "cosine":
+        return optax.cosine_decay_schedule(config.policy_lr, steps)
+    return config.policy_lr
+
+
 def make_optimizer(config: Config) -> optax.GradientTransformation:
-    return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.policy_lr))
+    return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(learning_rate(config)))
 
 
 def env_and_params(config: Config):
@@ -228,7 +238,9 @@ def post_step(wm_params, traj: Transition, key, config: Config, index=None) -> a
     return agent.PostStep(z.reshape(rows, e, -1), u_enc.reshape(rows, e), u_dyn, index)
 
 
-def bootstrap_values(agent_params, wm_params, init_map, traj: Transition, key, updates_done, config):
+def bootstrap_values(
+    agent_params, wm_params, init_map, traj: Transition, key, updates_done, config, plans=None
+):
     """V(s_{t+1}) of every step [T, E], the map after the write at t (GAE's next values).
 
     A step whose episode goes on is followed by s_{t+1} itself, whose value the rollout computed
@@ -248,7 +260,7 @@ def bootstrap_values(agent_params, wm_params, init_map, traj: Transition, key, u
 
     index = jax.vmap(pick, in_axes=1, out_axes=1)(traj.truncated)
     post = post_step(wm_params, traj, key, config, index)
-    post_values = replay(agent_params, init_map, traj, updates_done, config, post)[3]  # [P, E]
+    post_values = replay(agent_params, init_map, traj, updates_done, config, post, plans)[3]  # [P, E]
     shifted = jnp.concatenate([traj.value[1:], traj.value[-1:]], axis=0)
     return shifted.at[index, jnp.arange(e)[None, :]].set(post_values)
 
@@ -285,13 +297,28 @@ def max_init_cells(config: Config) -> int:
     return min(m * m, int(env_params.max_steps))
 
 
-def replay(agent_params, init_map, traj: Transition, updates_done, config: Config, post=None):
+def segment_plans(init_map, traj: Transition, config: Config):
+    """The closed-form replay's parameter-free part (``neural_map.SegmentPlan``) of every env [B],
+    built once per update and shared by its gradient steps; None when there is none to build (no
+    map, or the sequential literal "total" write)."""
+    if not config.use_map or agent.sequential_writes(config):
+        return None
+    m, k = map_size_for(config), max_init_cells(config)
+
+    def fn(x, mp):
+        return agent.segment_plan(x.u_enc, x.u_dyn, x.cell, x.first, m, config, mp, k)
+
+    return jax.vmap(fn, in_axes=(1, 0))(traj, jax.lax.stop_gradient(init_map))
+
+
+def replay(agent_params, init_map, traj: Transition, updates_done, config: Config, post=None, plans=None):
     """Re-run steps 3-6 over a segment [T, B] from the maps ``init_map`` [B] stored at its start.
 
     Returns (logits, values, smoothness, post values or None) [T, B, ...]; ``post`` (an
-    ``agent.PostStep`` [T, B]) asks for the value of each step's next observation too.  In closed
-    form by default (``agent.replay_segment``); the literal ``"total"`` write, whose written values
-    depend on the reads, is replayed step by step on the dense map.
+    ``agent.PostStep`` [T, B] or [P, B]) asks for the value of next observations too, ``plans``
+    (``segment_plans``, [B]) saves rebuilding the replay's plan.  In closed form by default
+    (``agent.replay_segment``); the literal ``"total"`` write, whose written values depend on the
+    reads, is replayed step by step on the dense map.
     """
     nets = agent.make_nets(config)
     m = map_size_for(config)
@@ -299,12 +326,12 @@ def replay(agent_params, init_map, traj: Transition, updates_done, config: Confi
     if not agent.sequential_writes(config):
         k = max_init_cells(config)
 
-        def fn(x, mp, ps):
+        def fn(x, mp, ps, plan):
             return agent.replay_segment(
-                agent_params, nets, x.z, x.u_enc, x.u_dyn, x.cell, x.first, m, config, mp, k, ps
+                agent_params, nets, x.z, x.u_enc, x.u_dyn, x.cell, x.first, m, config, mp, k, ps, plan
             )
 
-        return jax.vmap(fn, in_axes=(1, 0, 1), out_axes=1)(traj, init_map, post)
+        return jax.vmap(fn, in_axes=(1, 0, 1, 0), out_axes=1)(traj, init_map, post, plans)
 
     def one(map_state, x, ps):
         map_state = neural_map.reset_where(map_state, x.first, m, config.feature_dim)
@@ -322,8 +349,10 @@ def replay(agent_params, init_map, traj: Transition, updates_done, config: Confi
     return logits, values, smooth, post_values
 
 
-def ppo_loss(agent_params, init_map, traj: Transition, adv, targets, updates_done, config: Config):
-    logits, values, smooth, _ = replay(agent_params, init_map, traj, updates_done, config)
+def ppo_loss(
+    agent_params, init_map, traj: Transition, adv, targets, updates_done, config: Config, plans=None
+):
+    logits, values, smooth, _ = replay(agent_params, init_map, traj, updates_done, config, plans=plans)
     new_logp = agent.behaviour_log_prob(logits, traj.action, traj.eps)
     ratio = jnp.exp(new_logp - traj.behav_logp)
     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
@@ -367,8 +396,9 @@ def update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
     init_map = state.actor.map_state  # the maps at the segment start (the loss replays from them)
     k_post, k_wm = jax.random.split(jax.random.fold_in(state.key, 1))
     state, traj = rollout(state, config)
+    plans = segment_plans(init_map, traj, config)  # shared by the bootstrap and every gradient step
     next_values = bootstrap_values(
-        state.agent_params, state.wm_params, init_map, traj, k_post, state.updates_done, config
+        state.agent_params, state.wm_params, init_map, traj, k_post, state.updates_done, config, plans
     )
     rewards = traj.reward + config.eta * traj.u_total
     adv, targets = gae(
@@ -389,9 +419,10 @@ def update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
         params, opt_state = carry
         take_t = lambda x: jnp.take(x, idx, axis=1)  # time-major [T, E]
         sub_traj = jax.tree.map(take_t, loss_traj)
-        sub_map = jax.tree.map(lambda x: jnp.take(x, idx, axis=0), init_map)
+        take_e = lambda x: jnp.take(x, idx, axis=0)  # env-major [E, ...]
+        sub_map, sub_plans = jax.tree.map(take_e, (init_map, plans))
         grads, aux = jax.grad(ppo_loss, has_aux=True)(
-            params, sub_map, sub_traj, take_t(adv), take_t(targets), state.updates_done, config
+            params, sub_map, sub_traj, take_t(adv), take_t(targets), state.updates_done, config, sub_plans
         )
         updates, opt_state = opt.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)

@@ -5,7 +5,7 @@ import pytest
 from train_runs import import_train, run_train
 
 CASES = [
-    (["--preset", "nope"], ["--preset", "'nope'", "allowed: paper, full, smoke"]),
+    (["--preset", "nope"], ["--preset", "'nope'", "allowed: paper, full, rooms, smoke"]),
     (["--variant", "nope"], ["variant", "'nope'", "allowed"]),
     (["--variant", "oracle"], ["variant", "reference policy"]),
     (["--env", "GridNav-Nope"], ["env_id", "GridNav-Nope", "allowed"]),
@@ -19,6 +19,7 @@ CASES = [
     (["--set", "policy_lr=0"], ["policy_lr", "0.0", "allowed: a finite number > 0"]),
     (["--set", "wm_lr=-1e-3"], ["wm_lr", "-0.001", "allowed: a finite number > 0"]),
     (["--set", "ensemble_size=0"], ["ensemble_size", "0", "allowed: an integer >= 1"]),
+    (["--set", "pretrain_checkpoint_every=0"], ["pretrain_checkpoint_every", "0", "an integer >= 1"]),
     (["--set", "map_size=9"], ["map_size", "9", ">= 15 for a 8x8 grid"]),
     (["--set", "eps_min=0.5"], ["eps_min", "0.5", "eps_max", "allowed: eps_min <= eps_max"]),
     (["--set", "wm_batch_size=100000"], ["wm_batch_size", "100000", "training split"]),

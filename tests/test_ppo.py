@@ -405,13 +405,14 @@ def test_joint_training_trains_the_world_model_only_when_on(joint):
         assert "wm_loss" not in metrics and s1.wm_opt_state is None
 
 
-@pytest.mark.parametrize("rollout_steps", [6, 120])
-def test_bootstrap_values_equal_the_value_of_every_next_observation(rollout_steps):
+@pytest.mark.parametrize(("rollout_steps", "variant"), [(6, "shwm-nm"), (6, "no-map"), (120, "shwm-nm")])
+def test_bootstrap_values_equal_the_value_of_every_next_observation(rollout_steps, variant):
     """GAE's next values come from the rollout's own values where the episode goes on, and from
     encoding + reading only the truncations and the segment end (``bootstrap_slots``): the same
     numbers as valuing every step's next observation.  120 steps of 50-step episodes truncate up to
     3 times per env; the 6-step segment truncates mid-segment in one env only."""
-    cfg = get_preset("smoke", num_envs=2, rollout_steps=rollout_steps, num_minibatches=1).validate()
+    cfg = get_preset("smoke", num_envs=2, rollout_steps=rollout_steps, num_minibatches=1)
+    cfg = cfg.for_variant(variant).validate()
     assert ppo.bootstrap_slots(cfg) == (2 if rollout_steps == 6 else 4)
     wm = world_model.init_world_model(jax.random.PRNGKey(3), cfg, (8, 8, 3))
     s0 = ppo.init_ppo(jax.random.PRNGKey(7), wm, cfg)
@@ -426,3 +427,18 @@ def test_bootstrap_values_equal_the_value_of_every_next_observation(rollout_step
     full = _next_values(s0, s0.actor.map_state, traj, cfg)
     keep = ~np.asarray(traj.terminated)
     np.testing.assert_allclose(np.asarray(sparse)[keep], np.asarray(full)[keep], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("schedule", ["constant", "linear", "cosine"])
+def test_lr_schedule_runs_over_the_phase(schedule):
+    cfg = CFG.replace(lr_schedule=schedule, policy_lr=1e-3).validate()
+    lr = ppo.learning_rate(cfg)
+    steps = cfg.num_updates * cfg.ppo_epochs * cfg.num_minibatches
+    if schedule == "constant":
+        assert lr == pytest.approx(1e-3)
+        return
+    assert float(lr(0)) == pytest.approx(1e-3)
+    assert float(lr(steps // 2)) == pytest.approx(5e-4, rel=1e-5)  # linear and cosine meet half-way
+    assert float(lr(steps)) == pytest.approx(0.0, abs=1e-9)
+    with pytest.raises(ValueError, match="lr_schedule"):
+        CFG.replace(lr_schedule="step").validate()

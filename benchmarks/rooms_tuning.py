@@ -1,0 +1,146 @@
+"""Phase-3 tuning on GridNav-Rooms-13x13: one pre-training per seed, many phase-3 settings.
+
+    python benchmarks/rooms_tuning.py --settings full r128 ...   # 2 seeds each
+    python benchmarks/rooms_tuning.py --list
+
+Phases 1-2 depend only on ``pipeline.PRETRAIN_FIELDS``, so the world models of the seeds are
+pre-trained once (``full`` preset's pre-training) and cached in ``--cache``; every setting then runs
+phase 3 (``ppo.run_updates``, vmapped over the seeds) and the greedy and sampled evaluations of
+Algorithm 1 with the seeds' own phase keys, i.e. what ``train.py --preset full --env
+GridNav-Rooms-13x13`` with the same overrides computes.  One JSON line per setting is appended to
+``--out`` (greedy/sampled success, lengths, env steps, wall time of phase 3 + evaluation); the tuning
+log in docs/rooms-tuning.md is made from it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pickle
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from shwm_jax import pipeline, ppo  # noqa: E402
+from shwm_jax.config import get_preset  # noqa: E402
+
+ENV = "GridNav-Rooms-13x13"
+# name -> Config overrides on top of the ``full`` preset (phase-3 fields only)
+SETTINGS = {
+    "full": {},
+    "e128-t100-lin1e3": dict(num_envs=128, rollout_steps=100, num_updates=100, num_minibatches=4,
+                             policy_lr=1e-3, lr_schedule="linear", updates_per_chunk=10),
+    "e128-t100-lin1e3-ent003": dict(num_envs=128, rollout_steps=100, num_updates=100, num_minibatches=4,
+                                    policy_lr=1e-3, lr_schedule="linear", ent_coef=0.003,
+                                    updates_per_chunk=10),
+    "e128-t100-lin3e3": dict(num_envs=128, rollout_steps=100, num_updates=100, num_minibatches=4,
+                             policy_lr=3e-3, lr_schedule="linear", updates_per_chunk=10),
+    "e128-t100-lin1e3-u200": dict(num_envs=128, rollout_steps=100, num_updates=200, num_minibatches=4,
+                                  policy_lr=1e-3, lr_schedule="linear", updates_per_chunk=10),
+}  # fmt: skip
+
+
+def pretrained(seeds, cfg, cache: Path):
+    key = (tuple(seeds), pipeline.pretrain_signature(cfg))
+    store = pickle.loads(cache.read_bytes()) if cache.exists() else {}
+    if key in store:
+        return jax.tree.map(jnp.asarray, store[key]), 0.0
+    t0 = time.perf_counter()
+    ks = jax.vmap(pipeline.phase_keys)(pipeline.seed_keys(seeds))
+
+    def one(k):
+        return pipeline.phase2(k.pretrain, pipeline.phase1(k.collect, cfg), cfg)[0]
+
+    wm = jax.block_until_ready(jax.jit(jax.vmap(one))(ks))
+    store[key] = jax.tree.map(np.asarray, wm)
+    cache.write_bytes(pickle.dumps(store))
+    return wm, time.perf_counter() - t0
+
+
+def run_setting(name, seeds, wm, base):
+    cfg = base.replace(**SETTINGS[name]).validate()
+    ks = jax.vmap(pipeline.phase_keys)(pipeline.seed_keys(seeds))
+    t0 = time.perf_counter()
+    state = jax.jit(jax.vmap(lambda k, w: pipeline.phase3_init(k, w, cfg)))(ks.ppo, wm)
+    chunk = jax.jit(jax.vmap(lambda s: ppo.run_updates(s, cfg, cfg.updates_per_chunk)))
+    done, hist = 0, []
+    while done < cfg.num_updates:
+        state, m = chunk(state)
+        done += cfg.updates_per_chunk
+        sr = float(np.mean(np.asarray(m["success_rate"])[:, -3:]))
+        ent = float(np.mean(np.asarray(m["entropy"])[:, -1]))
+        hist.append({"updates": done, "train_success": sr, "entropy": ent})
+        print(
+            f"  {name} update {done}/{cfg.num_updates}: train success {sr:.3f}, entropy {ent:.3f}", flush=True
+        )
+    t_ppo = time.perf_counter() - t0
+    greedy = jax.jit(jax.vmap(lambda k, s: pipeline.phase4(k, s, cfg)))(ks.eval, state)
+    sampled = jax.jit(jax.vmap(lambda k, s: pipeline.phase4_sampled(k, s, cfg)))(ks.eval, state)
+    greedy, sampled = jax.device_get((greedy, sampled))
+    wall = time.perf_counter() - t0
+    steps = cfg.num_updates * cfg.num_envs * cfg.rollout_steps
+    return {
+        "setting": name,
+        "overrides": SETTINGS[name],
+        "seeds": list(seeds),
+        "greedy_success": np.asarray(greedy["success_rate"]).tolist(),
+        "sampled_success": np.asarray(sampled["success_rate"]).tolist(),
+        "greedy_length": np.asarray(greedy["trajectory_length"]).tolist(),
+        "sampled_length": np.asarray(sampled["trajectory_length"]).tolist(),
+        "optimal_length": np.asarray(greedy["optimal_length"]).tolist(),
+        "env_steps_per_seed": steps,
+        "phase3_s": t_ppo,
+        "phase3_steps_per_s": steps * len(seeds) / t_ppo,
+        "wall_s": wall,
+        "history": hist,
+        "commit": _commit(),
+    }
+
+
+def _commit() -> str:
+    import subprocess
+
+    r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
+    return r.stdout.strip()
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--settings", nargs="*", default=["full"])
+    ap.add_argument("--seeds", type=int, nargs="*", default=[0, 1])
+    ap.add_argument("--cache", default="/tmp/shwm-rooms-wm.pkl")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "rooms_tuning.jsonl"))
+    ap.add_argument("--list", action="store_true")
+    a = ap.parse_args()
+    if a.list:
+        for k, v in SETTINGS.items():
+            print(k, v)
+        return
+    unknown = [s for s in a.settings if s not in SETTINGS]
+    if unknown:
+        ap.error(f"unknown setting(s) {unknown}; allowed: {', '.join(SETTINGS)}")
+    base = get_preset("full", env_id=ENV)
+    wm, t_pre = pretrained(a.seeds, base, Path(a.cache))
+    print(f"pre-training: {t_pre:.0f} s (0 = cached)", flush=True)
+    for name in a.settings:
+        res = run_setting(name, a.seeds, wm, base)
+        print(
+            f"{name}: greedy {np.mean(res['greedy_success']):.3f} {res['greedy_success']}, "
+            f"sampled {np.mean(res['sampled_success']):.3f}, length {np.mean(res['greedy_length']):.1f} "
+            f"(oracle {np.mean(res['optimal_length']):.1f}), {res['env_steps_per_seed']:,} steps/seed, "
+            f"{res['wall_s']:.0f} s ({res['phase3_steps_per_s']:,.0f} steps/s)",
+            flush=True,
+        )
+        with open(a.out, "a") as f:
+            f.write(json.dumps(res) + "\n")
+
+
+if __name__ == "__main__":
+    main()
