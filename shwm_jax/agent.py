@@ -156,7 +156,7 @@ def map_step(
         )
     logits, value = _heads(params, nets, z, context, u_tot, config)
     eps = epsilon(u_tot, updates_done, config)
-    map_norm = jnp.mean(jnp.linalg.norm(map_state.features, axis=-1))
+    map_norm = neural_map.mean_feature_norm(map_state)
     return map_state, MapStepOut(logits, value, u_map, u_tot, eps, map_norm, u_raw)
 
 

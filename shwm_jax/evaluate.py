@@ -299,11 +299,18 @@ def agent_act_fn(agent_params, wm_params, config, sampled: bool = False):
     return act
 
 
-def agent_carry_init(config):
+def agent_carry_init(config, slots: bool = False):
+    """(empty map, previous latent, previous action) of an episode's start; ``slots`` holds the map as
+    a ``neural_map.SlotMap`` (its written cells only: the same numbers, far less memory per episode),
+    else as the dense ``MapState`` that ``trajectory`` and ``policy`` show."""
     from shwm_jax import neural_map, ppo
 
     m = ppo.map_size_for(config)
-    return (neural_map.init(m, config.feature_dim), jnp.zeros((config.latent_dim,)), jnp.int32(0))
+    if slots:
+        empty = neural_map.init_slots(m, config.feature_dim, ppo.max_init_cells(config))
+    else:
+        empty = neural_map.init(m, config.feature_dim)
+    return (empty, jnp.zeros((config.latent_dim,)), jnp.int32(0))
 
 
 def evaluate_agent(
@@ -319,7 +326,7 @@ def evaluate_agent(
     env, params = envs.make(config.env_id)
     n = config.eval_episodes if num_episodes is None else num_episodes
     act = agent_act_fn(agent_params, wm_params, config, sampled=sampled)
-    metrics, aux = run_episodes(key, env, params, act, agent_carry_init(config), n)
+    metrics, aux = run_episodes(key, env, params, act, agent_carry_init(config, slots=True), n)
     return {
         **summarize_jnp(metrics),
         **{k: jnp.mean(v) for k, v in aux.items()},

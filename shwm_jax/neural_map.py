@@ -33,7 +33,11 @@ from flax import struct
 __all__ = [
     "MAP_READS",
     "MapState",
+    "SlotMap",
     "init",
+    "init_slots",
+    "to_dense",
+    "mean_feature_norm",
     "cell_index",
     "write",
     "read",
@@ -78,6 +82,61 @@ def init(map_size: int, feature_dim: int) -> MapState:
     )
 
 
+@struct.dataclass
+class SlotMap:
+    """The same map held as its written cells only (the PPO rollout's carry): slot k holds cell
+    ``cells[k]`` (flat index i * H + j; -1 = free) with features [K, F] and uncertainty [K].  Every
+    cell not in a slot is unwritten (M = 0, U = 1).  Slots fill in write order from 0; K must be at
+    least the cells one episode can write (``min(H*W, max_steps)``).  ``read``, ``write`` and
+    ``reset_where`` take either kind; ``to_dense`` gives the ``MapState``."""
+
+    features: jax.Array  # float32[K, F]
+    uncertainty: jax.Array  # float32[K]
+    cells: jax.Array  # int32[K]
+    size: int = struct.field(pytree_node=False, default=0)  # H = W
+
+    @property
+    def map_size(self) -> int:
+        return self.size
+
+    @property
+    def feature_dim(self) -> int:
+        return self.features.shape[-1]
+
+    @property
+    def used(self) -> jax.Array:
+        """bool[K]: the slots that hold a written cell."""
+        return self.cells >= 0
+
+
+def init_slots(map_size: int, feature_dim: int, slots: int) -> SlotMap:
+    """An empty ``SlotMap`` (nothing written) with ``slots`` slots."""
+    return SlotMap(
+        features=jnp.zeros((slots, feature_dim), jnp.float32),
+        uncertainty=jnp.ones((slots,), jnp.float32),
+        cells=jnp.full((slots,), -1, jnp.int32),
+        size=map_size,
+    )
+
+
+def to_dense(state: SlotMap) -> MapState:
+    """The ``MapState`` a ``SlotMap`` stands for (free slots are dropped)."""
+    m, f = state.size, state.feature_dim
+    idx = jnp.where(state.used, state.cells, m * m)  # out of range: dropped
+    feats = jnp.zeros((m * m, f), state.features.dtype).at[idx].set(state.features, mode="drop")
+    unc = jnp.ones((m * m,), state.uncertainty.dtype).at[idx].set(state.uncertainty, mode="drop")
+    written = jnp.zeros((m * m,), jnp.bool_).at[idx].set(True, mode="drop")
+    return MapState(feats.reshape(m, m, f), unc.reshape(m, m), written.reshape(m, m))
+
+
+def mean_feature_norm(state: MapState | SlotMap) -> jax.Array:
+    """Mean over the H*W cells of ||M_ij|| (unwritten cells count as 0)."""
+    norms = jnp.linalg.norm(state.features, axis=-1)
+    if isinstance(state, SlotMap):
+        return jnp.sum(jnp.where(state.used, norms, 0.0)) / (state.size * state.size)
+    return jnp.mean(norms)
+
+
 def cell_index(pos, start_pos, map_size: int) -> jax.Array:
     """int32[2] map cell of grid ``pos``: ``pos - start_pos + map_size // 2``, clipped to the map."""
     pos = jnp.asarray(pos, jnp.int32)
@@ -92,6 +151,8 @@ def write(state: MapState, cell, value_feature, u_write, alpha, beta) -> MapStat
     ``value_feature`` = f(z_t) float[F]; ``u_write`` a scalar in [0, 1].  Exactly one cell
     changes (and is marked written); differentiable in the value, ``u_write`` and the map.
     """
+    if isinstance(state, SlotMap):
+        return _write_slot(state, cell, value_feature, u_write, alpha, beta)
     h, w = state.uncertainty.shape
     cell = jnp.asarray(cell, jnp.int32)
     i = jnp.clip(cell[0], 0, h - 1)
@@ -105,6 +166,24 @@ def write(state: MapState, cell, value_feature, u_write, alpha, beta) -> MapStat
     )
 
 
+def _write_slot(state: SlotMap, cell, value_feature, u_write, alpha, beta) -> SlotMap:
+    m = state.size
+    cell = jnp.clip(jnp.asarray(cell, jnp.int32), 0, m - 1)
+    flat = cell[0] * m + cell[1]
+    match = state.cells == flat
+    exists = jnp.any(match)
+    slot = jnp.where(exists, jnp.argmax(match), jnp.sum(state.used))  # its slot, else the next free
+    old_m = jnp.where(exists, state.features[slot], 0.0)
+    old_u = jnp.where(exists, state.uncertainty[slot], 1.0)
+    new_m = alpha * old_m + (1.0 - alpha) * (1.0 - u_write) * value_feature
+    new_u = beta * old_u + (1.0 - beta) * u_write
+    return state.replace(
+        features=state.features.at[slot].set(new_m.astype(state.features.dtype)),
+        uncertainty=state.uncertainty.at[slot].set(jnp.asarray(new_u, state.uncertainty.dtype)),
+        cells=state.cells.at[slot].set(flat),
+    )
+
+
 def _check_mode(mode: str) -> None:
     if mode not in MAP_READS:
         raise ValueError(f"map read mode {mode!r} is invalid; allowed: {', '.join(MAP_READS)}")
@@ -115,6 +194,8 @@ def read(state: MapState, query, gamma, mode: str = "pooled"):
     ``c = sum attn M``, ``U_map = sum attn U``.  ``mode="pooled"`` adds ``-log(n_unwritten)`` to the
     unwritten cells' logits (module docstring).  Returns (c float[F], U_map [], attn float[H, W])."""
     _check_mode(mode)
+    if isinstance(state, SlotMap):
+        return _read_slot(state, query, gamma, mode)
     h, w, f = state.features.shape
     m = state.features.reshape(h * w, f)
     u = state.uncertainty.reshape(h * w)
@@ -128,6 +209,28 @@ def read(state: MapState, query, gamma, mode: str = "pooled"):
     context = jnp.einsum("n,nf->f", attn, m, precision=_HIGHEST)
     u_map = jnp.einsum("n,n->", attn, u, precision=_HIGHEST)
     return context, u_map, attn.reshape(h, w)
+
+
+def _read_slot(state: SlotMap, query, gamma, mode: str):
+    """``read`` of a ``SlotMap``: the written slots plus the unwritten cells as one term (their
+    logit -gamma/sqrt(F), weighted by 1 pooled or by their count literally); attn is over slots."""
+    f = state.feature_dim
+    dt = state.features.dtype
+    scale = jnp.sqrt(jnp.asarray(f, dt))
+    used = state.used
+    logits = (
+        jnp.einsum("kf,f->k", state.features, query, precision=_HIGHEST) - gamma * state.uncertainty
+    ) / scale
+    logit_u = -gamma / scale
+    n_unw = state.size * state.size - jnp.sum(used)
+    pool = n_unw.astype(dt) if mode == "literal" else (n_unw > 0).astype(dt)
+    mx = jax.lax.stop_gradient(jnp.maximum(jnp.max(jnp.where(used, logits, -jnp.inf)), logit_u))
+    wts = jnp.where(used, jnp.exp(logits - mx), 0.0)
+    w_u = pool * jnp.exp(logit_u - mx)
+    z = jnp.sum(wts) + w_u
+    attn = wts / z
+    context = jnp.einsum("k,kf->f", attn, state.features, precision=_HIGHEST)
+    return context, attn @ state.uncertainty + w_u / z, attn
 
 
 def smoothness_loss(state: MapState) -> jax.Array:
@@ -144,6 +247,12 @@ def reset_where(
     state: MapState, done, map_size: int | None = None, feature_dim: int | None = None
 ) -> MapState:
     """``init`` where the scalar bool ``done``, else ``state``; the optional sizes are checked."""
+    if isinstance(state, SlotMap):
+        if map_size is not None and state.size != map_size:
+            raise ValueError(
+                f"reset_where: map_size={map_size} but the state's map is {state.size}x{state.size}"
+            )
+        return state.replace(cells=jnp.where(done, -1, state.cells))  # free slots are never read
     h, w, f = state.features.shape
     if map_size is not None and (h, w) != (map_size, map_size):
         raise ValueError(f"reset_where: map_size={map_size} but the state's map is {h}x{w}")
@@ -227,6 +336,12 @@ def segment_plan(
         cells0 = jnp.zeros((0, 2), cells.dtype)
         v0, w0 = None, jnp.zeros((0,), dt)
         ep0 = jnp.zeros((0,), jnp.int32)
+    elif isinstance(init, SlotMap):
+        k = init.cells.shape[0]
+        cells0 = jnp.stack([init.cells // map_size, init.cells % map_size], axis=-1).astype(cells.dtype)
+        v0 = sg(init.features.astype(dt))
+        w0 = sg(init.uncertainty.astype(dt))
+        ep0 = jnp.where(init.used, 0, -1).astype(jnp.int32)  # free slots match no step
     else:
         k = min(n_cells, max_init_cells or n_cells)
         flat = init.written.reshape(-1)

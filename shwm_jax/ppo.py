@@ -36,7 +36,7 @@ class ActorCarry:
 
     env_state: envs.EnvState
     obs: jax.Array
-    map_state: neural_map.MapState
+    map_state: neural_map.SlotMap  # the written cells only (``neural_map.SlotMap``: K = max_init_cells)
     prev_z: jax.Array
     prev_action: jax.Array
     first: jax.Array  # the current obs is an episode's first
@@ -118,8 +118,8 @@ def init_actor(key: jax.Array, config: Config, num_envs: int) -> ActorCarry:
     )
 
 
-def fresh_maps(config: Config, num_envs: int) -> neural_map.MapState:
-    one = neural_map.init(map_size_for(config), config.feature_dim)
+def fresh_maps(config: Config, num_envs: int) -> neural_map.SlotMap:
+    one = neural_map.init_slots(map_size_for(config), config.feature_dim, max_init_cells(config))
     return jax.tree.map(lambda x: jnp.broadcast_to(x, (num_envs, *x.shape)), one)
 
 
@@ -323,6 +323,8 @@ def replay(agent_params, init_map, traj: Transition, updates_done, config: Confi
     nets = agent.make_nets(config)
     m = map_size_for(config)
     init_map = jax.lax.stop_gradient(init_map)  # truncated BPTT: no gradient into earlier segments
+    if isinstance(init_map, neural_map.SlotMap) and agent.sequential_writes(config):
+        init_map = jax.vmap(neural_map.to_dense)(init_map)  # the dense step-by-step replay below
     if not agent.sequential_writes(config):
         k = max_init_cells(config)
 

@@ -211,11 +211,10 @@ def test_greedy_evaluation_is_unchanged_by_the_sampled_argument(latent):
     env, params = envs.make(cfg.env_id)
     n = 64
 
-    @jax.jit
-    def old(k, ap, wm):  # evaluate_agent as it was
-        m, aux = evaluate.run_episodes(
-            k, env, params, _old_greedy_act_fn(ap, wm, cfg), evaluate.agent_carry_init(cfg), n
-        )
+    @functools.partial(jax.jit, static_argnums=3)
+    def old(k, ap, wm, slots=True):  # evaluate_agent as it was (its map as slots, or dense)
+        carry = evaluate.agent_carry_init(cfg, slots=slots)
+        m, aux = evaluate.run_episodes(k, env, params, _old_greedy_act_fn(ap, wm, cfg), carry, n)
         return {
             "avg_reward": jnp.mean(m.episode_return),
             "success_rate": jnp.mean(m.success.astype(jnp.float32)),
@@ -233,6 +232,9 @@ def test_greedy_evaluation_is_unchanged_by_the_sampled_argument(latent):
     want = jax.device_get(old(key, ap, wm))
     greedy, sampled = jax.device_get(both(key, ap, wm))
     assert {k: greedy[k] for k in want} == want  # bit for bit
+    dense = jax.device_get(old(key, ap, wm, False))  # the dense map: the same numbers up to rounding
+    for k in want:
+        np.testing.assert_allclose(dense[k], want[k], rtol=1e-5, atol=1e-6, err_msg=k)
     assert set(greedy) == set(want) | {"timeout_rate"} and set(sampled) == set(greedy)
     assert sampled["optimal_length"] == greedy["optimal_length"]  # same key: the same starts and goals
     for f in (evaluate.agent_act_fn, evaluate.evaluate_agent):

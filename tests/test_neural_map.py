@@ -480,3 +480,42 @@ def test_u_map_falls_under_pooled_and_stays_near_one_under_literal():
 def test_read_mode_is_checked():
     with pytest.raises(ValueError, match="allowed: pooled, literal"):
         nm.read(nm.init(5, 4), jnp.ones(4), 2.0, "pool")
+
+
+@pytest.mark.parametrize("mode", nm.MAP_READS)
+def test_slot_map_reads_and_writes_like_the_dense_map(mode):
+    """The rollout's ``SlotMap`` (written cells only) against the dense ``MapState``: the same reads
+    (context, U_map), the same map (``to_dense``) and mean feature norm after every write, through
+    revisits and an episode reset; then a closed-form replay from either gives the same reads."""
+    t_len, f, m = 40, 8, 7
+    values, u, cells, first, q, _ = _segment_inputs(t_len, f, m)
+    gamma, alpha, beta = 2.0, 0.5, 0.3
+
+    def step(maps, x):
+        dense, slots = maps
+        v, uu, c, fs, qq = x
+        dense, slots = nm.reset_where(dense, fs), nm.reset_where(slots, fs)
+        rd, rs = nm.read(dense, qq, gamma, mode)[:2], nm.read(slots, qq, gamma, mode)[:2]
+        dense = nm.write(dense, c, v, uu, alpha, beta)
+        slots = nm.write(slots, c, v, uu, alpha, beta)
+        back = nm.to_dense(slots)
+        norms = (nm.mean_feature_norm(dense), nm.mean_feature_norm(slots))
+        pairs = ((dense.features, back.features), (dense.uncertainty, back.uncertainty))
+        return (dense, slots), (rd, rs, *pairs, (dense.written, back.written), norms)
+
+    maps0 = (nm.init(m, f), nm.init_slots(m, f, slots=t_len))
+    (_, slots), outs = jax.lax.scan(step, maps0, (values, u, cells, first, q))
+    rd, rs, feats, unc, written, norms = outs
+    for a, b in [*zip(rd, rs, strict=True), feats, unc, norms]:
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(written[1]), np.asarray(written[0]))
+    assert int(slots.used.sum()) == int(nm.to_dense(slots).written.sum()) > 3  # one slot per cell
+    # a later segment replayed in closed form from the slot map or from its dense map reads the same
+    v2, u2, c2, f2, q2, pq2 = _segment_inputs(t_len, f, m, seed=3, first0=False)
+    args = (gamma, alpha, beta, m)
+    from_slots = nm.segment_replay(v2, u2, c2, f2, q2, *args, mode=mode, init=slots, post_queries=pq2)
+    from_dense = nm.segment_replay(
+        v2, u2, c2, f2, q2, *args, mode=mode, init=nm.to_dense(slots), max_init_cells=t_len, post_queries=pq2
+    )
+    for a, b in zip(from_dense, from_slots, strict=True):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-6)

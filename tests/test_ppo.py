@@ -105,7 +105,13 @@ def test_rollout_shapes_and_map_is_written(rollout_data):
     # the pooled read: an empty map reads U_map = 1, a written one far less (literally ~0.99)
     np.testing.assert_allclose(np.asarray(traj.u_map)[first], 1.0, atol=1e-5)
     assert np.asarray(traj.u_map)[~first].max() < 0.9
-    assert float(jnp.abs(state2.actor.map_state.features).sum()) > 0  # the map is written
+    assert int(state2.actor.map_state.used.sum()) > 0  # the map is written
+    assert (
+        float(
+            jnp.abs(neural_map.to_dense(jax.tree.map(lambda x: x[0], state2.actor.map_state)).features).sum()
+        )
+        > 0
+    )
     # U_dyn is zero exactly on the first step of an episode.
     first = np.asarray(traj.first)
     assert np.all(np.asarray(traj.u_dyn)[first] == 0)
@@ -311,7 +317,7 @@ def test_runner_state_carries_episodes_across_segments(two_segments):
     assert np.all(np.asarray(t2.first)[0] == False)  # noqa: E712  the episode goes on
     np.testing.assert_array_equal(np.asarray(s1.actor.env_state.time), cfg.rollout_steps)
     np.testing.assert_array_equal(np.asarray(s2.actor.env_state.time), 2 * cfg.rollout_steps)
-    assert int(s1.actor.map_state.written.sum()) > 0
+    assert int(s1.actor.map_state.used.sum()) > 0
     # U_dyn of segment 2's first step is the ensemble's prediction from segment 1's last step
     np.testing.assert_allclose(np.asarray(t2.u_dyn[0]), np.asarray(t1.u_dyn_next[-1]), rtol=1e-6)
 
@@ -319,6 +325,7 @@ def test_runner_state_carries_episodes_across_segments(two_segments):
 def _dense_replay(params, init_map, traj, cfg):
     """Step-by-step reference: agent.map_step on the dense map, from the stored map."""
     nets = agent.make_nets(cfg)
+    init_map = jax.vmap(neural_map.to_dense)(init_map)  # the rollout's slot maps as dense maps
 
     def one(ms, x):
         ms = neural_map.reset_where(ms, x.first)
@@ -339,7 +346,7 @@ def test_segment_spanning_episode_replays_like_the_dense_scan_with_gradients(two
     np.testing.assert_allclose(np.asarray(values), np.asarray(t2.value), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(np.asarray(logits), np.asarray(d_logits), rtol=1e-4, atol=1e-5)
     # a fresh map would read differently: the carried one matters
-    fresh = jax.tree.map(jnp.zeros_like, init_map).replace(uncertainty=jnp.ones_like(init_map.uncertainty))
+    fresh = ppo.fresh_maps(cfg, cfg.num_envs)
     assert float(jnp.abs(ppo.replay(s1.agent_params, fresh, t2, 0, cfg)[1] - values).max()) > 1e-4
     w = jax.random.normal(jax.random.PRNGKey(0), logits.shape)
 
@@ -372,7 +379,7 @@ def test_a_segment_that_ends_every_episode_starts_the_next_like_a_reset():
     s1, t1 = roll(s0, cfg)
     s2, t2 = roll(s1, cfg)
     ended = np.asarray(t1.truncated[-1])
-    assert ended.any() and int(s1.actor.map_state.written.sum()) > 0  # the stored map is not empty
+    assert ended.any() and int(s1.actor.map_state.used.sum()) > 0  # the stored map is not empty
     np.testing.assert_array_equal(np.asarray(t2.first[0]), ended)
     np.testing.assert_allclose(np.asarray(t2.u_map[0])[ended], 1.0, atol=1e-5)  # an empty map
     fresh = ppo.fresh_maps(cfg, cfg.num_envs)
