@@ -32,7 +32,7 @@ from shwm_jax import pipeline, ppo  # noqa: E402
 from shwm_jax.config import get_preset  # noqa: E402
 
 ENV = "GridNav-Rooms-13x13"
-# name -> Config overrides on top of the ``full`` preset (phase-3 fields only)
+# name -> Config overrides (phase-3 fields only) on top of the ``full`` preset, or of ``preset``
 SETTINGS = {
     "full": {},
     "e128-t100-lin1e3": dict(num_envs=128, rollout_steps=100, num_updates=100, num_minibatches=4,
@@ -44,6 +44,10 @@ SETTINGS = {
                              policy_lr=3e-3, lr_schedule="linear", updates_per_chunk=10),
     "e128-t100-lin1e3-u200": dict(num_envs=128, rollout_steps=100, num_updates=200, num_minibatches=4,
                                   policy_lr=1e-3, lr_schedule="linear", updates_per_chunk=10),
+    "rooms-u100": dict(preset="rooms", num_updates=100),  # = e128-t100-lin1e3-ent003
+    "rooms": dict(preset="rooms"),  # 300 updates (tried as "rooms-u300" before it was the default)
+    "rooms-lr3e3": dict(preset="rooms", policy_lr=3e-3),
+    "rooms-u600": dict(preset="rooms", num_updates=600),
 }  # fmt: skip
 
 
@@ -64,8 +68,14 @@ def pretrained(seeds, cfg, cache: Path):
     return wm, time.perf_counter() - t0
 
 
-def run_setting(name, seeds, wm, base):
-    cfg = base.replace(**SETTINGS[name]).validate()
+def setting_config(name):
+    """The setting's Config: its ``preset`` key (default ``full``) with the other keys as overrides."""
+    over = dict(SETTINGS[name])
+    return get_preset(over.pop("preset", "full"), env_id=ENV, **over).validate()
+
+
+def run_setting(name, seeds, wm):
+    cfg = setting_config(name)
     ks = jax.vmap(pipeline.phase_keys)(pipeline.seed_keys(seeds))
     t0 = time.perf_counter()
     state = jax.jit(jax.vmap(lambda k, w: pipeline.phase3_init(k, w, cfg)))(ks.ppo, wm)
@@ -130,7 +140,9 @@ def main():
     wm, t_pre = pretrained(a.seeds, base, Path(a.cache))
     print(f"pre-training: {t_pre:.0f} s (0 = cached)", flush=True)
     for name in a.settings:
-        res = run_setting(name, a.seeds, wm, base)
+        if pipeline.pretrain_signature(setting_config(name)) != pipeline.pretrain_signature(base):
+            ap.error(f"setting {name!r} changes pre-training; only phase-3 fields may differ")
+        res = run_setting(name, a.seeds, wm)
         print(
             f"{name}: greedy {np.mean(res['greedy_success']):.3f} {res['greedy_success']}, "
             f"sampled {np.mean(res['sampled_success']):.3f}, length {np.mean(res['greedy_length']):.1f} "

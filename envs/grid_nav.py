@@ -28,7 +28,8 @@ Choices the paper leaves open (written down here, see also the README):
 * Slip uses a single uniform ``u``: the action is replaced when ``u < slip_prob`` and
   the replacement is ``floor(4 u / slip_prob)``, which is uniform over the four
   actions given ``u < slip_prob``.
-* ``optimal_steps`` is the BFS distance on the walls; on the ``empty`` layout it is
+* ``optimal_steps`` is the BFS distance on the walls (``four_rooms``: its closed form,
+  ``layouts.four_rooms_distance``); on the ``empty`` layout it is
   the Manhattan distance, which equals BFS there (no inner walls) and costs nothing.
 """
 
@@ -171,6 +172,12 @@ class GridNav:
             start = jnp.stack([1 + i // m, 1 + i % m]).astype(jnp.int32)
             goal = jnp.stack([1 + j // m, 1 + j % m]).astype(jnp.int32)
             opt = jnp.sum(jnp.abs(start - goal)).astype(jnp.int32)
+        elif params.layout == "four_rooms":  # every free cell is reachable; the distance in closed form
+            walls = layouts.four_rooms_walls(k_walls, n)
+            k_start, k_goal = jax.random.split(k_cells)
+            start = _sample_cell(k_start, ~walls)
+            goal = _sample_cell(k_goal, ~walls & ~(_one_hot_cell(start, n) > 0))
+            opt = layouts.four_rooms_distance(walls, start, goal)
         else:
             walls = layouts.make_walls(k_walls, n, params.layout, params.obstacle_density)
             border = layouts.border_walls(n)

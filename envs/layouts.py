@@ -48,6 +48,52 @@ def four_rooms_walls(key: jax.Array, size: int) -> jax.Array:
     return walls
 
 
+def four_rooms_distance(walls: jax.Array, a: jax.Array, b: jax.Array) -> jax.Array:
+    """Shortest-path length (int32) from cell ``a`` to cell ``b`` on a ``four_rooms`` layout, in
+    closed form: within a room (an empty rectangle) it is the Manhattan distance, between rooms the
+    cheapest way round the ring of rooms through the doors (each leg Manhattan).  Equals
+    ``distance_map(walls, b)[a]`` (tested) without its BFS sweeps."""
+    n = walls.shape[0]
+    mid = n // 2
+    idx = jnp.arange(n)
+    row, col = ~walls[mid], ~walls[:, mid]
+    lo, hi = jnp.argmax(row & (idx < mid)), jnp.argmax(row & (idx > mid))
+    up, dn = jnp.argmax(col & (idx < mid)), jnp.argmax(col & (idx > mid))
+    # rooms in ring order TL, TR, BR, BL; door k joins room k and room k + 1 (mod 4)
+    doors = jnp.stack(
+        [jnp.stack([up, mid]), jnp.stack([mid, hi]), jnp.stack([dn, mid]), jnp.stack([mid, lo])]
+    )
+    doors = doors.astype(jnp.int32)
+
+    def rooms_of(x):  # bool[4]: the rooms the cell opens into (a door cell: two)
+        r, c = x[0], x[1]
+        inside = jnp.stack(
+            [(r < mid) & (c < mid), (r < mid) & (c > mid), (r > mid) & (c > mid), (r > mid) & (c < mid)]
+        )
+        door = jnp.all(doors == x[None, :], axis=1)
+        return inside | door | jnp.roll(door, 1)
+
+    def l1(p, q):
+        return jnp.sum(jnp.abs(p - q))
+
+    def via(p, q, ks):  # p -> doors ks in order -> q
+        pts = [p] + [doors[k] for k in ks] + [q]
+        return sum(l1(u, v) for u, v in zip(pts[:-1], pts[1:], strict=True))
+
+    in_a, in_b = rooms_of(a), rooms_of(b)
+    best = jnp.int32(n * n)
+    for ra in range(4):
+        for rb in range(4):
+            if ra == rb:
+                cost = l1(a, b)
+            else:
+                cw = [(ra + i) % 4 for i in range((rb - ra) % 4)]
+                ccw = [(ra - 1 - i) % 4 for i in range((ra - rb) % 4)]
+                cost = jnp.minimum(via(a, b, cw), via(a, b, ccw))
+            best = jnp.where(in_a[ra] & in_b[rb], jnp.minimum(best, cost), best)
+    return best.astype(jnp.int32)
+
+
 def obstacle_walls(key: jax.Array, size: int, density: jax.Array) -> jax.Array:
     """Border plus i.i.d. interior obstacles with probability ``density``."""
     inner = jax.random.uniform(key, (size, size)) < density

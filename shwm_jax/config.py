@@ -325,7 +325,7 @@ def get_preset(name: str, **overrides) -> Config:
             preset="rooms",
             num_envs=128,
             rollout_steps=100,
-            num_updates=100,
+            num_updates=300,
             num_minibatches=4,
             updates_per_chunk=10,
             policy_lr=1e-3,

@@ -620,3 +620,18 @@ def test_property_walls_and_returns(seed, layout, density, slip, actions):
     prev = np.concatenate([np.argwhere(np.asarray(first_obs[..., 0]) == 1), pos[:-1]])
     steps = np.abs(pos - prev).sum(1)
     assert np.all(steps[~(term | trunc)] <= 1)
+
+
+@pytest.mark.parametrize("size", [7, 12, 13])
+def test_four_rooms_distance_equals_the_bfs_for_every_pair_of_cells(size):
+    """The closed-form four-rooms distance (the reset's ``optimal_steps``) is the BFS distance for
+    every pair of free cells (door cells included) on 8 random layouts per size."""
+    for seed in range(8):
+        walls = layouts.four_rooms_walls(jax.random.PRNGKey(seed), size)
+        free = jnp.asarray(np.argwhere(~np.asarray(walls)))
+        bfs = jax.vmap(layouts.distance_map, in_axes=(None, 0))(walls, free)[:, free[:, 0], free[:, 1]]
+        over_a = jax.vmap(layouts.four_rooms_distance, in_axes=(None, 0, None))
+        pair = jax.vmap(over_a, in_axes=(None, None, 0))
+        closed = pair(walls, free, free)  # [b, a]
+        np.testing.assert_array_equal(np.asarray(closed), np.asarray(bfs))
+        assert int(bfs.max()) > size  # some pairs need a detour through the doors
