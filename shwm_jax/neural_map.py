@@ -221,16 +221,23 @@ def _read_slot(state: SlotMap, query, gamma, mode: str):
     logits = (
         jnp.einsum("kf,f->k", state.features, query, precision=_HIGHEST) - gamma * state.uncertainty
     ) / scale
-    logit_u = -gamma / scale
     n_unw = state.size * state.size - jnp.sum(used)
-    pool = n_unw.astype(dt) if mode == "literal" else (n_unw > 0).astype(dt)
-    mx = jax.lax.stop_gradient(jnp.maximum(jnp.max(jnp.where(used, logits, -jnp.inf)), logit_u))
-    wts = jnp.where(used, jnp.exp(logits - mx), 0.0)
-    w_u = pool * jnp.exp(logit_u - mx)
-    z = jnp.sum(wts) + w_u
-    attn = wts / z
+    attn, attn_u = _pooled_softmax(logits, used, n_unw, -gamma / scale, mode)
     context = jnp.einsum("k,kf->f", attn, state.features, precision=_HIGHEST)
-    return context, attn @ state.uncertainty + w_u / z, attn
+    return context, attn @ state.uncertainty + attn_u, attn
+
+
+def _pooled_softmax(logits, vis, n_unw, logit_u, mode: str):
+    """Softmax over the entries ``vis`` (last axis) plus the unwritten cells, which share the logit
+    ``logit_u`` and enter once (``"pooled"``, if any) or ``n_unw`` times (``"literal"``).  Returns
+    (attention over the entries, the unwritten cells' total attention)."""
+    dt = logits.dtype
+    pool = n_unw.astype(dt) if mode == "literal" else (n_unw > 0).astype(dt)
+    mx = jax.lax.stop_gradient(jnp.maximum(jnp.max(jnp.where(vis, logits, -jnp.inf), axis=-1), logit_u))
+    wts = jnp.where(vis, jnp.exp(logits - mx[..., None]), 0.0)
+    w_u = pool * jnp.exp(logit_u - mx)
+    z = jnp.sum(wts, axis=-1) + w_u
+    return wts / z[..., None], w_u / z
 
 
 def smoothness_loss(state: MapState) -> jax.Array:
@@ -395,7 +402,6 @@ def segment_reads(
     f = values.shape[-1]
     dt = values.dtype
     n_cells = map_size * map_size
-    sg = jax.lax.stop_gradient
     v0 = plan.init_values if plan.init_values.shape[0] else jnp.zeros((0, f), dt)
     r = plan.chain @ jnp.concatenate([v0, values])  # [n, F] the cell's features after entry e
     ur = plan.ur
@@ -404,14 +410,8 @@ def segment_reads(
 
     def attend(q, vis):
         logits = (jnp.einsum("tf,ef->te", q, r, precision=_HIGHEST) - gamma * ur[None, :]) / scale
-        n_unw = n_cells - jnp.sum(vis, axis=1)
-        pool = n_unw.astype(dt) if mode == "literal" else (n_unw > 0).astype(dt)
-        mx = sg(jnp.maximum(jnp.max(jnp.where(vis, logits, -jnp.inf), axis=1), logit_u))
-        wts = jnp.where(vis, jnp.exp(logits - mx[:, None]), 0.0)
-        w_u = pool * jnp.exp(logit_u - mx)
-        z = jnp.sum(wts, axis=1) + w_u
-        attn = wts / z[:, None]
-        return jnp.einsum("te,ef->tf", attn, r, precision=_HIGHEST), attn @ ur + w_u / z
+        attn, attn_u = _pooled_softmax(logits, vis, n_cells - jnp.sum(vis, axis=1), logit_u, mode)
+        return jnp.einsum("te,ef->tf", attn, r, precision=_HIGHEST), attn @ ur + attn_u
 
     context, u_map = attend(queries, plan.visible)
     post_context = post_u_map = None

@@ -283,6 +283,11 @@ class Restored(NamedTuple):
 CHECKPOINT_PHASES = ("collect", "pretrain_epochs", "pretrain", "policy")
 
 
+def _extend_history(hist: dict, chunk: dict) -> dict:
+    """The per-row histories [rows, steps] of the chunks so far, with ``chunk`` appended along steps."""
+    return {k: np.concatenate([hist[k], chunk[k]], axis=1) for k in hist} if hist else chunk
+
+
 def _first_nonfinite(hist: dict[str, np.ndarray], order: Sequence[str]):
     """(index along axis 1, keys non-finite there, row positions) of the first non-finite entry, or None."""
     bad = {
@@ -670,10 +675,7 @@ class SeedRunner:
                 )
                 wm_hist, finite_f = self.gather((wm_hist, finite))
                 self._check_pretrain(wm_hist, finite_f, epochs, ckdir, box["step"])
-                if wm_hist_f:
-                    wm_hist_f = {k: np.concatenate([wm_hist_f[k], wm_hist[k]], axis=1) for k in wm_hist_f}
-                else:
-                    wm_hist_f = wm_hist
+                wm_hist_f = _extend_history(wm_hist_f, wm_hist)
                 epochs += n
                 if epochs < epochs_total:
                     save(
@@ -725,10 +727,7 @@ class SeedRunner:
             state, metrics, finite = self.chunk(state, n)
             metrics_f, finite_f = self.gather((metrics, finite))
             self._check_chunk(metrics_f, finite_f, done, ckdir, box["step"])
-            if hist:
-                hist = {k: np.concatenate([hist[k], metrics_f[k]], axis=1) for k in hist}
-            else:
-                hist = metrics_f
+            hist = _extend_history(hist, metrics_f)
             done += n
             if on_chunk is not None:
                 on_chunk(done, self.local_view(metrics_f), state, self.local_view(hist))
