@@ -14,7 +14,7 @@ results table (mean ± std [95% CI] across seeds, with the ``random`` and ``orac
 policies beside it), and writes the run directory of DESIGN §5: ``config.json`` (written first;
 it holds the command's arguments, which ``--resume`` reuses), ``metrics.json``, ``history.csv``
 ``checkpoints/`` (orbax; the last 2 kept) and ``agent/``: the final trained parameters of every
-seed (agent networks and world model, ``shwm_jax.saved_agent``), which ``shwm_jax.load_run`` /
+seed (agent networks and world model, ``shwm_jax.run.saved_agent``), which ``shwm_jax.load_run`` /
 ``shwm_jax.load_policy`` load and ``python -m shwm_jax.evaluate RUN_DIR`` re-evaluates and replays
 (the run ends by printing those commands).  A sweep writes ``points/<NNN-key=value...>/`` with one
 ``metrics.json``/``history.csv``/``config.json``/``agent/`` per point, plus ``sweep.json`` and
@@ -169,7 +169,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
 
 def check_args(args: Args) -> None:
     """Checks of the arguments alone (no config is built, no JAX backend is started)."""
-    from shwm_jax.config import PRESETS
+    from shwm_jax.core.config import PRESETS
 
     if args.preset not in PRESETS:
         fail(f"--preset {args.preset!r} is not a preset; allowed: {', '.join(PRESETS)}")
@@ -203,7 +203,7 @@ def setup_jax(args: Args, rows: int | None = None) -> None:
     more devices would only run padding rows.
     """
 
-    from shwm_jax import sharding
+    from shwm_jax.run import sharding
 
     if rows is not None:
         args.devices = sharding.cap_devices(args.devices, rows, args.num_processes)
@@ -231,7 +231,7 @@ def build_config(args: Args, overrides: dict | None = None, assign: dict | None 
 
     Raises ``ValueError`` with a one-line message naming the field, the value and what is allowed.
     """
-    from shwm_jax.config import REFERENCE_POLICIES, VARIANTS, get_preset
+    from shwm_jax.core.config import REFERENCE_POLICIES, VARIANTS, get_preset
 
     merged = {**(overrides or {}), **(assign or {})}
     variant = merged.pop("variant", args.variant)
@@ -258,7 +258,7 @@ def plan_rows(plan: Plan) -> int:
 
 def make_plan(args: Args) -> Plan:
     """Validate everything and choose the run directory; writes nothing and starts no JAX backend."""
-    from shwm_jax import sweep
+    from shwm_jax.run import sweep
 
     check_args(args)
     try:
@@ -373,8 +373,8 @@ def run_fingerprint(plan: Plan, group: list[int]) -> str:
     the source tree can resume their own checkpoints)."""
     import os
 
-    from shwm_jax import checkpoint
-    from shwm_jax.config import HOST_ONLY_FIELDS
+    from shwm_jax.core.config import HOST_ONLY_FIELDS
+    from shwm_jax.run import checkpoint
 
     version = os.environ.get("SHWM_CODE_VERSION") or checkpoint.code_version()
     payload = {
@@ -461,10 +461,11 @@ def main(args: Args) -> dict:
 def execute(plan: Plan) -> dict:
     import jax
 
-    from shwm_jax import calibration, evaluate, results, sharding
-    from shwm_jax.checkpoint import CheckpointError
-    from shwm_jax.pipeline import Interrupted, NonFiniteError, SeedRunner
-    from shwm_jax.sharding import SeedMesh, barrier
+    from shwm_jax.core import calibration, evaluate
+    from shwm_jax.run import results, sharding
+    from shwm_jax.run.checkpoint import CheckpointError
+    from shwm_jax.run.runner import Interrupted, NonFiniteError, SeedRunner
+    from shwm_jax.run.sharding import SeedMesh, barrier
 
     args = plan.args
     t_start = time.perf_counter()
@@ -601,18 +602,18 @@ def execute(plan: Plan) -> dict:
 
 def agent_dir(plan: Plan, point: int) -> Path:
     """Where the saved agent of a point goes: ``<run>/agent``, or ``<run>/points/<p>/agent`` in a sweep."""
-    from shwm_jax.saved_agent import AGENT_DIR
+    from shwm_jax.run.saved_agent import AGENT_DIR
 
     base = plan.out / "points" / plan.points[point].dirname if plan.is_sweep else plan.out
     return base / AGENT_DIR
 
 
 def save_agents(plan: Plan, group: list[int], runner) -> None:
-    """Write the final parameters of every seed of every point of ``group`` (``shwm_jax.saved_agent``)."""
+    """Write the final parameters of every seed of every point of ``group`` (``shwm_jax.run.saved_agent``)."""
     import jax
 
-    from shwm_jax import saved_agent
-    from shwm_jax.checkpoint import CheckpointError
+    from shwm_jax.run import saved_agent
+    from shwm_jax.run.checkpoint import CheckpointError
 
     n = len(plan.seeds)
     for p_local, p in enumerate(group):  # runner rows are point-major: (p_local, seed) at p_local * n + k
@@ -718,7 +719,7 @@ def write_config_json(plan: Plan, mesh, results) -> None:
 
 
 def write_results(plan: Plan, rows: list[dict], timing: dict, shards: list[dict], results) -> dict:
-    from shwm_jax.pipeline import ppo_env_steps
+    from shwm_jax.core.algorithm import ppo_env_steps
 
     out = plan.out
     per_point = {}

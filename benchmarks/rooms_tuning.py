@@ -3,7 +3,7 @@
     python benchmarks/rooms_tuning.py --settings full r128 ...   # 2 seeds each
     python benchmarks/rooms_tuning.py --list
 
-Phases 1-2 depend only on ``pipeline.PRETRAIN_FIELDS``, so the world models of the seeds are
+Phases 1-2 depend only on ``algorithm.PRETRAIN_FIELDS``, so the world models of the seeds are
 pre-trained once (``full`` preset's pre-training) and cached in ``--cache``; every setting then runs
 phase 3 (``ppo.run_updates``, vmapped over the seeds) and the greedy and sampled evaluations of
 Algorithm 1 with the seeds' own phase keys, i.e. what ``train.py --preset full --env
@@ -28,8 +28,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from shwm_jax import pipeline, ppo  # noqa: E402
-from shwm_jax.config import get_preset  # noqa: E402
+from shwm_jax.core import algorithm, ppo  # noqa: E402
+from shwm_jax.core.config import get_preset  # noqa: E402
+from shwm_jax.run import runner  # noqa: E402
 
 ENV = "GridNav-Rooms-13x13"
 # name -> Config overrides (phase-3 fields only) on top of the ``full`` preset, or of ``preset``
@@ -52,15 +53,15 @@ SETTINGS = {
 
 
 def pretrained(seeds, cfg, cache: Path):
-    key = (tuple(seeds), pipeline.pretrain_signature(cfg))
+    key = (tuple(seeds), algorithm.pretrain_signature(cfg))
     store = pickle.loads(cache.read_bytes()) if cache.exists() else {}
     if key in store:
         return jax.tree.map(jnp.asarray, store[key]), 0.0
     t0 = time.perf_counter()
-    ks = jax.vmap(pipeline.phase_keys)(pipeline.seed_keys(seeds))
+    ks = jax.vmap(algorithm.phase_keys)(algorithm.seed_keys(seeds))
 
     def one(k):
-        return pipeline.phase2(k.pretrain, pipeline.phase1(k.collect, cfg), cfg)[0]
+        return runner.phase2(k.pretrain, runner.phase1(k.collect, cfg), cfg)[0]
 
     wm = jax.block_until_ready(jax.jit(jax.vmap(one))(ks))
     store[key] = jax.tree.map(np.asarray, wm)
@@ -76,9 +77,9 @@ def setting_config(name):
 
 def run_setting(name, seeds, wm):
     cfg = setting_config(name)
-    ks = jax.vmap(pipeline.phase_keys)(pipeline.seed_keys(seeds))
+    ks = jax.vmap(algorithm.phase_keys)(algorithm.seed_keys(seeds))
     t0 = time.perf_counter()
-    state = jax.jit(jax.vmap(lambda k, w: pipeline.phase3_init(k, w, cfg)))(ks.ppo, wm)
+    state = jax.jit(jax.vmap(lambda k, w: runner.phase3_init(k, w, cfg)))(ks.ppo, wm)
     chunk = jax.jit(jax.vmap(lambda s: ppo.run_updates(s, cfg, cfg.updates_per_chunk)))
     done, hist = 0, []
     while done < cfg.num_updates:
@@ -91,8 +92,8 @@ def run_setting(name, seeds, wm):
             f"  {name} update {done}/{cfg.num_updates}: train success {sr:.3f}, entropy {ent:.3f}", flush=True
         )
     t_ppo = time.perf_counter() - t0
-    greedy = jax.jit(jax.vmap(lambda k, s: pipeline.phase4(k, s, cfg)))(ks.eval, state)
-    sampled = jax.jit(jax.vmap(lambda k, s: pipeline.phase4_sampled(k, s, cfg)))(ks.eval, state)
+    greedy = jax.jit(jax.vmap(lambda k, s: runner.phase4(k, s, cfg)))(ks.eval, state)
+    sampled = jax.jit(jax.vmap(lambda k, s: runner.phase4_sampled(k, s, cfg)))(ks.eval, state)
     greedy, sampled = jax.device_get((greedy, sampled))
     wall = time.perf_counter() - t0
     steps = cfg.num_updates * cfg.num_envs * cfg.rollout_steps
@@ -140,7 +141,7 @@ def main():
     wm, t_pre = pretrained(a.seeds, base, Path(a.cache))
     print(f"pre-training: {t_pre:.0f} s (0 = cached)", flush=True)
     for name in a.settings:
-        if pipeline.pretrain_signature(setting_config(name)) != pipeline.pretrain_signature(base):
+        if algorithm.pretrain_signature(setting_config(name)) != algorithm.pretrain_signature(base):
             ap.error(f"setting {name!r} changes pre-training; only phase-3 fields may differ")
         res = run_setting(name, a.seeds, wm)
         print(

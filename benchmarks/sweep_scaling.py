@@ -68,10 +68,10 @@ def main() -> dict:
         jax.config.update("jax_compilation_cache_dir", None)
         jax.config.update("jax_enable_compilation_cache", False)
 
-    from shwm_jax import sweep
-    from shwm_jax.config import get_preset
-    from shwm_jax.pipeline import SeedRunner
-    from shwm_jax.sharding import SeedMesh
+    from shwm_jax.core.config import get_preset
+    from shwm_jax.run import sweep
+    from shwm_jax.run.runner import SeedRunner
+    from shwm_jax.run.sharding import SeedMesh
 
     over = {} if args.eval_episodes is None else {"eval_episodes": args.eval_episodes}
     over.update(sweep.parse_set(args.set))

@@ -32,8 +32,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import envs  # noqa: E402
-from shwm_jax import ppo, world_model  # noqa: E402
-from shwm_jax.config import get_preset  # noqa: E402
+from shwm_jax.core import ppo, world_model  # noqa: E402
+from shwm_jax.core.config import get_preset  # noqa: E402
 
 
 def median_time(fn, *args, repeats):

@@ -35,7 +35,7 @@ import time
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 
-from shwm_jax import sharding  # noqa: E402 (imports jax but starts no backend)
+from shwm_jax.run import sharding  # noqa: E402 (imports jax but starts no backend)
 
 
 def _cpu_devices_from_argv(argv) -> None:
@@ -56,8 +56,9 @@ from jax.sharding import NamedSharding  # noqa: E402
 from jax.sharding import PartitionSpec as P  # noqa: E402
 
 import envs  # noqa: E402
-from shwm_jax import data, get_preset, networks  # noqa: E402
-from shwm_jax import world_model as wm  # noqa: E402
+from shwm_jax import get_preset  # noqa: E402
+from shwm_jax.core import data, networks  # noqa: E402
+from shwm_jax.core import world_model as wm  # noqa: E402
 
 
 def _mm(m: int, k: int, n: int, dx: bool = True) -> tuple[int, int]:

@@ -1,4 +1,4 @@
-"""Tests for shwm_jax.checkpoint: bitwise round trips, retention, refusals that leave the directory
+"""Tests for shwm_jax.run.checkpoint: bitwise round trips, retention, refusals that leave the directory
 untouched, corrupt/truncated files, unfinished (tmp) saves and a SIGKILL in the middle of a save."""
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import optax
 import pytest
 from flax import struct
 
-from shwm_jax.checkpoint import Checkpointer, CheckpointError, code_version, fingerprint
+from shwm_jax.run.checkpoint import Checkpointer, CheckpointError, code_version, fingerprint
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 FP = fingerprint({"lr": 3e-4, "layers": [64, 64], "variant": "full"}, "test-version")
@@ -402,7 +402,7 @@ _CHILD = textwrap.dedent(
     import sys, time
     import jax, jax.numpy as jnp, numpy as np
     from orbax.checkpoint.path import atomicity
-    from shwm_jax.checkpoint import Checkpointer
+    from shwm_jax.run.checkpoint import Checkpointer
 
     def make(step):
         return {"w": jnp.arange(64 * 1024, dtype=jnp.float32) * step, "key": jax.random.PRNGKey(step),

@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from shwm_jax import data, get_preset
+from shwm_jax import get_preset
+from shwm_jax.core import data
 
 CFG = get_preset("smoke", collect_episodes=40)
 

@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 
 import envs
-from shwm_jax import agent, evaluate, pipeline, world_model
-from shwm_jax.config import get_preset
-from shwm_jax.evaluate import EpisodeMetrics, evaluate_reference, run_episodes_jit, summarize
+from shwm_jax.core import agent, evaluate, world_model
+from shwm_jax.core.config import get_preset
+from shwm_jax.core.evaluate import EpisodeMetrics, evaluate_reference, run_episodes_jit, summarize
+from shwm_jax.run import runner
 
 KEYS = (
     "avg_reward",
@@ -180,7 +181,7 @@ def _eval_fn(cfg, sampled, num_episodes):
 
 def _old_greedy_act_fn(agent_params, wm_params, config):
     """``evaluate.agent_act_fn`` as it was before ``sampled`` existed (the reference of 'unchanged')."""
-    from shwm_jax import ppo
+    from shwm_jax.core import ppo
 
     def act(carry, key, obs, env_state, first):
         map_state, prev_z, prev_action = carry
@@ -203,7 +204,7 @@ def _old_greedy_act_fn(agent_params, wm_params, config):
 
 @pytest.mark.parametrize("latent", ["mean", "sample"])
 def test_greedy_evaluation_is_unchanged_by_the_sampled_argument(latent):
-    """Greedy numbers, computed beside the sampled ones in one program (as ``pipeline._eval_row``
+    """Greedy numbers, computed beside the sampled ones in one program (as ``runner._eval_row``
     does), are bit for bit those of the old greedy-only step compiled alone."""
     cfg = AGENT_CFG.replace(policy_latent=latent)
     ap, wm = _agent(cfg)
@@ -306,6 +307,6 @@ def test_pipeline_evaluates_greedy_with_the_phase_key_and_sampled_with_a_folded_
     state = types.SimpleNamespace(agent_params=ap, wm_params=wm)
     key = jax.random.PRNGKey(9)
     cfg = AGENT_CFG.replace(eval_episodes=16)
-    greedy, sampled = jax.device_get(jax.jit(lambda k: pipeline._eval_row(k, state, cfg))(key))
-    assert greedy == jax.device_get(jax.jit(lambda k: pipeline.phase4(k, state, cfg))(key))
+    greedy, sampled = jax.device_get(jax.jit(lambda k: runner._eval_row(k, state, cfg))(key))
+    assert greedy == jax.device_get(jax.jit(lambda k: runner.phase4(k, state, cfg))(key))
     assert sampled == jax.device_get(_eval_fn(cfg, True, 16)(jax.random.fold_in(key, 1), ap, wm))

@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shwm_jax import experiments, report, results
+from shwm_jax.analysis import report
+from shwm_jax.run import experiments, results
 
 ROOT = Path(__file__).resolve().parents[1]
 ARGS = (
@@ -42,7 +43,7 @@ FIGURES = [name for name, _, _ in report.FIGURES]
 def _run_experiments(*argv, timeout=1200):
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     return subprocess.run(
-        [sys.executable, "-m", "shwm_jax.experiments", *argv],
+        [sys.executable, "-m", "shwm_jax.run.experiments", *argv],
         cwd=ROOT,
         env=env,
         capture_output=True,
@@ -136,18 +137,19 @@ def test_pretrain_signature_shares_exactly_what_phases_1_2_compute(variant):
     """Variants with the shwm-nm signature pre-train bit-identically; the others have their own."""
     import jax
 
-    from shwm_jax import pipeline
-    from shwm_jax.config import get_preset
+    from shwm_jax.core import algorithm
+    from shwm_jax.core.config import get_preset
+    from shwm_jax.run import runner
 
     base = get_preset("smoke", collect_episodes=8, wm_epochs=1)
     cfg = base.for_variant(variant)
-    assert pipeline.pretrain_signature(cfg) == pipeline.pretrain_signature(base)
+    assert algorithm.pretrain_signature(cfg) == algorithm.pretrain_signature(base)
     for other in ("no-ensemble", "deterministic-latent"):
-        assert pipeline.pretrain_signature(base.for_variant(other)) != pipeline.pretrain_signature(base)
+        assert algorithm.pretrain_signature(base.for_variant(other)) != algorithm.pretrain_signature(base)
 
     def phases12(c):
-        ks = pipeline.phase_keys(jax.random.PRNGKey(3))
-        return pipeline.phase2(ks.pretrain, pipeline.phase1(ks.collect, c), c)
+        ks = algorithm.phase_keys(jax.random.PRNGKey(3))
+        return runner.phase2(ks.pretrain, runner.phase1(ks.collect, c), c)
 
     got, want = jax.jit(phases12, static_argnums=())(cfg), jax.jit(phases12)(base)
     leaves = jax.tree.leaves(jax.tree.map(lambda x, y: bool(np.array_equal(x, y)), got, want))

@@ -14,8 +14,8 @@ import pytest
 
 import envs
 from envs.grid_nav import EnvParams
-from shwm_jax import evaluate, pipeline
-from shwm_jax.config import get_preset
+from shwm_jax.core import algorithm, evaluate
+from shwm_jax.core.config import get_preset
 
 TINY = "GridNav-Tiny-5x5"
 
@@ -34,7 +34,7 @@ def test_ppo_with_the_map_beats_a_random_policy_on_a_tiny_env(tiny_env):
         rollout_steps=6, num_updates=30, num_minibatches=2, policy_lr=3e-3, eval_episodes=200,
     ).validate()  # fmt: skip
     assert cfg.use_map and cfg.variant == "shwm-nm"
-    out = jax.jit(pipeline.make_train(cfg))(jax.random.PRNGKey(0))
+    out = jax.jit(algorithm.make_train(cfg))(jax.random.PRNGKey(0))
     greedy = float(out.eval["success_rate"])
     sampled = float(out.eval_sampled["success_rate"])
     random = evaluate.evaluate_reference(jax.random.PRNGKey(0), tiny_env, "random", 2000)["success_rate"]

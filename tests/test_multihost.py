@@ -13,7 +13,7 @@ import subprocess
 import pytest
 from train_runs import CODE_VERSION, ROOT, SMOKE, load, train_cmd
 
-from shwm_jax import results
+from shwm_jax.run import results
 
 pytestmark = pytest.mark.skipif(
     not os.environ.get("SHWM_MULTIHOST_TEST"),

@@ -10,7 +10,8 @@ from flax import linen as nn
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from shwm_jax import get_preset, networks, uncertainty
+from shwm_jax import get_preset
+from shwm_jax.core import networks, uncertainty
 
 KEY = jax.random.PRNGKey(0)
 

@@ -1,4 +1,4 @@
-"""Tests for shwm_jax.neural_map (paper Eq. 16–23, DESIGN §3)."""
+"""Tests for shwm_jax.core.neural_map (paper Eq. 16–23, DESIGN §3)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from shwm_jax import neural_map as nm
-from shwm_jax.config import Config
+from shwm_jax.core import neural_map as nm
+from shwm_jax.core.config import Config
 
 
 def _random_state(rng: np.random.Generator, h=5, f=4) -> nm.MapState:

@@ -1,4 +1,4 @@
-"""Tests for shwm_jax.plots: every figure writes a PNG of the documented pixel size; bad shapes raise."""
+"""Tests for shwm_jax.analysis.plots: each figure is a PNG of the documented size; bad shapes raise."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from shwm_jax import plots
+from shwm_jax.analysis import plots
 
 S, T, N = 3, 20, 8  # seeds, updates / epochs, grid size
 MAP = 2 * N + 1
@@ -212,7 +212,7 @@ def test_reliability_bins_and_ece_hand_computed():
 
 
 def test_ece_agrees_with_calibration_module():
-    calibration = pytest.importorskip("shwm_jax.calibration")
+    calibration = pytest.importorskip("shwm_jax.core.calibration")
     var, err = _calib()
     assert plots._reliability_bins(var, err, 10)[-1] == pytest.approx(calibration._ece(var, err, 10))
 

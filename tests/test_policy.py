@@ -22,8 +22,11 @@ from train_runs import ROOT, SMOKE, load, shared_run
 
 import envs
 from envs.gym_adapter import GridNavVectorEnv
-from shwm_jax import evaluate, evaluate_cli, load_policy, load_run, pipeline, replay, saved_agent
-from shwm_jax.config import Config
+from shwm_jax import load_policy, load_run
+from shwm_jax.analysis import replay
+from shwm_jax.core import algorithm, evaluate
+from shwm_jax.core.config import Config
+from shwm_jax.run import evaluate_cli, saved_agent
 
 ARGS = (*SMOKE, "--num-seeds", "4", "--devices", "1")
 
@@ -289,7 +292,7 @@ def test_vector_env_loop_reproduces_the_functional_success_within_binomial_toler
             state = policy.reset_done(state, done)
             first = done
         p_gym = outcome.mean()
-        ev = jit_evaluate_agent(pipeline.phase_keys(jax.random.PRNGKey(seed)).eval, a, w, saved.config, n)
+        ev = jit_evaluate_agent(algorithm.phase_keys(jax.random.PRNGKey(seed)).eval, a, w, saved.config, n)
         p_fun = float(ev["success_rate"])
         pbar = (p_gym + p_fun) / 2
         tol = 4 * np.sqrt(max(pbar * (1 - pbar), 0.01) * 2 / n)
@@ -357,7 +360,7 @@ def test_python_m_shwm_jax_evaluate_runs(run_dir, tmp_path):
         [
             sys.executable,
             "-m",
-            "shwm_jax.evaluate",
+            "shwm_jax.core.evaluate",
             str(run_dir),
             "--episodes",
             "4",

@@ -6,8 +6,8 @@ import numpy as np
 import optax
 import pytest
 
-from shwm_jax import agent, neural_map, ppo, world_model
-from shwm_jax.config import get_preset
+from shwm_jax.core import agent, neural_map, ppo, world_model
+from shwm_jax.core.config import get_preset
 
 CFG = get_preset("smoke", num_envs=2, rollout_steps=6, num_minibatches=1).validate()
 
@@ -238,7 +238,7 @@ def test_policy_latent_is_the_same_kind_in_training_and_evaluation(mode, rollout
         np.testing.assert_allclose(z0[:, :d], np.asarray(mean)[:, :d], rtol=1e-5, atol=1e-6)
         assert np.abs(z0[:, d:] - np.asarray(mean)[:, d:]).min() > 0  # s is a sample, not mu
     # greedy evaluation's step: the same observation under two keys gives the same z only for "mean"
-    from shwm_jax import evaluate
+    from shwm_jax.core import evaluate
 
     act = evaluate.agent_act_fn(state.agent_params, state.wm_params, cfg)
     carry = evaluate.agent_carry_init(cfg)

@@ -1,4 +1,4 @@
-"""Tests for shwm_jax.report on a synthetic experiment directory (fake metrics per variant, no training)."""
+"""Tests for shwm_jax.analysis.report on a synthetic experiment directory (fake metrics, no training)."""
 
 from __future__ import annotations
 
@@ -13,8 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shwm_jax import report, results, stats
-from shwm_jax.config import VARIANTS
+from shwm_jax.analysis import report, stats
+from shwm_jax.core.config import VARIANTS
+from shwm_jax.run import results
 
 SEEDS = [0, 1, 2, 3]
 # success rate per seed of every row (the numbers the tables must reproduce)
@@ -168,7 +169,7 @@ def test_table3_rows_cells_and_paper_values(run_dir):
         "oracle",
     ]
     by = {r["row"]: r for r in rows}
-    # measured statistics = shwm_jax.stats of the per-seed values
+    # measured statistics = shwm_jax.analysis.stats of the per-seed values
     s = stats.summarize(SUCCESS["no-map"])
     assert float(by["no-map"]["success_rate_mean"]) == pytest.approx(s["mean"])
     assert float(by["no-map"]["success_rate_std"]) == pytest.approx(s["std"])

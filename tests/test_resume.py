@@ -119,7 +119,7 @@ def test_checkpoint_of_another_config_is_refused(copy_of_reference, monkeypatch,
 
 
 def test_checkpoint_of_another_code_version_is_refused(copy_of_reference, monkeypatch, capsys):
-    from shwm_jax import checkpoint
+    from shwm_jax.run import checkpoint
 
     train = import_train()
 

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from train_runs import SMOKE, import_train, kill, load, shared_run, start_paused
 
-from shwm_jax import results
+from shwm_jax.run import results
 
 NAV_KEYS = ("avg_reward", "success_rate", "trajectory_length", "optimal_length", "path_efficiency")
 
@@ -85,7 +85,7 @@ def test_three_seeds_on_two_devices_are_padded_and_the_padding_dropped(
 
 
 def test_padding_layout_helpers():
-    from shwm_jax import sharding
+    from shwm_jax.run import sharding
 
     mesh = sharding.SeedMesh(1)
     assert mesh.padded(3) == 3 and mesh.local_row_ids(3) == [0, 1, 2]
@@ -103,7 +103,7 @@ def test_default_cpu_devices_is_one_per_core_at_most_rows(rows):
     import subprocess
     import sys
 
-    from shwm_jax import sharding
+    from shwm_jax.run import sharding
 
     code = (
         "import sys; from shwm_jax import sharding; n = sharding.auto_cpu_devices(int(sys.argv[1])); "
@@ -121,7 +121,7 @@ def test_default_cpu_devices_is_one_per_core_at_most_rows(rows):
 
 
 def test_cap_devices_at_the_rows(capsys):
-    from shwm_jax import sharding
+    from shwm_jax.run import sharding
 
     assert sharding.cap_devices(None, 2) is None and sharding.cap_devices(2, 2) == 2
     assert sharding.cap_devices(1, 5) == 1 and capsys.readouterr().err == ""

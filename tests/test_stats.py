@@ -1,4 +1,4 @@
-"""Tests for shwm_jax.stats against hand-computed values."""
+"""Tests for shwm_jax.analysis.stats against hand-computed values."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from shwm_jax import stats
+from shwm_jax.analysis import stats
 
 
 def test_summarize_mean_std_known_sample():
@@ -130,7 +130,7 @@ def test_markdown_table_and_csv(tmp_path):
 
 
 def test_holm_adjusts_by_hand():
-    from shwm_jax import stats as st
+    from shwm_jax.analysis import stats as st
 
     # m = 4, sorted 0.01 0.02 0.03 0.04: times 4 3 2 1 = 0.04 0.06 0.06 0.04, then the running max
     got = st.holm([0.03, 0.01, 0.04, 0.02])

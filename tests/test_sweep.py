@@ -4,8 +4,8 @@ one metrics.json per point, and sweep/override parsing rejects bad keys and valu
 import pytest
 from train_runs import SMOKE, load, shared_run
 
-from shwm_jax import results, sweep
-from shwm_jax.config import get_preset
+from shwm_jax.core.config import get_preset
+from shwm_jax.run import results, sweep
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +57,7 @@ def test_every_sweep_point_saves_its_agent(sweep_run):
     import numpy as np
 
     from shwm_jax import load_run
-    from shwm_jax.saved_agent import AgentLoadError
+    from shwm_jax.run.saved_agent import AgentLoadError
 
     points = load(sweep_run / "sweep.json")["points"]
     runs = [load_run(sweep_run / p["dir"]) for p in points]

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from shwm_jax import results
+from shwm_jax.run import results
 
 ROOT = Path(__file__).resolve().parents[1]
 

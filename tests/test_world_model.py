@@ -9,8 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from shwm_jax import Config, data, get_preset, uncertainty
-from shwm_jax import world_model as wm
+from shwm_jax import Config, get_preset
+from shwm_jax.core import data, uncertainty
+from shwm_jax.core import world_model as wm
 
 CFG = get_preset("smoke")  # 20 episodes (14 train), 2 epochs at batch 32
 KEY = jax.random.PRNGKey(0)
@@ -245,10 +246,10 @@ def test_free_bits_in_the_loss(params0, batch):
     np.testing.assert_allclose(aux1["kl_loss"], CFG.sto_dim * lam, rtol=1e-6)
     assert all(float(jnp.max(jnp.abs(x))) == 0.0 for x in jax.tree.leaves(g1))
     # phases 1-2 read it, so pre-trainings are shared only between equal values
-    from shwm_jax import pipeline
+    from shwm_jax.core import algorithm
 
-    assert "kl_free_bits" in pipeline.PRETRAIN_FIELDS
-    assert pipeline.pretrain_signature(CFG) != pipeline.pretrain_signature(CFG.replace(kl_free_bits=0.0))
+    assert "kl_free_bits" in algorithm.PRETRAIN_FIELDS
+    assert algorithm.pretrain_signature(CFG) != algorithm.pretrain_signature(CFG.replace(kl_free_bits=0.0))
 
 
 # ----------------------------------------------------------------- joint training (phase 3)
@@ -503,7 +504,7 @@ def test_validate_rejects_no_ensemble_with_five_members():
 
 @pytest.mark.parametrize("preset", ["paper", "full", "rooms", "smoke"])
 def test_presets_and_variants_validate(preset):
-    from shwm_jax.config import VARIANTS
+    from shwm_jax.core.config import VARIANTS
 
     for v in VARIANTS:
         assert isinstance(get_preset(preset).for_variant(v).validate(), Config)

@@ -23,7 +23,7 @@ Every frame is ``REPLAY_FIGSIZE`` at ``plots.DPI`` (960 x 540 px) and the animat
 
 After an episode's last step a final frame (the final cell, "reached the goal" or "timed out")
 is shown for ``HOLD_FRAMES`` frames.  Layout is fixed (no layout engine), so nothing moves between
-frames; figures are drawn on an Agg canvas (no pyplot), as in ``shwm_jax.plots``.
+frames; figures are drawn on an Agg canvas (no pyplot), as in ``shwm_jax.analysis.plots``.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from matplotlib import animation
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from shwm_jax import plots
+from shwm_jax.analysis import plots
 
 __all__ = [
     "HOLD_FRAMES",
@@ -74,7 +74,7 @@ def record_replay(
     key, agent_params, wm_params, config, num_episodes: int = 1, sampled: bool = False
 ) -> list[dict]:
     """Play ``num_episodes`` episodes of one seed's agent on ``config.env_id``; each cut to its length."""
-    from shwm_jax import trajectory
+    from shwm_jax.analysis import trajectory
 
     rec = trajectory.record_episodes(key, agent_params, wm_params, config, num_episodes, sampled=sampled)
     return [trajectory.select_episode(rec, i) for i in range(num_episodes)]

@@ -8,7 +8,7 @@
 Evaluation: every selected seed's saved agent (``shwm_jax.load_run``) plays ``--episodes``
 episodes (default: the run's ``eval_episodes``) on ``--env`` (default: the training env), greedy
 (argmax of pi) or, with ``--sampled``, with actions drawn from pi; no epsilon in either.  The
-episodes use the training run's evaluation keys (``pipeline.phase_keys(PRNGKey(seed)).eval``,
+episodes use the training run's evaluation keys (``algorithm.phase_keys(PRNGKey(seed)).eval``,
 ``fold_in(., 1)`` for ``--sampled``), so with the defaults the numbers are those of the run's
 ``metrics.json`` (``eval``, or ``eval_sampled`` with ``--sampled``).  Prints the table (mean ± std
 [95% bootstrap CI] across seeds) with the ``random`` and ``oracle`` reference policies beside it,
@@ -17,7 +17,7 @@ evaluated on the same env, episodes and seeds, and writes JSON to ``--out`` (def
 observations have the trained shape (GridNav-Paper-8x8 and GridNav-PO-8x8 are both 8x8x3).
 
 Replay (``--replay OUT.gif``, or ``.mp4`` where ffmpeg exists): ``--episodes`` (default 1) episodes
-of the first selected seed's agent, recorded step by step and drawn by ``shwm_jax.replay``.
+of the first selected seed's agent, recorded step by step and drawn by ``shwm_jax.analysis.replay``.
 
 Exit status: 0 done; 2 a bad argument or an agent that cannot be loaded (one line on stderr,
 nothing written).
@@ -80,15 +80,15 @@ def check_env(env: str, trained_env: str) -> None:
 
 
 def eval_keys(seeds: Sequence[int], sampled: bool):
-    """The training run's evaluation keys of ``seeds`` (``pipeline.phase4`` / ``phase4_sampled``)."""
+    """The training run's evaluation keys of ``seeds`` (``runner.phase4`` / ``phase4_sampled``)."""
     import jax
     import jax.numpy as jnp
 
-    from shwm_jax import pipeline
+    from shwm_jax.core import algorithm
 
-    keys = [pipeline.phase_keys(jax.random.PRNGKey(int(s))).eval for s in seeds]
+    keys = [algorithm.phase_keys(jax.random.PRNGKey(int(s))).eval for s in seeds]
     if sampled:
-        keys = [jax.random.fold_in(k, pipeline.SAMPLED_EVAL_FOLD) for k in keys]
+        keys = [jax.random.fold_in(k, algorithm.SAMPLED_EVAL_FOLD) for k in keys]
     return jnp.stack(keys)
 
 
@@ -97,12 +97,12 @@ def evaluate_seeds(run, config, seeds: Sequence[int], episodes: int, sampled: bo
     import jax
     import numpy as np
 
-    from shwm_jax import evaluate
+    from shwm_jax.core import evaluate
 
     idx = np.asarray([run.index(s) for s in seeds])
     agent_p = jax.tree.map(lambda x: x[idx], run.agent_params)
     wm_p = jax.tree.map(lambda x: x[idx], run.wm_params)
-    # one copy of the config's numeric leaves per seed (float32), as pipeline.SeedRunner passes them
+    # one copy of the config's numeric leaves per seed (float32), as runner.SeedRunner passes them
     cfg_rows = jax.tree.map(lambda x: np.full((len(seeds),), x, np.float32), config)
 
     def one(key, a, w, c):
@@ -117,7 +117,8 @@ def references(env: str, seeds: Sequence[int], episodes: int) -> dict:
     """random and oracle on the same env, seeds and episode count (as train.py reports them)."""
     import jax
 
-    from shwm_jax import evaluate, results
+    from shwm_jax.core import evaluate
+    from shwm_jax.run import results
 
     out = {}
     for name in ("random", "oracle"):
@@ -132,10 +133,11 @@ def references(env: str, seeds: Sequence[int], episodes: int) -> dict:
 def run_replay(args, run, config, seed: int, episodes: int) -> str:
     import jax
 
-    from shwm_jax import pipeline, replay
+    from shwm_jax.analysis import replay
+    from shwm_jax.core import algorithm
 
     agent_p, wm_p = run.params(seed)
-    key = pipeline.phase_keys(jax.random.PRNGKey(int(seed))).eval
+    key = algorithm.phase_keys(jax.random.PRNGKey(int(seed))).eval
     eps = replay.record_replay(key, agent_p, wm_p, config, episodes, sampled=args.sampled)
     try:
         path = replay.write_replay(eps, args.replay)
@@ -164,7 +166,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.replay is not None and args.out is not None:
         fail("--out and --replay exclude each other; allowed: one of them")
 
-    from shwm_jax import checkpoint, results, saved_agent
+    from shwm_jax.run import checkpoint, results, saved_agent
 
     checkpoint.quiet_orbax_logging()
     try:
@@ -211,7 +213,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "policy": mode,
         "episodes": episodes,
         "seeds": seeds,
-        "keys": "training evaluation keys: pipeline.phase_keys(PRNGKey(seed)).eval"
+        "keys": "training evaluation keys: algorithm.phase_keys(PRNGKey(seed)).eval"
         + (", fold_in(., 1)" if args.sampled else ""),
         "per_seed": per_seed,
         "summary": summary,

@@ -44,7 +44,7 @@ KL term is sum_j max(lambda, KL_j), KL_j the batch mean of dim j's KL, so a dim 
 lambda gets no KL gradient (``kl_free_bits_term``; the reported ``kl`` stays Eq. 30's value).
 With the plain KL (lambda = 0) the stochastic half sat at the prior: d carries what the decoder
 needs, and test U_enc = mean(sigma^2) was 1.000 from the first epoch on.  Measured on
-GridNav-Paper-8x8, 2 seeds (0, 1), test split (``pipeline.phase1``/``phase2`` under
+GridNav-Paper-8x8, 2 seeds (0, 1), test split (``runner.phase1``/``phase2`` under
 ``jit(vmap)``):
 
   preset (epochs x batch)  lambda  U_enc          recon MSE        latent MSE     U_dyn
@@ -81,7 +81,7 @@ past the count leave parameters and optimizer state unchanged.  Only the last ba
 largest count and JAX's batching rule freezes a seed's carry once its own count is reached, so
 results equal the per-seed runs.  Epochs are a ``lax.scan`` (``pretrain_epochs``: any consecutive
 range of them, from the parameters and Adam state the previous epoch left, which is how
-``pipeline.SeedRunner`` runs and checkpoints phase 2 in chunks with the same results).
+``runner.SeedRunner`` runs and checkpoints phase 2 in chunks with the same results).
 
 Initialisation: He-normal convolutions (``networks``), and the decoder's output bias set to the
 logit of the training data's mean pixel per channel (``init_output_bias``, data-dependent):
@@ -109,7 +109,7 @@ import optax
 from flax import struct
 
 import envs
-from shwm_jax import data, networks, uncertainty
+from shwm_jax.core import data, networks, uncertainty
 
 WMParams = dict  # {"encoder": ..., "decoder": ..., "ensemble": ..., "reward": ...}
 HISTORY_KEYS = (
@@ -564,7 +564,7 @@ def pretrain_epochs(
 
     ``num`` is static, ``start`` may be traced.  Epoch e's key is entry e of the same split of
     ``key`` that ``pretrain`` scans over, so running the epochs in consecutive pieces (the
-    checkpointed chunks of ``pipeline.SeedRunner``) computes what one ``pretrain`` call does.
+    checkpointed chunks of ``runner.SeedRunner``) computes what one ``pretrain`` call does.
     Returns the parameters, the optimizer state and the history rows [num] of those epochs.
     """
     bsz, nb, m = config.wm_batch_size, block_size(config), config.ensemble_size

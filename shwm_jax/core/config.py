@@ -41,7 +41,7 @@ MAP_READ = ("pooled", "literal")
 POLICY_LATENT = ("mean", "sample")
 LR_SCHEDULES = ("constant", "linear", "cosine")
 PRESETS = ("paper", "full", "rooms", "smoke")
-# Static fields only the host-side driver reads (``pipeline.SeedRunner``'s checkpoint cadence): the
+# Static fields only the host-side driver reads (``runner.SeedRunner``'s checkpoint cadence): the
 # programs see them at their defaults (``Config.without_host_only``) and the resume fingerprint
 # (``train.run_fingerprint``) leaves them out.
 HOST_ONLY_FIELDS = ("pretrain_checkpoint_every",)

@@ -105,7 +105,7 @@ def calibration_inputs(params, dataset, config) -> dict[str, jax.Array]:
 
     Uses the latent mean z = [d; mu] as input and target, like ``world_model_metrics``.
     """
-    from shwm_jax import data, world_model
+    from shwm_jax.core import data, world_model
 
     out = {}
     for split, prefix in (("test", "calib_"), ("val", "calib_val_")):

@@ -46,8 +46,8 @@ import jax.numpy as jnp
 from flax import struct
 
 import envs
-from shwm_jax import neural_map
-from shwm_jax.config import Config
+from shwm_jax.core import neural_map
+from shwm_jax.core.config import Config
 
 __all__ = ["Policy", "PolicyState", "agent_cell", "from_params", "load_policy"]
 
@@ -90,7 +90,7 @@ def _fake_env_state(pos, start, n: int) -> envs.EnvState:
 
 
 def _fresh(config: Config) -> PolicyState:
-    from shwm_jax import evaluate
+    from shwm_jax.core import evaluate
 
     map_state, prev_z, prev_action = evaluate.agent_carry_init(config)
     zero = jnp.float32(0.0)
@@ -108,7 +108,7 @@ def _fresh(config: Config) -> PolicyState:
 
 
 def _act_one(policy: Policy, key, obs, state: PolicyState):
-    from shwm_jax import evaluate
+    from shwm_jax.core import evaluate
 
     obs = jnp.asarray(obs, jnp.float32)
     pos = agent_cell(obs)
@@ -197,7 +197,7 @@ def from_params(agent_params, wm_params, config: Config, *, sampled: bool = Fals
 def load_policy(run_dir, seed: int = 0, sampled: bool = False) -> Policy:
     """The saved agent of ``seed`` in a run directory (``saved_agent.load_run``), greedy by default,
     actions drawn from pi with ``sampled=True``.  Raises ``saved_agent.AgentLoadError`` (one line)."""
-    from shwm_jax import saved_agent
+    from shwm_jax.run import saved_agent
 
     run = saved_agent.load_run(run_dir)
     agent_params, wm_params = run.params(seed)

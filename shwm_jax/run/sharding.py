@@ -258,7 +258,7 @@ def barrier(name: str) -> None:
 
 
 def checkpointer(directory, *, fingerprint: str, max_to_keep: int = 2):
-    """A ``shwm_jax.checkpoint.Checkpointer`` usable from every process of a multi-host run.
+    """A ``shwm_jax.run.checkpoint.Checkpointer`` usable from every process of a multi-host run.
 
     With one process it is the plain ``Checkpointer``.  With several, ``SeedRunner.run`` gathers all
     rows onto every process and only process 0 calls ``save`` (orbax writes host numpy arrays from
@@ -271,7 +271,7 @@ def checkpointer(directory, *, fingerprint: str, max_to_keep: int = 2):
     """
     import jax
 
-    from shwm_jax import checkpoint as ck
+    from shwm_jax.run import checkpoint as ck
 
     return ck.Checkpointer(
         directory, fingerprint=fingerprint, max_to_keep=max_to_keep, process_local=jax.process_count() > 1

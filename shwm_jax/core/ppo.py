@@ -26,8 +26,8 @@ import optax
 from flax import struct
 
 import envs
-from shwm_jax import agent, neural_map, uncertainty, world_model
-from shwm_jax.config import Config
+from shwm_jax.core import agent, neural_map, uncertainty, world_model
+from shwm_jax.core.config import Config
 
 
 @struct.dataclass

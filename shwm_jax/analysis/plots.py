@@ -802,7 +802,7 @@ def fig8_reliability(pred_var, sq_err, out_path, num_bins: int = 10) -> str:
     """Calibration reliability diagram of a regression uncertainty.
 
     * ``pred_var``: ``[n]`` float >= 0, the predicted variance of each prediction (e.g. the
-      ensemble's per-dimension variance, ``shwm_jax.calibration``).
+      ensemble's per-dimension variance, ``shwm_jax.core.calibration``).
     * ``sq_err``: ``[n]`` float >= 0, the observed squared error of the same predictions.
     * ``num_bins``: number of **equal-count** bins after sorting by ``pred_var`` (stable
       sort, ``np.array_split``: as ``calibration._ece``); fewer if n < num_bins.

@@ -2,7 +2,7 @@
 
     python -m shwm_jax.report results/paper          # (re)write table{3,4,5}.md/.csv and report.md
 
-Input: an experiment directory written by ``shwm_jax.experiments``::
+Input: an experiment directory written by ``shwm_jax.run.experiments``::
 
     experiment.json                 command, config, versions, seeds, timing per variant, ...
     runs/<variant>/metrics.json     DESIGN §5 schema (one per trained variant)
@@ -21,7 +21,7 @@ so do the reference policies, which have one action rule each (their numbers are
 greedy columns).
 
 Statistics (all across seeds; one value per seed = the mean over that seed's evaluation
-episodes; ``shwm_jax.stats``):
+episodes; ``shwm_jax.analysis.stats``):
 
 * mean ± sample std (ddof = 1), the 95 % percentile-bootstrap CI of the mean
   (``scipy.stats.bootstrap``, 10,000 resamples, seeded) and the IQM
@@ -40,14 +40,14 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from shwm_jax import stats
-from shwm_jax.results import atomic_write_text
+from shwm_jax.analysis import stats
 
 __all__ = [
     "TABLE3_ROWS",
@@ -567,6 +567,14 @@ def _table_section(n: int, run: dict) -> str:
     return f"## {TABLE_TITLES[n]}\n\n{_context(run)}\n\n{md}{extra}"
 
 
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and ``os.replace`` (never half a file)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
 def _atomic_write(path: Path, text: str) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -957,10 +965,10 @@ def write_report(run_dir) -> Path:
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m shwm_jax.report", description=__doc__.split("\n\n")[0])
-    p.add_argument("run_dir", help="an experiment directory written by shwm_jax.experiments")
+    p.add_argument("run_dir", help="an experiment directory written by shwm_jax.run.experiments")
     a = p.parse_args(argv)
     if not (Path(a.run_dir) / "runs").is_dir():
-        p.error(f"{a.run_dir}: no runs/ directory; allowed: a directory written by shwm_jax.experiments")
+        p.error(f"{a.run_dir}: no runs/ directory; allowed: a directory written by shwm_jax.run.experiments")
     print(write_report(a.run_dir))
     return 0
 

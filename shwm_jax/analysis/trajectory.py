@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from shwm_jax import evaluate, world_model
+from shwm_jax.core import evaluate, world_model
 
 __all__ = ["record_episodes", "select_episode", "pick_episode", "reconstruct", "record_greedy_episode"]
 

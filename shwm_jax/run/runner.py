@@ -24,13 +24,13 @@ numeric leaves share one compilation and can be vmapped together (sweeps).
   the row axis), so a sweep over numbers (``policy_lr``, ``eta``, ...) is one compiled program
   per phase, vmapped over rows; a plain seed run is a one-point sweep.  Configs whose static
   fields differ (ensemble size, map size, variant, ...) cannot share rows: build one runner per
-  static group (``shwm_jax.sweep.groups``).
-* **Devices.**  Rows are sharded over a 1-D ``"seed"`` mesh (``shwm_jax.sharding.SeedMesh``):
+  static group (``shwm_jax.run.sweep.groups``).
+* **Devices.**  Rows are sharded over a 1-D ``"seed"`` mesh (``shwm_jax.run.sharding.SeedMesh``):
   every phase is ``jit(shard_map(vmap(fn)))``; the row count is padded to a multiple of the
   device count by repeating the last row, and the padding is dropped from every result.  One
   device is a one-device mesh (same code path).  Multi-host: each process reports (``host``)
   the rows on its own devices; loss checks and checkpoints see all rows (``gather``).
-* **Checkpoints.**  With a ``shwm_jax.checkpoint.Checkpointer``, ``run`` saves the carry after
+* **Checkpoints.**  With a ``shwm_jax.run.checkpoint.Checkpointer``, ``run`` saves the carry after
   phase 1 (step 0: the dataset), after every phase-2 chunk of ``config.pretrain_checkpoint_every``
   epochs but the last (phase ``pretrain_epochs``: world-model parameters, Adam state and the
   pre-training history so far, ``epochs_done`` in ``meta``; the epochs' PRNG keys are a function
@@ -74,104 +74,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from shwm_jax import calibration, data, evaluate, ppo, world_model
-from shwm_jax.config import Config
-from shwm_jax.sharding import SeedMesh, all_finite, pad_rows
-
-
-class TrainOutput(NamedTuple):
-    wm_params: Any
-    agent_params: Any
-    wm_history: dict  # per pre-training epoch
-    ppo_history: dict  # per PPO update
-    wm_metrics: dict  # test split (Eq. 33-35) + calibration inputs
-    eval: dict  # greedy evaluation (DESIGN §5): argmax of pi, no epsilon
-    eval_sampled: dict  # the same metrics with actions drawn from pi (no epsilon)
-
-
-class PhaseKeys(NamedTuple):
-    collect: jax.Array
-    pretrain: jax.Array
-    ppo: jax.Array
-    eval: jax.Array
-
-
-def phase_keys(key: jax.Array) -> PhaseKeys:
-    return PhaseKeys(*jax.random.split(key, 4))
-
-
-def phase1(key, config: Config):
-    return data.collect(key, config)
-
-
-def phase2(key, dataset, config: Config):
-    params, history = world_model.pretrain(key, dataset, config)
-    return params, history, phase2_metrics(params, dataset, config)
-
-
-def phase2_metrics(params, dataset, config: Config) -> dict:
-    """The test-split metrics (Eq. 33-35) and calibration inputs of the pre-trained world model."""
-    metrics = world_model.world_model_metrics(params, dataset, config, "test")
-    metrics.update(calibration.calibration_inputs(params, dataset, config))
-    return metrics
-
-
-def phase3_init(key, wm_params, config: Config) -> ppo.PPOState:
-    return ppo.init_ppo(key, wm_params, config)
-
-
-def phase4(key, state: ppo.PPOState, config: Config) -> dict:
-    """Greedy evaluation (``TrainOutput.eval``)."""
-    return evaluate.evaluate_agent(key, state.agent_params, state.wm_params, config)
-
-
-SAMPLED_EVAL_FOLD = 1  # the sampled evaluation's key: fold_in(eval phase key, 1)
-
-
-def phase4_sampled(key, state: ppo.PPOState, config: Config) -> dict:
-    """Sampled evaluation (``TrainOutput.eval_sampled``); ``key`` is the eval phase key, as for
-    ``phase4``: its own key is derived from it, independent of the greedy evaluation's."""
-    k = jax.random.fold_in(key, SAMPLED_EVAL_FOLD)
-    return evaluate.evaluate_agent(k, state.agent_params, state.wm_params, config, sampled=True)
-
-
-# The Config fields phases 1-2 read (data, world_model, the calibration inputs), besides the
-# variant's ``stochastic_latent``.  Two configs equal on them collect and pre-train identically for
-# the same seed (``phase_keys`` does not depend on the variant), so one pre-training can serve
-# several variants (``SeedRunner.run(pretrained=...)``; tested in tests/test_experiments.py).
-PRETRAIN_FIELDS = (
-    "env_id", "collect_episodes", "train_frac", "val_frac", "wm_epochs", "wm_batch_size", "det_dim",
-    "sto_dim", "ensemble_size", "wm_lr", "kl_weight", "logvar_min", "logvar_max", "reward_encoder_grad",
-    "u_enc_scale", "u_dyn_scale", "kl_free_bits",
-)  # fmt: skip
-
-
-def pretrain_signature(config: Config) -> tuple:
-    """What phases 1-2 depend on: configs with equal signatures share their world model per seed."""
-    d = config.to_dict()
-    return tuple((f, d[f]) for f in PRETRAIN_FIELDS) + (("stochastic_latent", config.stochastic_latent),)
-
-
-def train_fn(key: jax.Array, config: Config) -> TrainOutput:
-    """The whole of Algorithm 1 for one seed; jittable and vmappable."""
-    ks = phase_keys(key)
-    dataset = phase1(ks.collect, config)
-    wm_params, wm_hist, wm_metrics = phase2(ks.pretrain, dataset, config)
-    state = phase3_init(ks.ppo, wm_params, config)
-    state, ppo_hist = ppo.run_updates(state, config, config.num_updates)
-    ev = phase4(ks.eval, state, config)
-    ev_sampled = phase4_sampled(ks.eval, state, config)
-    return TrainOutput(wm_params, state.agent_params, wm_hist, ppo_hist, wm_metrics, ev, ev_sampled)
-
-
-def make_train(config: Config) -> Callable[[jax.Array], TrainOutput]:
-    """``train(key) -> TrainOutput`` for a validated config."""
-    config.validate()
-    return lambda key: train_fn(key, config)
-
-
-def seed_keys(seeds: Sequence[int]) -> jax.Array:
-    return jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
+from shwm_jax.core import ppo, world_model
+from shwm_jax.core.algorithm import (
+    PhaseKeys,
+    TrainOutput,
+    phase1,
+    phase2_metrics,
+    phase3_init,
+    phase4,
+    phase4_sampled,
+    phase_keys,
+    ppo_env_steps,
+    seed_keys,
+)
+from shwm_jax.core.config import Config
+from shwm_jax.run.sharding import SeedMesh, all_finite, pad_rows
 
 
 # ----------------------------------------------------------------------- per-row phase functions
@@ -568,7 +485,7 @@ class SeedRunner:
 
     def restore(self, checkpointer) -> Restored:
         """Read the latest checkpoint (``CheckpointError`` if absent, mismatching or corrupt)."""
-        from shwm_jax.checkpoint import CheckpointError
+        from shwm_jax.run.checkpoint import CheckpointError
 
         step = checkpointer.latest_step()
         if step is None:
@@ -806,13 +723,6 @@ class SeedRunner:
     def env_steps(self, updates: int | None = None) -> int:
         """PPO env steps of this process's real rows (of ``updates`` updates; default all)."""
         return ppo_env_steps(self.config, len(self.local_real), updates)
-
-
-def ppo_env_steps(config: Config, rows: int = 1, updates: int | None = None) -> int:
-    """Env steps of phase 3 for ``rows`` rows: rows x updates (default ``num_updates``) x rollout_steps
-    x num_envs (the ``env_steps`` of metrics.json's timing)."""
-    n = config.num_updates if updates is None else updates
-    return int(rows * n * config.rollout_steps * config.num_envs)
 
 
 def _max_steps(cfg: Config) -> int:

@@ -2,7 +2,7 @@
 
 Every ``train.py`` run (plain, sweep, multi-process, resumed) ends by writing the final trained
 parameters of every seed (the agent's networks and the world model, ``PPOState.agent_params`` and
-``PPOState.wm_params``) with the project's orbax ``shwm_jax.checkpoint.Checkpointer`` (atomic
+``PPOState.wm_params``) with the project's orbax ``shwm_jax.run.checkpoint.Checkpointer`` (atomic
 steps, per-leaf sha256, refusal before reading arrays)::
 
     <run>/agent/0/state/...   {"agent_params": ..., "wm_params": ...}: every leaf with a leading
@@ -41,8 +41,8 @@ import jax
 import numpy as np
 
 import envs
-from shwm_jax import checkpoint
-from shwm_jax.config import Config
+from shwm_jax.core.config import Config
+from shwm_jax.run import checkpoint
 
 __all__ = ["AGENT_FORMAT", "AgentLoadError", "SavedRun", "agent_fingerprint", "load_run", "save_agent"]
 
@@ -89,7 +89,7 @@ def agent_fingerprint(config_dict: dict, seeds) -> str:
 def params_like(config: Config, num_seeds: int) -> dict:
     """``jax.ShapeDtypeStruct`` tree of ``{"agent_params", "wm_params"}`` with a leading seed axis,
     as this code's networks build them for ``config`` (nothing is computed)."""
-    from shwm_jax import agent, world_model
+    from shwm_jax.core import agent, world_model
 
     obs_shape = envs.PRESETS[config.env_id].obs_shape
 
@@ -112,7 +112,7 @@ def save_agent(
     multi-process run call this from process 0 only.  Raises ``checkpoint.CheckpointError`` if the
     save fails, ``ValueError`` if a leaf's leading axis is not ``len(seeds)``.
     """
-    from shwm_jax import sharding
+    from shwm_jax.run import sharding
 
     seeds = [int(s) for s in seeds]
     tree = {"agent_params": agent_params, "wm_params": wm_params}

@@ -34,8 +34,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from shwm_jax import neural_map, uncertainty
-from shwm_jax.config import Config
+from shwm_jax.core import neural_map, uncertainty
+from shwm_jax.core.config import Config
 
 
 class PolicyNet(nn.Module):
@@ -187,7 +187,7 @@ def perceive(wm_params, obs, prev_z, prev_action, first, key, config: Config):
 
     Depends on the world model only, which is frozen in phase 3.
     """
-    from shwm_jax import world_model  # late import: world_model imports networks
+    from shwm_jax.core import world_model  # late import: world_model imports networks
 
     latent = world_model.encode(wm_params, obs, config, key)
     u_enc = world_model.latent_u_enc(latent, config)

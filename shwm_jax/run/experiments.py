@@ -8,9 +8,9 @@
 What runs.  Every trained row of the chosen tables — Table 3: ``deterministic-latent`` (the
 paper's "deterministic world model"), ``no-ensemble`` ("neural map only"), ``no-map``
 ("ensemble world model"), ``shwm-nm``; Table 4: each ablation; Table 5: ``shwm-nm`` — is a
-variant of ``shwm_jax.config``.  The variants run **one after another** (each is a different
+variant of ``shwm_jax.core.config``.  The variants run **one after another** (each is a different
 compiled program: the variant is a static field of ``Config``), each with all its seeds
-vmapped inside one ``pipeline.SeedRunner`` (Algorithm 1: collect, pre-train, PPO, greedy
+vmapped inside one ``runner.SeedRunner`` (Algorithm 1: collect, pre-train, PPO, greedy
 evaluation and the evaluation with actions sampled from pi).  The reference policies ``random``
 and ``oracle`` (BFS shortest path; no table of the paper has it) are evaluated with the same
 seeds and episode counts (``evaluate.evaluate_reference``, as ``train.py`` does).  ``--variants``
@@ -23,15 +23,15 @@ Output directory (``--out``, default ``results/<preset>`` for the paper env and
     runs/<variant>/            metrics.json (DESIGN §5 schema), history.csv, config.json
     runs/references.json       random and oracle, per seed and summarised
     artifacts/*.npz            what the figures are drawn from (histories, episode, calibration)
-    figures/*.png              Figs. 2-8 (``shwm_jax.plots``)
-    table{3,4,5}.md/.csv       the tables with statistics and the paper's values (``shwm_jax.report``)
+    figures/*.png              Figs. 2-8 (``shwm_jax.analysis.plots``)
+    table{3,4,5}.md/.csv       the tables with statistics and the paper's values (``analysis.report``)
     report.md                  everything above assembled
 
 Figures 4-7 come from one greedy episode of seed 0's trained ``shwm-nm`` agent
-(``shwm_jax.trajectory``: the first successful one of ``--trajectory-candidates`` episodes,
+(``shwm_jax.analysis.trajectory``: the first successful one of ``--trajectory-candidates`` episodes,
 else the first; the report says which), Fig. 8 from seed 0's test-split calibration arrays.
 Per seed, ``metrics.json`` also carries the scaled calibration numbers
-(``ece_scaled``, ``nll_scaled``, ``variance_scale``; ``shwm_jax.calibration``).
+(``ece_scaled``, ``nll_scaled``, ``variance_scale``; ``shwm_jax.core.calibration``).
 
 ``--append`` extends an existing ``--out``: it trains the requested variants the directory does
 not have yet (the others are kept, not rerun), refusing with exit 2 unless env, preset, seeds,
@@ -40,7 +40,7 @@ command builds; ``experiment.json`` lists each appended command with its code ve
 tables, figures and report are rebuilt over all rows.  Rows trained by the first command and by
 an append are comparable because every variant is a pure function of (config, seed).
 
-A variant whose training hits a non-finite loss (``pipeline.NonFiniteError``) is recorded as
+A variant whose training hits a non-finite loss (``runner.NonFiniteError``) is recorded as
 failed and the sweep goes on.  ``experiment.json`` and the run's files are written after every
 variant, so ``python -m shwm_jax.report DIR`` can report a partial sweep.
 
@@ -66,8 +66,8 @@ from pathlib import Path
 
 import numpy as np
 
-from shwm_jax import report
-from shwm_jax.config import PRESETS, VARIANTS
+from shwm_jax.analysis import report
+from shwm_jax.core.config import PRESETS, VARIANTS
 
 TABLE_VARIANTS = {
     3: ("deterministic-latent", "no-ensemble", "no-map", "shwm-nm"),
@@ -198,7 +198,7 @@ def canonical_command(args: argparse.Namespace) -> str:
     parts = [
         "python",
         "-m",
-        "shwm_jax.experiments",
+        "shwm_jax.run.experiments",
         "--tables",
         *map(str, args.tables),
         "--preset",
@@ -241,8 +241,8 @@ def variants_for(tables: Sequence[int], only: Sequence[str] | None = None) -> li
 
 
 def build_configs(args: argparse.Namespace, variants: Sequence[str]) -> dict:
-    from shwm_jax import sweep
-    from shwm_jax.config import get_preset
+    from shwm_jax.core.config import get_preset
+    from shwm_jax.run import sweep
 
     try:
         overrides = sweep.parse_set(args.overrides)
@@ -297,7 +297,7 @@ def run_variant(cfg, seeds: Sequence[int], label: str, quiet: bool, pretrained: 
     ``pretrained``: another variant's world model for the same seeds (equal ``pretrain_signature``),
     which phases 1-2 would reproduce exactly; they are skipped.
     """
-    from shwm_jax.pipeline import SeedRunner
+    from shwm_jax.run.runner import SeedRunner
 
     t0 = time.perf_counter()
     runner = SeedRunner(cfg, seeds)
@@ -319,7 +319,8 @@ def run_variant(cfg, seeds: Sequence[int], label: str, quiet: bool, pretrained: 
 def per_seed_rows(tout, seeds: Sequence[int]) -> list[dict]:
     """``[{"seed", "eval", "eval_sampled"}]``: DESIGN §5's greedy eval block plus the scaled calibration
     numbers, and the sampled evaluation's block."""
-    from shwm_jax import calibration, results
+    from shwm_jax.core import calibration
+    from shwm_jax.run import results
 
     calib = calibration.calibration_metrics(tout.wm_metrics)
     rows = []
@@ -337,7 +338,8 @@ def reference_rows(env_id: str, seeds: Sequence[int], episodes: int) -> dict:
     """random and oracle per seed, with the keys ``train.py`` uses (``evaluate_reference(PRNGKey(seed))``)."""
     import jax
 
-    from shwm_jax import evaluate, results
+    from shwm_jax.core import evaluate
+    from shwm_jax.run import results
 
     out = {}
     for name in report.REFERENCES:
@@ -365,7 +367,7 @@ def save_episode_artifacts(art: Path, tout, cfg, seed: int, candidates: int, var
     """Seed 0's greedy episode (Figs. 4-7) and calibration arrays (Fig. 8); returns the episode's summary."""
     import jax
 
-    from shwm_jax import trajectory
+    from shwm_jax.analysis import trajectory
 
     agent0 = jax.tree.map(lambda x: x[0], tout.agent_params)
     wm0 = jax.tree.map(lambda x: x[0], tout.wm_params)
@@ -407,7 +409,7 @@ def save_episode_artifacts(art: Path, tout, cfg, seed: int, candidates: int, var
 # ----------------------------------------------------------------------------- figures
 def make_figures(out_dir, variants: Sequence[str], main_variant: str = "shwm-nm") -> dict[str, str]:
     """Draw Figs. 2-8 from ``artifacts/`` into ``figures/``; returns {file: error} for figures that failed."""
-    from shwm_jax import plots
+    from shwm_jax.analysis import plots
 
     out_dir = Path(out_dir)
     art, figs = out_dir / "artifacts", out_dir / "figures"
@@ -502,7 +504,7 @@ def prepare_out(args: argparse.Namespace) -> Path:
 
 
 def _jsonable_config(cfg) -> dict:
-    from shwm_jax import results
+    from shwm_jax.run import results
 
     return json.loads(json.dumps(results.to_jsonable(cfg.to_dict())))
 
@@ -553,7 +555,7 @@ def prepare_append(args: argparse.Namespace, seeds: Sequence[int], eval_episodes
 
 def run(args: argparse.Namespace) -> Path:
     """Run the sweep described by ``args`` (see ``parse_args``); returns the report's path."""
-    from shwm_jax import results
+    from shwm_jax.run import results
 
     t_start = time.perf_counter()
     variants = variants_for(args.tables, args.variants)
@@ -604,7 +606,7 @@ def run(args: argparse.Namespace) -> Path:
 
 def _run_append(args, t_start, configs, seeds, first) -> Path:
     """``--append``: train the requested variants that ``--out`` lacks, keep the rest, rebuild the report."""
-    from shwm_jax import results
+    from shwm_jax.run import results
 
     out = Path(args.out)
     experiment, present = prepare_append(args, seeds, first.eval_episodes)
@@ -647,8 +649,9 @@ def _run_append(args, t_start, configs, seeds, first) -> Path:
 
 def _train_variants(args, out, experiment, configs, seeds, refs, main_variant, save_experiment) -> None:
     """Train each variant of ``configs`` in turn and write its run directory (see ``run``)."""
-    from shwm_jax import results
-    from shwm_jax.pipeline import NonFiniteError, ppo_env_steps, pretrain_signature
+    from shwm_jax.core.algorithm import ppo_env_steps, pretrain_signature
+    from shwm_jax.run import results
+    from shwm_jax.run.runner import NonFiniteError
 
     world_models = {}  # pretrain_signature -> (variant, phase-2 results): shared by the variants
     for k, (v, cfg) in enumerate(configs.items()):
@@ -742,7 +745,7 @@ def _devices() -> int:
 
 def _code_version() -> str | None:
     try:
-        from shwm_jax import checkpoint
+        from shwm_jax.run import checkpoint
 
         return checkpoint.code_version()
     except Exception:  # noqa: BLE001 - provenance only
@@ -751,7 +754,7 @@ def _code_version() -> str | None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
-    from shwm_jax import sharding
+    from shwm_jax.run import sharding
 
     args.devices = sharding.cap_devices(args.devices, args.num_seeds)  # each variant: num_seeds rows
     try:

@@ -271,7 +271,7 @@ def agent_act_fn(agent_params, wm_params, config, sampled: bool = False):
     The carry is (map state, previous latent, previous action); aux holds the
     uncertainty components of each step and the map's mean feature norm.
     """
-    from shwm_jax import ppo
+    from shwm_jax.core import ppo
 
     def act(carry, key, obs, env_state, first):
         map_state, prev_z, prev_action = carry
@@ -303,7 +303,7 @@ def agent_carry_init(config, slots: bool = False):
     """(empty map, previous latent, previous action) of an episode's start; ``slots`` holds the map as
     a ``neural_map.SlotMap`` (its written cells only: the same numbers, far less memory per episode),
     else as the dense ``MapState`` that ``trajectory`` and ``policy`` show."""
-    from shwm_jax import neural_map, ppo
+    from shwm_jax.core import neural_map, ppo
 
     m = ppo.map_size_for(config)
     if slots:
@@ -337,8 +337,3 @@ def summarize_jnp(metrics: EpisodeMetrics) -> dict:
     """``summarize`` in jnp (traceable; float32 means, without aux)."""
     return _means(metrics, lambda x: jnp.mean(x.astype(jnp.float32)))
 
-
-if __name__ == "__main__":  # python -m shwm_jax.evaluate RUN_DIR ...: re-evaluate or replay a saved agent
-    from shwm_jax.evaluate_cli import main
-
-    raise SystemExit(main())

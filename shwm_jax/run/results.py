@@ -16,7 +16,7 @@ Evaluation blocks of ``metrics.json`` (DESIGN §5):
 ``timeout_rate`` is the fraction of episodes truncated at the step limit without reaching the
 goal (on GridNav ``success_rate + timeout_rate == 1``).  Files written before the sampled
 evaluation existed lack ``eval_sampled``, ``summary_sampled`` and ``timeout_rate``; the report
-(``shwm_jax.report``) shows "–" for them, ``validate_metrics`` rejects them.
+(``shwm_jax.analysis.report``) shows "–" for them, ``validate_metrics`` rejects them.
 """
 
 from __future__ import annotations
@@ -27,13 +27,13 @@ import json
 import os
 import platform
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from shwm_jax import stats
-from shwm_jax.config import Config
+from shwm_jax.analysis import stats
+from shwm_jax.analysis.report import atomic_write_text
+from shwm_jax.core.config import Config
 
 TABLE_KEYS = (  # the navigation metrics of an evaluation (agent or reference policy)
     "avg_reward",
@@ -70,13 +70,6 @@ TIMING_KEYS = (
     "env_steps",
 )
 FRACTION_KEYS = ("success_rate", "timeout_rate", "path_efficiency")
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def to_jsonable(x: Any) -> Any:

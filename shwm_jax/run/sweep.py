@@ -20,7 +20,7 @@ import itertools
 import re
 from typing import Any, NamedTuple
 
-from shwm_jax.config import Config
+from shwm_jax.core.config import Config
 
 ALIASES = {
     "lr": "policy_lr",
