@@ -30,7 +30,6 @@ sys.path.insert(0, str(ROOT))
 
 from shwm_jax.core import algorithm, ppo  # noqa: E402
 from shwm_jax.core.config import get_preset  # noqa: E402
-from shwm_jax.run import runner  # noqa: E402
 
 ENV = "GridNav-Rooms-13x13"
 # name -> Config overrides (phase-3 fields only) on top of the ``full`` preset, or of ``preset``
@@ -49,6 +48,7 @@ SETTINGS = {
     "rooms": dict(preset="rooms"),  # 300 updates (tried as "rooms-u300" before it was the default)
     "rooms-lr3e3": dict(preset="rooms", policy_lr=3e-3),
     "rooms-u600": dict(preset="rooms", num_updates=600),
+    "rooms-no-map": dict(preset="rooms", variant="no-map"),  # the same budget without the neural map
 }  # fmt: skip
 
 
@@ -61,7 +61,7 @@ def pretrained(seeds, cfg, cache: Path):
     ks = jax.vmap(algorithm.phase_keys)(algorithm.seed_keys(seeds))
 
     def one(k):
-        return runner.phase2(k.pretrain, runner.phase1(k.collect, cfg), cfg)[0]
+        return algorithm.phase2(k.pretrain, algorithm.phase1(k.collect, cfg), cfg)[0]
 
     wm = jax.block_until_ready(jax.jit(jax.vmap(one))(ks))
     store[key] = jax.tree.map(np.asarray, wm)
@@ -70,16 +70,18 @@ def pretrained(seeds, cfg, cache: Path):
 
 
 def setting_config(name):
-    """The setting's Config: its ``preset`` key (default ``full``) with the other keys as overrides."""
+    """The setting's Config: its ``preset`` key (default ``full``) and ``variant`` (default ``shwm-nm``)
+    with the other keys as overrides."""
     over = dict(SETTINGS[name])
-    return get_preset(over.pop("preset", "full"), env_id=ENV, **over).validate()
+    cfg = get_preset(over.pop("preset", "full"), env_id=ENV).for_variant(over.pop("variant", "shwm-nm"))
+    return cfg.replace(**over).validate()
 
 
 def run_setting(name, seeds, wm):
     cfg = setting_config(name)
     ks = jax.vmap(algorithm.phase_keys)(algorithm.seed_keys(seeds))
     t0 = time.perf_counter()
-    state = jax.jit(jax.vmap(lambda k, w: runner.phase3_init(k, w, cfg)))(ks.ppo, wm)
+    state = jax.jit(jax.vmap(lambda k, w: algorithm.phase3_init(k, w, cfg)))(ks.ppo, wm)
     chunk = jax.jit(jax.vmap(lambda s: ppo.run_updates(s, cfg, cfg.updates_per_chunk)))
     done, hist = 0, []
     while done < cfg.num_updates:
@@ -92,8 +94,8 @@ def run_setting(name, seeds, wm):
             f"  {name} update {done}/{cfg.num_updates}: train success {sr:.3f}, entropy {ent:.3f}", flush=True
         )
     t_ppo = time.perf_counter() - t0
-    greedy = jax.jit(jax.vmap(lambda k, s: runner.phase4(k, s, cfg)))(ks.eval, state)
-    sampled = jax.jit(jax.vmap(lambda k, s: runner.phase4_sampled(k, s, cfg)))(ks.eval, state)
+    greedy = jax.jit(jax.vmap(lambda k, s: algorithm.phase4(k, s, cfg)))(ks.eval, state)
+    sampled = jax.jit(jax.vmap(lambda k, s: algorithm.phase4_sampled(k, s, cfg)))(ks.eval, state)
     greedy, sampled = jax.device_get((greedy, sampled))
     wall = time.perf_counter() - t0
     steps = cfg.num_updates * cfg.num_envs * cfg.rollout_steps

@@ -2,7 +2,7 @@
 
     python benchmarks/world_model_throughput.py [--quick] [--seeds 1 4 10] [--steps 100] [--devices N]
 
-Measures ``world_model.train_block`` (what ``pretrain`` runs: per block of M steps one forward
+Measures ``pretrain.train_block`` (what ``pretrain`` runs: per block of M steps one forward
 encoding of the block's transitions for the members, then per step the world-model minibatch
 and each member's own minibatch, loss, gradient, Adam) for ``--steps`` steps inside one jitted
 ``lax.fori_loop`` per seed count, ``jax.vmap``ped over seeds, on real phase-1 data of the
@@ -57,7 +57,7 @@ from jax.sharding import PartitionSpec as P  # noqa: E402
 
 import envs  # noqa: E402
 from shwm_jax import get_preset  # noqa: E402
-from shwm_jax.core import data, networks  # noqa: E402
+from shwm_jax.core import data, networks, pretrain  # noqa: E402
 from shwm_jax.core import world_model as wm  # noqa: E402
 
 
@@ -151,7 +151,7 @@ def matmul_ceiling(repeats: int) -> dict[str, float]:
 
 
 def bench_steps(config, seeds: int, blocks: int, repeats: int, group: int = 0, devices: int = 1) -> dict:
-    """``blocks`` blocks of ``world_model.train_block`` (M steps each) per seed, vmapped over seeds.
+    """``blocks`` blocks of ``pretrain.train_block`` (M steps each) per seed, vmapped over seeds.
 
     ``group`` > 0: ``lax.map`` over ``seeds // group`` groups of ``group`` vmapped seeds instead
     (the seeds' parameters and Adam state then stream through the cache group by group).
@@ -160,11 +160,11 @@ def bench_steps(config, seeds: int, blocks: int, repeats: int, group: int = 0, d
     """
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     ds = jax.jit(jax.vmap(data.collect, in_axes=(0, None)))(keys, config)
-    nb = wm.block_size(config)
+    nb = pretrain.block_size(config)
     steps = blocks * nb
 
     def setup(key, ds):
-        flat = wm.training_transitions(ds, config)
+        flat = pretrain.training_transitions(ds, config)
         params = wm.init_output_bias(
             wm.init_world_model(key, config, ds.obs_shape), flat["next_obs"], flat["mask"]
         )
@@ -177,7 +177,7 @@ def bench_steps(config, seeds: int, blocks: int, repeats: int, group: int = 0, d
     def run(key, params, opt_state, flat, order):
         def body(b, c):
             p, o, acc = c
-            p, o, a = wm.train_block(b, p, o, flat, order, jnp.int32(steps), key, config, masked=False)
+            p, o, a = pretrain.train_block(b, p, o, flat, order, jnp.int32(steps), key, config, masked=False)
             return p, o, acc + a[1]
 
         return jax.lax.fori_loop(0, blocks, body, (params, opt_state, jnp.float32(0)))
@@ -225,7 +225,7 @@ def bench_epoch(config, seeds: int, devices: int = 1) -> dict[str, float]:
     ds = jax.block_until_ready(col(keys, cfg))
     collect_s = time.perf_counter() - t
     t = time.perf_counter()
-    fn = jax.vmap(lambda k, d: wm.pretrain(k, d, cfg))
+    fn = jax.vmap(lambda k, d: pretrain.pretrain(k, d, cfg))
     if devices > 1:
         mesh = jax.make_mesh((devices,), ("seed",), devices=jax.devices()[:devices])
         fn = jax.shard_map(fn, mesh=mesh, in_specs=P("seed"), out_specs=P("seed"), check_vma=False)
@@ -251,7 +251,7 @@ def bench_epoch(config, seeds: int, devices: int = 1) -> dict[str, float]:
 
 
 def config_steps_per_block() -> int:
-    return wm.block_size(get_preset("paper"))
+    return pretrain.block_size(get_preset("paper"))
 
 
 def main(argv=None):

@@ -3,7 +3,7 @@
     env, params = envs.make("GridNav-Paper-8x8")
 
 Importing ``envs`` also registers the gymnasium ids ``shwm/<preset>-v0`` (string entry
-points, so it costs only gymnasium's ~0.1 s import; see ``envs/gym_adapter.py``).
+points, so it costs only gymnasium's ~0.1 s import; see docs/design-choices.md, envs.gym_adapter).
 """
 
 from __future__ import annotations

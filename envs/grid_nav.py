@@ -1,36 +1,19 @@
 """GridNav: the paper's partially observable grid-navigation task in pure JAX.
 
-Paper §3.1 (Eq. 1-4) and §3.3.1; DESIGN §2 pins the details.  The API follows
-gymnax: an environment object without state, explicit ``EnvParams`` and
-``step = step_env + reset_env + select``::
+Paper §3.1 (Eq. 1-4) and §3.3.1; DESIGN §2 pins the details.  The API follows gymnax: an
+environment object without state, explicit ``EnvParams`` and ``step = step_env + reset_env +
+select``::
 
     env, params = envs.make("GridNav-Paper-8x8")
     obs, state = env.reset(key, params)
     obs, state, reward, terminated, truncated, info = env.step(key, state, action, params)
 
 Everything is jittable and vmappable; no Python control flow depends on traced values.
-
-Choices the paper leaves open (written down here, see also the README):
-
-* The observation noise (channel 2, ``U(0, noise_scale)``) is drawn once per call of
-  ``step``.  On a step that ends an episode the same noise field is used for
-  ``info["final_obs"]`` and for the first observation of the next episode; within an
-  episode every step draws fresh noise.  This halves the random numbers drawn per
-  step, which dominate a step's cost on CPU (see ``benchmarks/env_throughput.py``).
-* The noise field is a counter-based hash: one 32-bit seed per field drawn with
-  ``jax.random`` from the step's key, then Wellons' ``lowbias32`` integer hash of the
-  Weyl sequence ``seed + i * 0x9E3779B9`` over the N*N cells, whose top 24 bits give
-  ``U[0, 1)`` exactly as float32.  Drawing the 64 cells with ``jax.random.uniform``
-  costs 32 Threefry blocks per env and step, about half of a step's time on CPU; with
-  the hash ``jit(vmap(step))`` at 4,096 envs runs about twice as fast.  It passes the
-  uniformity / independence checks in ``tests/test_env.py`` (it is observation noise,
-  not a source of randomness for the dynamics, which keep using ``jax.random``).
-* Slip uses a single uniform ``u``: the action is replaced when ``u < slip_prob`` and
-  the replacement is ``floor(4 u / slip_prob)``, which is uniform over the four
-  actions given ``u < slip_prob``.
-* ``optimal_steps`` is the BFS distance on the walls (``four_rooms``: its closed form,
-  ``layouts.four_rooms_distance``); on the ``empty`` layout it is
-  the Manhattan distance, which equals BFS there (no inner walls) and costs nothing.
+Observation noise (channel 2, ``U(0, noise_scale)``) is one field per ``step`` call, shared by
+``info["final_obs"]`` and the next episode's first observation on an episode-ending step, from a
+counter-based hash of one ``jax.random`` seed; slip uses one uniform ``u`` (action replaced when
+``u < slip_prob``, by ``floor(4 u / slip_prob)``); ``optimal_steps`` is the BFS distance.  Why:
+docs/design-choices.md, "envs.grid_nav".
 """
 
 from __future__ import annotations
@@ -212,7 +195,7 @@ class GridNav:
 
     # ------------------------------------------------------------ observation
     def noise(self, key: jax.Array, params: EnvParams) -> jax.Array:
-        """Channel 2 of the observation: U[0, noise_scale), float32[N, N] (see the module docstring)."""
+        """Channel 2 of the observation: U[0, noise_scale), float32[N, N] (docs/design-choices.md)."""
         n = params.size
         seed = jax.random.bits(key, (), jnp.uint32)
         x = seed + jnp.arange(n * n, dtype=jnp.uint32) * jnp.uint32(0x9E3779B9)

@@ -1,46 +1,18 @@
 """Gymnasium adapters for GridNav (DESIGN §2): a single ``gymnasium.Env`` and a JAX ``VectorEnv``.
 
     import gymnasium as gym
-    import envs                                   # registers shwm/<preset>-v0 (cheap, see below)
+    import envs                                   # registers shwm/<preset>-v0 (cheap)
     env = gym.make("shwm/GridNav-Paper-8x8-v0")
     vec = gym.make_vec("shwm/GridNav-Paper-8x8-v0", num_envs=1024, vectorization_mode="vector_entry_point")
 
-Choices written down here:
-
-* **Registration.** ``register_all()`` registers every preset of ``envs.PRESETS`` as
-  ``shwm/<preset>-v0`` with string entry points, so it imports nothing heavy;
-  ``import envs`` calls it (through ``envs.register_gymnasium``).  gymnasium is a hard
-  dependency of the package and takes ~0.1 s to import next to JAX's ~1 s.
-  ``max_episode_steps`` is left ``None``: the env truncates itself at
-  ``EnvParams.max_steps``, so no ``TimeLimit`` wrapper is added.
-* **Randomness.** ``reset(seed=...)`` seeds gymnasium's ``self.np_random``; the JAX key of
-  the episode is derived from one ``uint32`` drawn from it, so ``reset(seed=s)`` is
-  reproducible and ``reset()`` without a seed continues the generator.  Each step splits
-  the key inside the jitted step function.
-* **No auto-reset in the single env.** ``GridNavEnv.step`` uses ``GridNav.step_env``;
-  after ``terminated``/``truncated`` the caller resets (gymnasium's contract).
-* **Vector env.** ``GridNavVectorEnv`` runs ``jit(vmap(GridNav.step))`` (one call per
-  ``step``) and declares ``AutoresetMode.SAME_STEP``: on the step an episode ends, the
-  returned observation is the first observation of the next episode, and, following
-  ``gymnasium.vector.SyncVectorEnv`` in that mode, ``info["final_obs"]`` (an object array,
-  ``None`` for sub-envs that did not end) holds the last observation of the ended episode
-  and ``info["final_info"]`` its info, each with the boolean masks ``_final_obs`` /
-  ``_final_info`` (and ``final_info["_<key>"]``).  The top-level info of an ended sub-env
-  describes the new episode (``episode_length`` 0), exactly as ``SyncVectorEnv`` merges
-  the reset info.  Rewards (float64), the info keys and their dtypes equal those
-  ``SyncVectorEnv`` builds from ``GridNavEnv`` (``tests/test_gym_adapter.py`` checks this).
-* **Info.** ``reset`` and ``step`` always return ``optimal_steps`` (BFS length start ->
-  goal of the current episode), ``episode_return`` and ``episode_length`` (running
-  totals; 0 after a reset) as plain Python numbers.
-* **Observation space.** ``Box(0, 1, (N, N, C), float32)``; the noise channel lies in
-  ``[0, noise_scale)``, so the upper bound is ``max(1, noise_scale)``.
-* **Actions.** The functional API treats an action outside 0..3 as a no-op; here an
-  action outside the action space raises ``ValueError``.  Accepted: Python ints and NumPy
-  / JAX integer scalars (``bool`` is rejected as a likely bug).
-* **Spec of a directly constructed env.** ``GridNavEnv(...)`` sets ``self.spec`` to an
-  ``EnvSpec`` that rebuilds it (``gym.make`` replaces it with the registry's), so
-  ``env.spec.make(render_mode="rgb_array")`` works and ``check_env`` can test every render
-  mode without warning.
+``GridNavEnv``: no auto-reset (``GridNav.step_env``); ``reset(seed=s)`` is reproducible.
+``GridNavVectorEnv``: ``jit(vmap(GridNav.step))``, ``AutoresetMode.SAME_STEP`` with
+``SyncVectorEnv``'s ``final_obs`` / ``final_info`` conventions, rewards, info keys and dtypes.
+Observation space ``Box(0, max(1, noise_scale), (N, N, C), float32)``; an action outside the
+action space raises ``ValueError``; info always has ``optimal_steps``, ``episode_return`` and
+``episode_length``.  ``register_all()`` registers every ``envs.PRESETS`` entry as
+``shwm/<preset>-v0`` (no ``TimeLimit``).  Every choice in full: docs/design-choices.md,
+"envs.gym_adapter".
 """
 
 from __future__ import annotations

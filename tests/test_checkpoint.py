@@ -189,7 +189,24 @@ def test_seed_axis_and_typed_keys(tmp_path):
     wrong = dict(batch, tkey=jax.random.key_data(batch["tkey"]))
     with pytest.raises(CheckpointError, match=r"\['tkey'\]"):
         ck.restore(wrong)
+    # ... the other way round too (a saved raw key into a typed-key like)
+    ck.save(2, wrong)
+    with pytest.raises(CheckpointError, match=r"\['tkey'\] of like has shape \(4,\) dtype key<fry>"):
+        ck.restore(batch)
     ck.close()
+
+
+def test_mismatch_reads_no_array(saved, carry):
+    """``mismatch`` compares ``like`` with orbax's metadata of the step only: it still answers when the
+    chunk data files are gone, and names the first differing leaf."""
+    d, ck = saved
+    assert ck.mismatch(carry) is None
+    for p in (d / "2" / "state").glob("ocdbt.process_*/d/*"):
+        p.unlink()
+    assert ck.mismatch(carry) is None
+    assert "['big'] of like has shape (64, 255)" in ck.mismatch(dict(carry, big=jnp.zeros((64, 255))))
+    with pytest.raises(CheckpointError, match="corrupt"):
+        ck.restore(carry)
 
 
 def test_fingerprint_is_canonical():

@@ -2,7 +2,9 @@
 and what is allowed, before anything is written (no traceback)."""
 
 import pytest
-from train_runs import import_train, run_train
+from train_runs import run_train
+
+from shwm_jax.run import cli, driver
 
 CASES = [
     (["--preset", "nope"], ["--preset", "'nope'", "allowed: paper, full, rooms, smoke"]),
@@ -41,11 +43,10 @@ CASES = [
 
 @pytest.mark.parametrize("argv, needles", CASES, ids=[" ".join(c[0]) for c in CASES])
 def test_bad_value_exits_2_with_one_line_and_writes_nothing(tmp_path, monkeypatch, capsys, argv, needles):
-    train = import_train()
     monkeypatch.chdir(tmp_path)  # the default run directory would be tmp_path/runs/...
     out = tmp_path / "out"
     with pytest.raises(SystemExit) as e:
-        train.make_plan(train.parse_args(["--preset", "smoke", *argv, "--out", str(out)]))
+        driver.make_plan(cli.parse_train_args(["--preset", "smoke", *argv, "--out", str(out)]))
     err = capsys.readouterr().err
     assert e.value.code == 2
     lines = err.strip().splitlines()
@@ -63,3 +64,39 @@ def test_bad_value_from_the_command_line(tmp_path, argv, needle):
     assert p.returncode == 2 and needle in p.stderr and "Traceback" not in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "x").exists()
+
+
+def test_the_test_hooks_are_read_from_the_environment_in_one_place():
+    """The subprocess tests steer the runner through environment variables; ``cli.hooks_from_env`` turns
+    them into the ``runner.TestHooks`` that in-process tests pass directly."""
+    from shwm_jax.run.runner import TestHooks
+
+    assert cli.hooks_from_env({}) == TestHooks()
+    env = {"SHWM_DEBUG_NAN": "policy:3", "SHWM_TEST_PAUSE_AT_STEP": "2", "SHWM_CODE_VERSION": "tests"}
+    assert cli.hooks_from_env(env) == TestHooks(nan_at_policy_update=3, pause_at_step=2, code_version="tests")
+    assert cli.hooks_from_env({"SHWM_DEBUG_NAN": "pretrain", "SHWM_CODE_VERSION": ""}) == TestHooks(
+        nan_in_pretrain=True
+    )
+    with pytest.raises(SystemExit) as e:
+        cli.hooks_from_env({"SHWM_TEST_PAUSE_AT_STEP": "x"})
+    assert e.value.code == 2
+
+
+@pytest.mark.parametrize(
+    "main, argv, needle",
+    [
+        (cli.evaluate_main, [], "RUN_DIR is missing"),
+        (cli.evaluate_main, ["run", "--episodes", "x"], "--episodes 'x' is invalid; allowed: an integer"),
+        (cli.evaluate_main, ["run", "--seeds", "1", "y"], "--seeds 'y' is invalid; allowed: an integer"),
+        (cli.report_main, ["a", "b"], "unexpected argument 'b'"),
+        (cli.experiments_main, ["--tables", "6"], "--tables 6 is invalid; allowed: 3, 4, 5"),
+        (cli.experiments_main, ["--preset", "nope"], "--preset 'nope' is not a preset"),
+        (cli.experiments_main, ["--bogus"], "unknown option '--bogus'"),
+        (cli.main, ["nope"], "unknown command 'nope'; allowed: train, experiments, evaluate, report"),
+    ],
+)
+def test_every_front_end_gives_one_line_errors(capsys, main, argv, needle):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and "\n" not in err and err.startswith("error: ") and needle in err, err

@@ -78,7 +78,7 @@ def test_mask_is_a_prefix_and_padding_is_zero(ds):
 def test_transitions_are_consistent(ds):
     for e in range(40):
         n = ds.length[e]
-        # o_{t+1} of a step is o_t of the next step (what world_model.encode_split relies on)
+        # o_{t+1} of a step is o_t of the next step (what pretrain.encode_split relies on)
         np.testing.assert_array_equal(ds.next_obs[e, : n - 1], ds.obs[e, 1:n])
         np.testing.assert_array_equal(ds.pos[e, 1:n], ds.next_pos[e, : n - 1])
         np.testing.assert_array_equal(ds.pos[e, 0], ds.start_pos[e])

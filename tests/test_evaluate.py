@@ -1,4 +1,4 @@
-"""Tests of the generic episode runner and reference-policy evaluation (shwm_jax/evaluate.py)."""
+"""Tests of the generic episode runner and reference-policy evaluation (shwm_jax/core/evaluate.py)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import envs
-from shwm_jax.core import agent, evaluate, world_model
+from shwm_jax.core import agent, algorithm, evaluate, world_model
 from shwm_jax.core.config import get_preset
 from shwm_jax.core.evaluate import EpisodeMetrics, evaluate_reference, run_episodes_jit, summarize
 from shwm_jax.run import runner
@@ -180,13 +180,12 @@ def _eval_fn(cfg, sampled, num_episodes):
 
 
 def _old_greedy_act_fn(agent_params, wm_params, config):
-    """``evaluate.agent_act_fn`` as it was before ``sampled`` existed (the reference of 'unchanged')."""
-    from shwm_jax.core import ppo
+    """``agent.act_fn`` as it was before ``sampled`` existed (the reference of 'unchanged')."""
 
     def act(carry, key, obs, env_state, first):
         map_state, prev_z, prev_action = carry
-        c = ppo.ActorCarry(env_state, obs, map_state, prev_z, prev_action, first, jnp.float32(0))
-        z, u_enc, u_dyn, _, map_after, out = ppo.agent_forward(
+        c = agent.ActorCarry(env_state, obs, map_state, prev_z, prev_action, first, jnp.float32(0))
+        z, u_enc, u_dyn, _, map_after, out = agent.forward(
             agent_params, wm_params, c, key, jnp.int32(0), config
         )
         action = jnp.argmax(out.logits).astype(jnp.int32)
@@ -214,7 +213,7 @@ def test_greedy_evaluation_is_unchanged_by_the_sampled_argument(latent):
 
     @functools.partial(jax.jit, static_argnums=3)
     def old(k, ap, wm, slots=True):  # evaluate_agent as it was (its map as slots, or dense)
-        carry = evaluate.agent_carry_init(cfg, slots=slots)
+        carry = agent.carry_init(cfg, slots=slots)
         m, aux = evaluate.run_episodes(k, env, params, _old_greedy_act_fn(ap, wm, cfg), carry, n)
         return {
             "avg_reward": jnp.mean(m.episode_return),
@@ -238,7 +237,7 @@ def test_greedy_evaluation_is_unchanged_by_the_sampled_argument(latent):
         np.testing.assert_allclose(dense[k], want[k], rtol=1e-5, atol=1e-6, err_msg=k)
     assert set(greedy) == set(want) | {"timeout_rate"} and set(sampled) == set(greedy)
     assert sampled["optimal_length"] == greedy["optimal_length"]  # same key: the same starts and goals
-    for f in (evaluate.agent_act_fn, evaluate.evaluate_agent):
+    for f in (agent.act_fn, evaluate.evaluate_agent):
         assert inspect.signature(f).parameters["sampled"].default is False
 
 
@@ -253,11 +252,11 @@ def test_sampled_evaluation_of_a_certain_action_equals_greedy():
 
 def test_sampled_evaluation_of_a_uniform_policy_is_a_random_walk():
     ap, wm = _agent(logits=[0.0, 0.0, 0.0, 0.0])
-    act_s = evaluate.agent_act_fn(ap, wm, AGENT_CFG, sampled=True)
-    act_g = evaluate.agent_act_fn(ap, wm, AGENT_CFG)
+    act_s = agent.act_fn(ap, wm, AGENT_CFG, sampled=True)
+    act_g = agent.act_fn(ap, wm, AGENT_CFG)
     env, params = envs.make(AGENT_CFG.env_id)
     obs, state = env.reset(jax.random.PRNGKey(1), params)
-    carry = evaluate.agent_carry_init(AGENT_CFG)
+    carry = agent.carry_init(AGENT_CFG)
     keys = jax.random.split(jax.random.PRNGKey(2), 4000)
 
     def actions(act):
@@ -289,9 +288,9 @@ def test_sampled_step_uses_independent_keys_for_latent_and_action():
     ap, wm = _agent(cfg, logits=[0.3, -0.2, 0.1, 0.0])
     env, params = envs.make(cfg.env_id)
     obs, state = env.reset(jax.random.PRNGKey(4), params)
-    carry = evaluate.agent_carry_init(cfg)
-    act_s = jax.jit(evaluate.agent_act_fn(ap, wm, cfg, sampled=True))
-    act_g = jax.jit(evaluate.agent_act_fn(ap, wm, cfg))
+    carry = agent.carry_init(cfg)
+    act_s = jax.jit(agent.act_fn(ap, wm, cfg, sampled=True))
+    act_g = jax.jit(agent.act_fn(ap, wm, cfg))
     for i in range(5):
         key = jax.random.PRNGKey(100 + i)
         k_z, k_act = jax.random.split(key)
@@ -308,5 +307,5 @@ def test_pipeline_evaluates_greedy_with_the_phase_key_and_sampled_with_a_folded_
     key = jax.random.PRNGKey(9)
     cfg = AGENT_CFG.replace(eval_episodes=16)
     greedy, sampled = jax.device_get(jax.jit(lambda k: runner._eval_row(k, state, cfg))(key))
-    assert greedy == jax.device_get(jax.jit(lambda k: runner.phase4(k, state, cfg))(key))
+    assert greedy == jax.device_get(jax.jit(lambda k: algorithm.phase4(k, state, cfg))(key))
     assert sampled == jax.device_get(_eval_fn(cfg, True, 16)(jax.random.fold_in(key, 1), ap, wm))

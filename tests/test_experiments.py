@@ -1,5 +1,5 @@
-"""``python -m shwm_jax.experiments`` end to end at the smoke budget (two variants + references), and its
-argument handling.
+"""``python -m shwm_jax experiments`` (``shwm-experiments``) end to end at the smoke budget (two variants +
+references), and its argument handling.
 
 One sweep per session (``smoke`` preset, 4 seeds, 16 evaluation episodes: the shapes the train.py tests use,
 so the persistent XLA cache of ``conftest.py`` serves both), restricted to ``shwm-nm`` and ``no-map``; the
@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from shwm_jax.analysis import report
-from shwm_jax.run import experiments, results
+from shwm_jax.run import cli, experiments, results
 
 ROOT = Path(__file__).resolve().parents[1]
 ARGS = (
@@ -43,7 +43,7 @@ FIGURES = [name for name, _, _ in report.FIGURES]
 def _run_experiments(*argv, timeout=1200):
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     return subprocess.run(
-        [sys.executable, "-m", "shwm_jax.run.experiments", *argv],
+        [sys.executable, "-m", "shwm_jax", "experiments", *argv],
         cwd=ROOT,
         env=env,
         capture_output=True,
@@ -139,7 +139,6 @@ def test_pretrain_signature_shares_exactly_what_phases_1_2_compute(variant):
 
     from shwm_jax.core import algorithm
     from shwm_jax.core.config import get_preset
-    from shwm_jax.run import runner
 
     base = get_preset("smoke", collect_episodes=8, wm_epochs=1)
     cfg = base.for_variant(variant)
@@ -149,7 +148,7 @@ def test_pretrain_signature_shares_exactly_what_phases_1_2_compute(variant):
 
     def phases12(c):
         ks = algorithm.phase_keys(jax.random.PRNGKey(3))
-        return runner.phase2(ks.pretrain, runner.phase1(ks.collect, c), c)
+        return algorithm.phase2(ks.pretrain, algorithm.phase1(ks.collect, c), c)
 
     got, want = jax.jit(phases12, static_argnums=())(cfg), jax.jit(phases12)(base)
     leaves = jax.tree.leaves(jax.tree.map(lambda x, y: bool(np.array_equal(x, y)), got, want))
@@ -181,7 +180,7 @@ def e_cmd(out):
 def test_report_rebuilds_identically_from_the_json(sweep, tmp_path):
     out, _ = sweep
     before = {n: (out / f"table{n}.csv").read_text() for n in (3, 4, 5)}
-    assert report.main([str(out)]) == 0
+    assert cli.report_main([str(out)]) == 0
     assert {n: (out / f"table{n}.csv").read_text() for n in (3, 4, 5)} == before
 
 
@@ -218,7 +217,7 @@ def test_variants_for_tables():
 
 
 def test_canonical_command_round_trips():
-    args = experiments.parse_args(
+    args = cli.parse_experiments_args(
         [
             "--preset",
             "smoke",
@@ -233,11 +232,12 @@ def test_canonical_command_round_trips():
             "/tmp/x y",
         ]
     )
-    cmd = experiments.canonical_command(args)
-    again = experiments.parse_args(shlex.split(cmd)[3:])
+    cmd = args.canonical_command()
+    assert shlex.split(cmd)[:3] == ["python", "-m", "shwm_jax.experiments"]
+    again = cli.parse_experiments_args(shlex.split(cmd)[3:])
     assert vars(again) == vars(args) and args.tables == [3, 4]
-    assert experiments.parse_args([]).out == "results/paper"
-    assert experiments.parse_args(["--env", "GridNav-PO-8x8"]).out == "results/paper-GridNav-PO-8x8"
+    assert cli.parse_experiments_args([]).out == "results/paper"
+    assert cli.parse_experiments_args(["--env", "GridNav-PO-8x8"]).out == "results/paper-GridNav-PO-8x8"
 
 
 @pytest.mark.parametrize(
@@ -251,13 +251,13 @@ def test_canonical_command_round_trips():
 )
 def test_bad_arguments_exit_2(argv, msg, capsys):
     with pytest.raises(SystemExit) as e:
-        experiments.parse_args(argv)
+        cli.parse_experiments_args(argv)
     assert e.value.code == 2 and msg in capsys.readouterr().err
 
 
 def test_existing_output_directory_needs_overwrite(tmp_path, capsys):
     (tmp_path / "keep.txt").write_text("x")
-    args = experiments.parse_args(["--out", str(tmp_path)])
+    args = cli.parse_experiments_args(["--out", str(tmp_path)])
     with pytest.raises(SystemExit) as e:
         experiments.prepare_out(args)
     assert e.value.code == 2 and "--overwrite" in capsys.readouterr().err
@@ -332,7 +332,7 @@ def test_append_refuses_a_changed_config(sweep, tmp_path, capsys):
     stored = load(path)
     stored["config"]["policy_lr"] = 123.0
     path.write_text(json.dumps(stored))
-    args = experiments.parse_args([*_with_variants("no-bonus"), "--out", str(out), "--append"])
+    args = cli.parse_experiments_args([*_with_variants("no-bonus"), "--out", str(out), "--append"])
     with pytest.raises(SystemExit) as e:
         experiments.run(args)
     err = capsys.readouterr().err
@@ -342,5 +342,5 @@ def test_append_refuses_a_changed_config(sweep, tmp_path, capsys):
 
 def test_append_and_overwrite_exclude_each_other(capsys):
     with pytest.raises(SystemExit) as e:
-        experiments.parse_args(["--append", "--overwrite"])
+        cli.parse_experiments_args(["--append", "--overwrite"])
     assert e.value.code == 2 and "exclude each other" in capsys.readouterr().err

@@ -1,5 +1,5 @@
 """Saved agents (``<run>/agent/``, ``shwm_jax.load_run``), the policy object (``shwm_jax.load_policy``) in
-functional and gymnasium loops, the re-evaluation CLI (``python -m shwm_jax.evaluate``) and replays.
+functional and gymnasium loops, the re-evaluation CLI (``shwm-evaluate``) and replays.
 
 Everything uses one smoke run (4 seeds, 16 evaluation episodes, 1 device), shared with test_resume and
 test_sharding through ``train_runs.shared_run``.
@@ -24,9 +24,9 @@ import envs
 from envs.gym_adapter import GridNavVectorEnv
 from shwm_jax import load_policy, load_run
 from shwm_jax.analysis import replay
-from shwm_jax.core import algorithm, evaluate
+from shwm_jax.core import agent, algorithm, evaluate
 from shwm_jax.core.config import Config
-from shwm_jax.run import evaluate_cli, saved_agent
+from shwm_jax.run import cli, driver, saved_agent
 
 ARGS = (*SMOKE, "--num-seeds", "4", "--devices", "1")
 
@@ -76,7 +76,7 @@ def test_loaded_parameters_reproduce_the_runs_evaluation_exactly(run_dir, saved)
     per-seed ``eval`` and ``eval_sampled`` (vmapped over seeds on one device, as the run was)."""
     metrics = load(run_dir / "metrics.json")
     for sampled, block in ((False, "eval"), (True, "eval_sampled")):
-        got = evaluate_cli.evaluate_seeds(saved, saved.config, saved.seeds, 16, sampled)
+        got = driver.evaluate_seeds(saved, saved.config, saved.seeds, 16, sampled)
         for g, p in zip(got, metrics["per_seed"], strict=True):
             for k in (
                 "avg_reward",
@@ -171,10 +171,10 @@ def policy_act_fn(policy):
 
 @functools.partial(jax.jit, static_argnames=("env_id", "sampled", "n"))
 def functional_episodes(key, agent_params, wm_params, config, env_id, sampled, n):
-    """``run_episodes`` with the functional evaluation's step (``evaluate.agent_act_fn``)."""
+    """``run_episodes`` with the functional evaluation's step (``agent.act_fn``)."""
     env, params = envs.make(env_id)
-    act = evaluate.agent_act_fn(agent_params, wm_params, config, sampled=sampled)
-    return evaluate.run_episodes(key, env, params, act, evaluate.agent_carry_init(config), n)
+    act = agent.act_fn(agent_params, wm_params, config, sampled=sampled)
+    return evaluate.run_episodes(key, env, params, act, agent.carry_init(config), n)
 
 
 @functools.partial(jax.jit, static_argnames=("env_id", "n"))
@@ -204,7 +204,7 @@ def test_policy_reproduces_the_functional_evaluation_episode_by_episode(run_dir,
 
 def _functional_step(agent_params, wm_params, config, carry, key, obs, env_state, first):
     """The functional evaluation's policy step, given the env's privileged state."""
-    return evaluate.agent_act_fn(agent_params, wm_params, config)(carry, key, obs, env_state, first)
+    return agent.act_fn(agent_params, wm_params, config)(carry, key, obs, env_state, first)
 
 
 functional_step = jax.jit(_functional_step)
@@ -228,7 +228,7 @@ def test_policy_is_pure_and_jittable(run_dir):
 
 def test_gymnasium_loop_matches_the_functional_step_and_success(run_dir, saved):
     """``shwm/<preset>-v0`` with the loaded policy: at every step the action equals the functional
-    evaluation's step (``evaluate.agent_act_fn``, given the env's privileged state and the same key),
+    evaluation's step (``agent.act_fn``, given the env's privileged state and the same key),
     so the loop plays the functional policy exactly; its success over the episodes is the functional
     one's within binomial noise (16 episodes here vs metrics.json's 16: |diff| <= 0.5)."""
     seed = 0
@@ -240,7 +240,7 @@ def test_gymnasium_loop_matches_the_functional_step_and_success(run_dir, saved):
     for episode in range(16):
         obs, _ = env.reset(seed=1000 + episode)
         state = policy.reset(key)
-        carry, first, done = evaluate.agent_carry_init(saved.config), True, False
+        carry, first, done = agent.carry_init(saved.config), True, False
         while not done:
             key, k = jax.random.split(key)
             action, state = policy.act(k, obs, state)
@@ -266,9 +266,7 @@ def test_vector_env_loop_reproduces_the_functional_success_within_binomial_toler
         vec = GridNavVectorEnv(n, "GridNav-Paper-8x8")
         obs, _ = vec.reset(seed=seed)
         state = policy.reset(num_envs=n)
-        carry = jax.tree.map(
-            lambda x: jnp.broadcast_to(x, (n, *x.shape)), evaluate.agent_carry_init(saved.config)
-        )
+        carry = jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *x.shape)), agent.carry_init(saved.config))
         first = np.ones(n, bool)
         outcome = np.full(n, -1)  # first episode of every env: 1 success, 0 timeout
         key = jax.random.PRNGKey(100 + seed)
@@ -302,7 +300,7 @@ def test_vector_env_loop_reproduces_the_functional_success_within_binomial_toler
 # ----------------------------------------------------------------------------- the CLI
 def test_cli_reevaluates_like_training_and_writes_json(run_dir, tmp_path, capsys):
     out = tmp_path / "e.json"
-    assert evaluate_cli.main([str(run_dir), "--out", str(out)]) == 0
+    assert cli.evaluate_main([str(run_dir), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "| shwm-nm (greedy) |" in printed and "| random |" in printed and "| oracle |" in printed
     body = load(out)
@@ -319,7 +317,7 @@ def test_cli_reevaluates_like_training_and_writes_json(run_dir, tmp_path, capsys
 def test_cli_transfer_to_another_preset_with_the_same_observation_shape(run_dir, tmp_path, capsys):
     out = tmp_path / "po.json"
     args = [str(run_dir), "--env", "GridNav-PO-8x8", "--episodes", "8", "--seeds", "1", "3", "--sampled"]
-    assert evaluate_cli.main([*args, "--out", str(out)]) == 0
+    assert cli.evaluate_main([*args, "--out", str(out)]) == 0
     body = load(out)
     assert body["env"] == "GridNav-PO-8x8" and body["trained_env"] == "GridNav-Paper-8x8"
     assert body["seeds"] == [1, 3] and body["policy"] == "sampled" and body["episodes"] == 8
@@ -333,14 +331,14 @@ def test_cli_transfer_to_another_preset_with_the_same_observation_shape(run_dir,
         (["--env", "GridNav-Nope"], "allowed: GridNav-Paper-8x8"),
         (["--seeds", "7"], "not a seed"),
         (["--episodes", "0"], "--episodes 0"),
-        (["--episodes", "x"], "invalid int value"),
-        (["--bogus"], "unrecognized arguments"),
+        (["--episodes", "x"], "--episodes 'x' is invalid; allowed: an integer"),
+        (["--bogus"], "unknown option '--bogus'"),
         (["--replay", "a.png"], "allowed: a path ending in .gif"),
     ],
 )
 def test_cli_bad_arguments_exit_2_with_one_line(run_dir, capsys, args, needle):
     with pytest.raises(SystemExit) as e:
-        evaluate_cli.main([str(run_dir), *args])
+        cli.evaluate_main([str(run_dir), *args])
     assert e.value.code == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and err.startswith("error: ") and needle in err, err
@@ -349,18 +347,20 @@ def test_cli_bad_arguments_exit_2_with_one_line(run_dir, capsys, args, needle):
 def test_cli_refuses_a_missing_agent_with_exit_2(run_copy, capsys):
     shutil.rmtree(run_copy / "agent")
     with pytest.raises(SystemExit) as e:
-        evaluate_cli.main([str(run_copy)])
+        cli.evaluate_main([str(run_copy)])
     err = capsys.readouterr().err.strip()
     assert e.value.code == 2 and "\n" not in err and "has no saved agent" in err
 
 
 def test_python_m_shwm_jax_evaluate_runs(run_dir, tmp_path):
+    """``python -m shwm_jax evaluate`` (what ``shwm-evaluate`` runs, without depending on PATH)."""
     out = tmp_path / "m.json"
     proc = subprocess.run(
         [
             sys.executable,
             "-m",
-            "shwm_jax.core.evaluate",
+            "shwm_jax",
+            "evaluate",
             str(run_dir),
             "--episodes",
             "4",

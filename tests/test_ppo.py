@@ -161,7 +161,7 @@ def test_clipped_objective_improves_a_bandit():
     t_len, n = 8, 4
     z = jax.random.normal(jax.random.PRNGKey(1), (t_len, n, cfg.latent_dim))
     actions = jnp.tile(jnp.arange(4), (t_len, 1))[:, :n]
-    m = ppo.map_size_for(cfg)
+    m = agent.map_size_for(cfg)
     one = neural_map.init(m, cfg.feature_dim)
     maps = jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *x.shape)), one)
     zeros = jnp.zeros((t_len, n))
@@ -238,10 +238,9 @@ def test_policy_latent_is_the_same_kind_in_training_and_evaluation(mode, rollout
         np.testing.assert_allclose(z0[:, :d], np.asarray(mean)[:, :d], rtol=1e-5, atol=1e-6)
         assert np.abs(z0[:, d:] - np.asarray(mean)[:, d:]).min() > 0  # s is a sample, not mu
     # greedy evaluation's step: the same observation under two keys gives the same z only for "mean"
-    from shwm_jax.core import evaluate
 
-    act = evaluate.agent_act_fn(state.agent_params, state.wm_params, cfg)
-    carry = evaluate.agent_carry_init(cfg)
+    act = agent.act_fn(state.agent_params, state.wm_params, cfg)
+    carry = agent.carry_init(cfg)
     env_state0 = jax.tree.map(lambda x: x[0], actor.env_state)
     z_a, z_b = (act(carry, jax.random.PRNGKey(k), actor.obs[0], env_state0, True)[1][1] for k in (0, 1))
     assert np.array_equal(np.asarray(z_a), np.asarray(z_b)) == (mode == "mean")
@@ -346,7 +345,7 @@ def test_segment_spanning_episode_replays_like_the_dense_scan_with_gradients(two
     np.testing.assert_allclose(np.asarray(values), np.asarray(t2.value), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(np.asarray(logits), np.asarray(d_logits), rtol=1e-4, atol=1e-5)
     # a fresh map would read differently: the carried one matters
-    fresh = ppo.fresh_maps(cfg, cfg.num_envs)
+    fresh = agent.fresh_maps(cfg, cfg.num_envs)
     assert float(jnp.abs(ppo.replay(s1.agent_params, fresh, t2, 0, cfg)[1] - values).max()) > 1e-4
     w = jax.random.normal(jax.random.PRNGKey(0), logits.shape)
 
@@ -382,7 +381,7 @@ def test_a_segment_that_ends_every_episode_starts_the_next_like_a_reset():
     assert ended.any() and int(s1.actor.map_state.used.sum()) > 0  # the stored map is not empty
     np.testing.assert_array_equal(np.asarray(t2.first[0]), ended)
     np.testing.assert_allclose(np.asarray(t2.u_map[0])[ended], 1.0, atol=1e-5)  # an empty map
-    fresh = ppo.fresh_maps(cfg, cfg.num_envs)
+    fresh = agent.fresh_maps(cfg, cfg.num_envs)
     carried = ppo.replay(s1.agent_params, s1.actor.map_state, t2, 0, cfg)
     reset = ppo.replay(s1.agent_params, fresh, t2, 0, cfg)
     for a, b in zip(carried[:3], reset[:3], strict=True):

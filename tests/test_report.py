@@ -15,7 +15,7 @@ import pytest
 
 from shwm_jax.analysis import report, stats
 from shwm_jax.core.config import VARIANTS
-from shwm_jax.run import results
+from shwm_jax.run import cli, results
 
 SEEDS = [0, 1, 2, 3]
 # success rate per seed of every row (the numbers the tables must reproduce)
@@ -271,11 +271,13 @@ def test_findings_are_computed_from_the_numbers(run_dir):
 
 
 def test_cli(run_dir, capsys):
-    assert report.main([str(run_dir)]) == 0
+    assert cli.report_main([str(run_dir)]) == 0
     assert "report.md" in capsys.readouterr().out
     with pytest.raises(SystemExit) as e:
-        report.main([str(run_dir / "nope")])
+        cli.report_main([str(run_dir / "nope")])
     assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith("error: ") and "no runs/ directory" in err
 
 
 def test_values_skip_missing_and_nan(run_dir):
@@ -362,7 +364,7 @@ def test_committed_results_of_the_old_code_still_render(tmp_path, name):
         pytest.skip(f"results/{name} is not in this checkout")
     dst = tmp_path / name
     shutil.copytree(src, dst)  # never rewrite the committed directory
-    assert report.main([str(dst)]) == 0
+    assert cli.report_main([str(dst)]) == 0
     md = (dst / "table3.md").read_text()
     col = _md_col(md, "Sampled success %")
     assert _md_row(md, "SHWM-NM (`shwm-nm`)")[col] == "–"
@@ -407,3 +409,27 @@ def test_validate_metrics_checks_the_sampled_block():
     # an old-style file (no sampled evaluation) is not DESIGN §5's schema any more
     with pytest.raises(ValueError, match="lacks"):
         results.validate_metrics(fake_metrics("shwm-nm", legacy=True))
+
+
+def test_ablation_p_values_are_holm_corrected_per_table_metric_and_test(run_dir):
+    report.write_tables(run_dir)
+    by = {r["row"]: r for r in read_csv(run_dir / "table4.csv")}
+    family = [v for v in VARIANTS if v != "shwm-nm"]
+    for test, fn in (("welch", stats.welch_t_test), ("perm", stats.permutation_test)):
+        raw = [fn(SUCCESS[v], SUCCESS["shwm-nm"]) for v in family]
+        want = stats.holm(raw)
+        got = [float(by[v][f"p_{test}_holm_success_rate"]) for v in family]
+        np.testing.assert_allclose(got, want, rtol=1e-12)
+        # step-down by hand: the smallest raw p is multiplied by the family size (5)
+        i = int(np.argmin(raw))
+        assert got[i] == pytest.approx(min(1.0, 5 * raw[i]))
+        assert all(g >= r - 1e-15 for g, r in zip(got, raw, strict=True))
+    assert by["shwm-nm"]["p_welch_holm_success_rate"] == ""
+    # Table 3: the family is its three trained ablations; random and oracle stay uncorrected only
+    t3 = {r["row"]: r for r in read_csv(run_dir / "table3.csv")}
+    fam3 = ["deterministic-latent", "no-ensemble", "no-map"]
+    raw3 = [stats.welch_t_test(SUCCESS[v], SUCCESS["shwm-nm"]) for v in fam3]
+    np.testing.assert_allclose([float(t3[v]["p_welch_holm_success_rate"]) for v in fam3], stats.holm(raw3))
+    assert t3["random"]["p_welch_holm_success_rate"] == "" and t3["random"]["p_welch_success_rate"] != ""
+    md = (run_dir / "table4.md").read_text()
+    assert "(Holm " in md and "Holm-corrected" in md

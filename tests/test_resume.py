@@ -8,9 +8,8 @@ import signal
 
 import pytest
 from train_runs import (
-    CODE_VERSION,
     SMOKE,
-    import_train,
+    TEST_CODE_VERSION,
     kill,
     load,
     run_train,
@@ -19,6 +18,9 @@ from train_runs import (
     tree_state,
     without_timing,
 )
+
+from shwm_jax.run import cli
+from shwm_jax.run.runner import TestHooks
 
 ARGS = (*SMOKE, "--num-seeds", "4", "--devices", "1")
 
@@ -105,13 +107,12 @@ def test_truncated_checkpoint_is_refused_and_nothing_is_touched(copy_of_referenc
 
 
 def test_checkpoint_of_another_config_is_refused(copy_of_reference, monkeypatch, capsys):
-    train = import_train()
     run = copy_of_reference
     before = tree_state(run)
-    monkeypatch.setenv("SHWM_CODE_VERSION", CODE_VERSION["SHWM_CODE_VERSION"])
-    monkeypatch.delenv("JAX_NUM_CPU_DEVICES", raising=False)  # train.main sets it; restored afterwards
+    monkeypatch.delenv("JAX_NUM_CPU_DEVICES", raising=False)  # cli.run_train sets it; restored afterwards
+    args = cli.parse_train_args(["--resume", str(run), "--set", "eta=0.5"])
     with pytest.raises(SystemExit) as e:
-        train.main(train.parse_args(["--resume", str(run), "--set", "eta=0.5"]))
+        cli.run_train(args, hooks=TestHooks(code_version=TEST_CODE_VERSION))
     err = capsys.readouterr().err
     assert e.value.code == 2
     assert "another config or code version" in err and len(err.strip().splitlines()) == 1
@@ -121,26 +122,26 @@ def test_checkpoint_of_another_config_is_refused(copy_of_reference, monkeypatch,
 def test_checkpoint_of_another_code_version_is_refused(copy_of_reference, monkeypatch, capsys):
     from shwm_jax.run import checkpoint
 
-    train = import_train()
-
     run = copy_of_reference
     before = tree_state(run)
-    monkeypatch.setenv("SHWM_CODE_VERSION", "")  # use the real code version, not the tests' pinned one
-    monkeypatch.delenv("JAX_NUM_CPU_DEVICES", raising=False)  # train.main sets it; restored afterwards
+    monkeypatch.delenv("JAX_NUM_CPU_DEVICES", raising=False)  # cli.run_train sets it; restored afterwards
     monkeypatch.setattr(checkpoint, "code_version", lambda: "0.0.0+src.other")
-    with pytest.raises(SystemExit) as e:
-        train.main(train.parse_args(["--resume", str(run)]))
+    with pytest.raises(SystemExit) as e:  # no hooks: the real code version, not the tests' pinned one
+        cli.run_train(cli.parse_train_args(["--resume", str(run)]))
     assert e.value.code == 2
     assert "another config or code version" in capsys.readouterr().err
     assert tree_state(run) == before
 
 
-def test_nan_in_a_loss_stops_the_run_naming_phase_update_and_term(tmp_path):
+def test_nan_in_a_loss_stops_the_run_naming_phase_update_and_term(tmp_path, monkeypatch, capsys):
     run = tmp_path / "nan"
-    p = run_train(*ARGS, "--out", str(run), env={"SHWM_DEBUG_NAN": "policy:3"}, check=False)
-    assert p.returncode == 3, p.stderr
-    err = p.stderr.strip().splitlines()[-1]
-    assert err.startswith("error: non-finite") and "Traceback" not in p.stderr
+    monkeypatch.delenv("JAX_NUM_CPU_DEVICES", raising=False)  # cli.run_train sets it; restored afterwards
+    args = cli.parse_train_args([*ARGS, "--out", str(run)])
+    with pytest.raises(SystemExit) as e:
+        cli.run_train(args, hooks=TestHooks(nan_at_policy_update=3, code_version=TEST_CODE_VERSION))
+    assert e.value.code == 3
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("error: non-finite")
     assert "phase 3 (policy)" in err and "update 3 of 4" in err and "value_loss" in err
     assert "last good checkpoint is step 2" in err
     steps = sorted(int(x.name) for x in (run / "checkpoints").iterdir() if x.name.isdigit())

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 import pytest
-from train_runs import SMOKE, import_train, kill, load, shared_run, start_paused
+from train_runs import SMOKE, kill, load, shared_run, start_paused
 
 from shwm_jax.run import results
 
@@ -106,7 +106,7 @@ def test_default_cpu_devices_is_one_per_core_at_most_rows(rows):
     from shwm_jax.run import sharding
 
     code = (
-        "import sys; from shwm_jax import sharding; n = sharding.auto_cpu_devices(int(sys.argv[1])); "
+        "import sys; from shwm_jax.run import sharding; n = sharding.auto_cpu_devices(int(sys.argv[1])); "
         "import jax; print(n, jax.local_device_count())"
     )
     env = {k: v for k, v in os.environ.items() if k not in ("JAX_NUM_CPU_DEVICES", "XLA_FLAGS")}
@@ -132,10 +132,10 @@ def test_cap_devices_at_the_rows(capsys):
 
 
 def test_the_rows_of_a_plan_are_sweep_points_x_seeds_of_the_largest_group(tmp_path):
-    train = import_train()
+    from shwm_jax.run import cli, driver
 
     def rows(*argv):
-        return train.plan_rows(train.make_plan(train.parse_args(["--preset", "smoke", *argv])))
+        return driver.plan_rows(driver.make_plan(cli.parse_train_args(["--preset", "smoke", *argv])))
 
     assert rows("--num-seeds", "3", "--out", str(tmp_path / "a")) == 3
     assert rows("--num-seeds", "3", "--sweep", "eta=0,0.1", "--out", str(tmp_path / "b")) == 6

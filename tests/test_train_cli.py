@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from shwm_jax.run import results
+from shwm_jax.run import cli, driver, results
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -68,18 +68,15 @@ def test_smoke_run_writes_schema_valid_metrics(two_runs):
     assert "(sampled) = actions drawn from π" in p1.stdout and "(greedy) = argmax of π" in p1.stdout
     # the trained agent is saved, and the run ends with the next commands, run directory filled in
     assert (run / "agent" / "0").is_dir()
-    assert f"python -m shwm_jax.evaluate {run}" in p1.stdout and f"--replay {run / 'replay.gif'}" in p1.stdout
+    assert f"shwm-evaluate {run}" in p1.stdout and f"--replay {run / 'replay.gif'}" in p1.stdout
     assert "--env GridNav-PO-8x8" in p1.stdout and "preset paper reproduces" not in p1.stdout
 
 
 def test_default_is_the_full_preset_and_paper_is_one_flag_away():
-    sys.path.insert(0, str(ROOT))
-    import train
-
-    assert train.Args().preset == "full" and train.Args().num_seeds == 5
-    assert train.Args().env == "GridNav-Paper-8x8" and train.Args().variant == "shwm-nm"
-    assert train.parse_args(["--preset", "paper"]).preset == "paper"
-    note = train.PAPER_PRESET_NOTE
+    assert cli.TrainArgs().preset == "full" and cli.TrainArgs().num_seeds == 5
+    assert cli.TrainArgs().env == "GridNav-Paper-8x8" and cli.TrainArgs().variant == "shwm-nm"
+    assert cli.parse_train_args(["--preset", "paper"]).preset == "paper"
+    note = driver.PAPER_PRESET_NOTE
     assert "paper's own budget" in note and "below the random policy" in note
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from shwm_jax import Config, get_preset
-from shwm_jax.core import data, uncertainty
+from shwm_jax.core import data, pretrain, uncertainty
 from shwm_jax.core import world_model as wm
 
 CFG = get_preset("smoke")  # 20 episodes (14 train), 2 epochs at batch 32
@@ -21,13 +21,13 @@ def _seed_run(key, config):
     """The lead's pattern: collect and pre-train from one key."""
     k_c, k_p = jax.random.split(key)
     ds = data.collect(k_c, config)
-    params, hist = wm.pretrain(k_p, ds, config)
+    params, hist = pretrain.pretrain(k_p, ds, config)
     return params, hist
 
 
 @pytest.fixture(scope="module")
 def pretrain_jit():
-    return jax.jit(wm.pretrain)  # one compilation shared by every test below
+    return jax.jit(pretrain.pretrain)  # one compilation shared by every test below
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +56,7 @@ def params0(runs):
 @pytest.fixture(scope="module")
 def batch(dataset):
     """The first 32 valid training transitions."""
-    flat = wm.training_transitions(dataset, CFG)
+    flat = pretrain.training_transitions(dataset, CFG)
     idx = jnp.asarray(np.flatnonzero(np.asarray(flat["mask"]))[:32])
     b = {k: v[idx] for k, v in flat.items()}
     b["mask"] = b["mask"].astype(jnp.float32)
@@ -344,7 +344,7 @@ def test_joint_update_vmaps_over_seeds(runs, batch):
 # ---------------------------------------------------------------------------- pre-training
 def test_history_and_epochs(runs):
     params, hist, ds, _ = runs[0][0]
-    for k in wm.HISTORY_KEYS:
+    for k in pretrain.HISTORY_KEYS:
         assert k in hist, k
         assert hist[k].shape[0] == CFG.wm_epochs
         assert bool(jnp.all(jnp.isfinite(hist[k])))
@@ -402,7 +402,7 @@ def test_numeric_sweep_does_not_recompile(runs, pretrain_jit):
 # -------------------------------------------------------------------------------- metrics
 def test_metrics(runs):
     params, _, ds, _ = runs[0][0]
-    m = jax.jit(wm.world_model_metrics, static_argnums=3)(params, ds, CFG, "test")
+    m = jax.jit(pretrain.world_model_metrics, static_argnums=3)(params, ds, CFG, "test")
     for k in ("latent_mse", "reward_mse", "recon_mse", "u_enc", "u_dyn", "target_latent_var", "reward_var"):
         assert m[k].shape == () and math.isfinite(float(m[k])), k
     assert float(m["u_dyn"]) > 0 and float(m["u_enc"]) > 0
@@ -439,7 +439,7 @@ def test_deterministic_latent(params0, batch, dataset):
     assert float(aux["kl"]) == 0.0
     # the stochastic default samples: s != mu and U_enc > 0
     assert not np.allclose(lat_s.s, lat_s.mu) and float(jnp.min(u_sto)) > 0
-    m = jax.jit(wm.world_model_metrics, static_argnums=3)(params0, dataset, cfg, "test")
+    m = jax.jit(pretrain.world_model_metrics, static_argnums=3)(params0, dataset, cfg, "test")
     assert float(m["u_enc"]) == 0.0 and float(m["kl"]) == 0.0
     # the KL term of the stochastic loss against the closed form (Eq. 30)
     _, mu, logvar = wm.encoder_outputs(params0, batch["next_obs"], CFG)
@@ -450,8 +450,8 @@ def test_deterministic_latent(params0, batch, dataset):
 
 def test_no_ensemble_pretrains_with_u_dyn_exactly_zero(dataset):
     cfg = CFG.for_variant("no-ensemble").replace(wm_epochs=1)
-    assert cfg.ensemble_size == 1 and wm.block_size(cfg) == 1
-    params, hist = jax.jit(wm.pretrain)(KEY, dataset, cfg)
+    assert cfg.ensemble_size == 1 and pretrain.block_size(cfg) == 1
+    params, hist = jax.jit(pretrain.pretrain)(KEY, dataset, cfg)
     assert jax.tree.leaves(params["ensemble"])[0].shape[0] == 1
     assert np.all(np.asarray(hist["u_dyn"]) == 0.0)
     z = jax.random.normal(KEY, (4, 32))

@@ -26,8 +26,10 @@ def train_cmd(*args) -> list[str]:
 
 
 # Pin the code version recorded in checkpoints, so that edits of the source tree made while the tests
-# run (by other people working in the same checkout) do not invalidate the tests' own checkpoints.
+# run (by other people working in the same checkout) do not invalidate the tests' own checkpoints:
+# the environment of the train.py subprocesses, and the hooks of in-process runs.
 CODE_VERSION = {"SHWM_CODE_VERSION": "tests"}
+TEST_CODE_VERSION = CODE_VERSION["SHWM_CODE_VERSION"]
 
 
 def run_train(*args, env: dict | None = None, check: bool = True, timeout: float = 900):
@@ -94,12 +96,3 @@ def tree_state(root: Path) -> dict[str, str]:
         rel = str(p.relative_to(root))
         state[rel] = "dir" if p.is_dir() else hashlib.sha256(p.read_bytes()).hexdigest()
     return state
-
-
-def import_train():
-    """The ``train`` module (train.py at the repository root)."""
-    if str(ROOT) not in sys.path:
-        sys.path.insert(0, str(ROOT))
-    import train
-
-    return train

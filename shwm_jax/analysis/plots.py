@@ -1,27 +1,18 @@
 """Figures of the paper's §4 (Figs. 2–7) plus a calibration reliability diagram.
 
-Every function takes plain NumPy arrays / Python sequences (no JAX), writes one PNG
-and returns the path it wrote (``str``).  Conventions shared by all figures:
+Every function takes plain NumPy arrays / Python sequences (no JAX), writes one PNG and returns
+the path it wrote (``str``).  Shared conventions:
 
-* **No display needed.**  Figures are built as ``matplotlib.figure.Figure`` objects on a
-  ``FigureCanvasAgg`` canvas; ``pyplot`` is never imported, so there is no global figure
-  state, no backend selection and nothing to close.
-* **Known pixel size.**  Each figure has a fixed size (``FIGSIZES``, inches) and is saved
-  at ``DPI`` (100) without ``bbox_inches="tight"``, so the PNG is exactly
-  ``round(h * DPI) x round(w * DPI)`` pixels whatever the data (see ``pixel_size``).
-  Layout uses the ``"constrained"`` engine, which only moves axes inside the canvas.
-* **Greyscale-safe.**  Colour maps are perceptually uniform and monotone in lightness
-  (``viridis`` for uncertainties, ``magma`` for feature norms); every curve has its own
-  line style *and* marker in addition to its colour, and walls are hatched.
-* **Confidence bands.**  Curves over seeds show the mean and a 95 % **Student-t**
-  interval of the mean per time step, ``mean ± t_{0.975, n-1} · s / sqrt(n)`` with the
-  sample std ``s`` (``ddof=1``) over the ``n`` finite seeds of that step
-  (``scipy.stats.t``).  This is used instead of ``stats.summarize``'s bootstrap because a
-  bootstrap per time step is slow; with ``n < 2`` the band collapses onto the mean.
-* **Validation.**  Bad shapes raise ``ValueError`` naming the argument and the shape
-  that was expected.
+* no display: ``matplotlib.figure.Figure`` on a ``FigureCanvasAgg`` canvas, ``pyplot`` never imported;
+* known pixel size: each figure is ``FIGSIZES`` (inches) at ``DPI`` (100), no tight bbox, so the PNG
+  is exactly ``round(h * DPI) x round(w * DPI)`` pixels (``pixel_size``); "constrained" layout;
+* greyscale-safe: ``viridis`` (uncertainties) / ``magma`` (feature norms), every curve its own line
+  style and marker, walls hatched;
+* confidence bands: mean over seeds ± a 95 % Student-t interval per step,
+  ``t_{0.975, n-1} · s / sqrt(n)`` (``ddof=1``, the ``n`` finite seeds; none for ``n < 2``);
+* bad shapes raise ``ValueError`` naming the argument and the expected shape.
 
-Cells are ``(row, col)`` throughout (DESIGN §2), drawn with row 0 at the top.
+Cells are ``(row, col)`` (DESIGN §2), row 0 at the top.  Reasons: docs/design-choices.md.
 """
 
 from __future__ import annotations
@@ -302,20 +293,17 @@ def _history_group(history: Mapping, keys) -> dict[str, np.ndarray]:
 def fig2_uncertainty(history: Mapping, path) -> str:
     """Fig. 2: the uncertainty components over world-model pre-training and over PPO.
 
-    ``history`` maps keys to arrays (anything ``np.asarray`` turns into float); other
-    keys are ignored.  Two groups, each optional, at least one key must be present:
+    ``history`` maps keys to arrays (anything ``np.asarray`` turns into float; other keys are
+    ignored), in two optional groups, at least one key present, all arrays of a group one shape:
 
     * pre-training, x = epoch 1..E: ``"wm_u_enc"``, ``"wm_u_dyn"``, each ``[seeds, E]``;
-    * PPO, x = update 1..U: ``"u_enc"``, ``"u_dyn"``, ``"u_map"``, ``"u_total"``, each
-      ``[seeds, U]``.
+    * PPO, x = update 1..U: ``"u_enc"``, ``"u_dyn"``, ``"u_map"``, ``"u_total"``, each ``[seeds, U]``.
 
-    All arrays of a group must share one shape.  NaNs are skipped per step.  Layout: top
-    row U_enc and U_dyn of pre-training (two wide panels), bottom row the four PPO
-    components, each panel with its own y scale (as in the paper).  Each panel shows the
-    mean over seeds and its 95 % Student-t band (module docstring); its title gives the
-    first → last mean and the relative change.  A missing key leaves its panel with a
-    "not recorded" note.  Size ``FIGSIZES["fig2"]`` = 12 x 6.5 in → 1200 x 650 px.
-    Returns ``path``.
+    NaNs are skipped per step.  Top row: U_enc and U_dyn of pre-training (two wide panels); bottom
+    row: the four PPO components; each panel its own y scale (as in the paper), the mean over seeds
+    and its 95 % Student-t band (module docstring), and a title with the first → last mean and the
+    relative change.  A missing key leaves its panel with a "not recorded" note.  Size
+    ``FIGSIZES["fig2"]`` = 12 x 6.5 in → 1200 x 650 px.  Returns ``path``.
     """
     if not isinstance(history, Mapping):
         raise ValueError(f"history must be a dict of arrays, got {type(history).__name__}")
@@ -447,20 +435,16 @@ def fig4_uncertainty_heatmap(u_map, walls, start, goal, path, map_offset, out_pa
     """Fig. 4: the neural map's uncertainty after an episode, drawn on the grid.
 
     * ``u_map``: ``[H, W]`` float, the map's U (unitless, in [0, 1]) in the map frame.
-    * ``walls``: ``[N, M]`` bool (usually N = M), the grid's walls.
-    * ``start``, ``goal``: ``(row, col)`` grid cells.
-    * ``path``: ``[T, 2]`` / list of ``(row, col)`` grid cells the agent visited in order
-      (may be empty).
-    * ``map_offset``: ``(dr, dc)`` with ``map cell = grid cell + (dr, dc)``; in the
-      start-relative frame (DESIGN §3) that is ``map_size // 2 - start``.  ``None``
-      computes exactly that from ``start`` and ``u_map``'s shape.
-    * ``out_path``: the PNG to write.
+    * ``walls``: ``[N, M]`` bool (usually N = M); ``start``, ``goal``: ``(row, col)`` grid cells.
+    * ``path``: ``[T, 2]`` / list of ``(row, col)`` grid cells visited in order (may be empty).
+    * ``map_offset``: ``(dr, dc)`` with ``map cell = grid cell + (dr, dc)``; in the start-relative
+      frame (DESIGN §3) ``map_size // 2 - start``, which ``None`` computes from ``start`` and
+      ``u_map``'s shape.  ``out_path``: the PNG to write.
 
-    The map is cropped to the grid's extent through the offset (grid cells that fall
-    outside the map are left white); walls are dark with a light hatch; start is a white
-    circle, goal a white star, the path a white line with markers and black outline.
-    Fixed colour scale ``viridis`` on [0, 1].  Size ``FIGSIZES["fig4"]`` = 6.4 x 5.6 in →
-    640 x 560 px.  Returns ``out_path``.
+    The map is cropped to the grid through the offset (grid cells outside the map stay white);
+    walls dark with a light hatch, start a white circle, goal a white star, the path a white line
+    with markers and black outline.  Fixed ``viridis`` scale on [0, 1].  Size ``FIGSIZES["fig4"]`` =
+    6.4 x 5.6 in → 640 x 560 px.  Returns ``out_path``.
     """
     u = _array(u_map, "u_map", 2, "[H, W] (map frame)")
     w = _array(walls, "walls", 2, "[N, N] bool", dtype=bool)
@@ -509,22 +493,18 @@ def fig5_trajectory_uncertainty(
     """Fig. 5: an episode's trajectory (left) and its uncertainty along the steps (right).
 
     * ``walls``: ``[N, M]`` bool grid walls.
-    * ``path``: ``[T, 2]`` or ``[T + 1, 2]`` (row, col) cells: ``path[t]`` is the agent's
-      cell when ``u_total[t]`` was computed; an optional extra last row is the cell after
-      the final step (drawn, but without an uncertainty colour).
+    * ``path``: ``[T, 2]`` or ``[T + 1, 2]`` (row, col) cells, ``path[t]`` the agent's cell when
+      ``u_total[t]`` was computed; an extra last row (the cell after the final step) is drawn uncoloured.
     * ``u_total``: ``[T]`` float, U_total per step (unitless, [0, 1]); T >= 1.
     * ``start``: (row, col), default ``path[0]``; ``goal``: (row, col) or ``None`` (not drawn).
-    * ``components``: optional ``{name: [T]}`` drawn on the right with U_total.  The keys
-      ``"u_enc"`` and ``"u_dyn"`` are given raw and shown divided by 10 (their weight in
-      U_total = clip(U_enc/10 + U_dyn/10 + U_map, 0, 1)); ``"u_map"`` and any other key are
-      shown as given.
+    * ``components``: optional ``{name: [T]}`` drawn with U_total; ``"u_enc"`` and ``"u_dyn"`` are
+      given raw and shown / 10 (their weight in U_total = clip(U_enc/10 + U_dyn/10 + U_map, 0, 1)),
+      ``"u_map"`` and any other key as given.
 
-    Left: walls hatched, the path as a grey line with markers coloured by U_total
-    (``viridis`` on the data's range, colour bar),
-    start a hollow ring and goal a hollow star so the markers beneath stay visible.
-    Right: U_total (solid black, circles) and the components, each with its own line
-    style and marker.  Size
-    ``FIGSIZES["fig5"]`` = 11 x 4.8 in → 1100 x 480 px.  Returns ``out_path``.
+    Left: hatched walls, the path as a grey line with markers coloured by U_total (``viridis`` on
+    the data's range, colour bar), start a hollow ring, goal a hollow star (markers stay visible).
+    Right: U_total (solid black, circles) and the components, each its own line style and marker.
+    Size ``FIGSIZES["fig5"]`` = 11 x 4.8 in → 1100 x 480 px.  Returns ``out_path``.
     """
     w = _array(walls, "walls", 2, "[N, N] bool", dtype=bool)
     u = _array(u_total, "u_total", 1, "[T]")
@@ -714,18 +694,16 @@ def fig7_reconstructions(
     """Fig. 7: observations (top row) and their reconstructions (bottom row).
 
     * ``obs``, ``recon``: ``[K, N, N, C]`` float (channels last, DESIGN §2), same shape.
-    * ``channel_names``: the name of each channel, at least C names (the first C are
-      used).  Recognised names make an RGB composite: ``"agent"`` → red, ``"goal"`` →
-      green, ``"noise"`` → blue **scaled x10** (the noise is U(0, 0.1), so x10 fills
-      [0, 1]), ``"walls"`` → grey 0.5; other names are not drawn.  Sums are clipped
-      to [0, 1].
+    * ``channel_names``: at least C names (the first C are used).  Recognised names make an RGB
+      composite: ``"agent"`` → red, ``"goal"`` → green, ``"noise"`` → blue **scaled x10** (the noise
+      is U(0, 0.1), so x10 fills [0, 1]), ``"walls"`` → grey 0.5; others are not drawn; sums are
+      clipped to [0, 1].
     * ``max_examples``: at most this many of the K examples are drawn (the first ones).
 
-    Since red and green are close in grey, each panel also writes "A" / "G" on the
-    argmax cell of its agent / goal channel when that channel's maximum is >= 0.25.
-    The title gives the MSE over **all** K examples, pixels and channels; each
-    reconstruction panel its own example's MSE.  Size ``FIGSIZES["fig7"]`` = 12 x 5 in →
-    1200 x 500 px.  Returns ``out_path``.
+    Since red and green are close in grey, each panel also writes "A" / "G" on the argmax cell of
+    its agent / goal channel when that channel's maximum is >= 0.25.  The title gives the MSE over
+    **all** K examples, pixels and channels, each reconstruction panel its own example's MSE.  Size
+    ``FIGSIZES["fig7"]`` = 12 x 5 in → 1200 x 500 px.  Returns ``out_path``.
     """
     o = _array(obs, "obs", 4, "[K, N, N, C]")
     r = _array(recon, "recon", 4, f"[K, N, N, C] = {list(o.shape)} (as obs)")

@@ -4,26 +4,15 @@
     write_replay(eps, "replay.gif")            # matplotlib's Pillow writer; "replay.mp4" needs ffmpeg
     replay_frame(eps[0], t=3, out_path="frame.png")
 
-``record_replay`` plays episodes with ``trajectory.record_episodes`` (the functional evaluation's
-step, ``evaluate.agent_act_fn``: greedy by default, ``sampled=True`` draws actions from pi) and cuts
-each to its own length (``trajectory.select_episode``).  ``python -m shwm_jax.evaluate RUN_DIR
---replay out.gif`` does the same for a saved run.
-
-Every frame is ``REPLAY_FIGSIZE`` at ``plots.DPI`` (960 x 540 px) and the animation runs at
-``REPLAY_FPS`` frames per second; frame t of an episode (T steps) shows, after step t's map write:
-
-* **left**, the grid: walls (dark, hatched), start (hollow circle), goal (star), the path so far
-  (dark line with markers) and the agent's cell (white square with a black edge);
-* **middle**, the neural map's uncertainty U per cell (``viridis`` on [0, 1], monotone in
-  lightness), cropped to the grid through the start-relative frame (map cell = grid cell +
-  map_size // 2 - start), with the same walls, path and agent;
-* **right**, four strips of U_enc, U_dyn, U_map and U_total up to step t (black lines, each with
-  its own line style and marker; the y range of a strip is fixed for the whole replay, the x range
-  is the longest episode).
-
-After an episode's last step a final frame (the final cell, "reached the goal" or "timed out")
-is shown for ``HOLD_FRAMES`` frames.  Layout is fixed (no layout engine), so nothing moves between
-frames; figures are drawn on an Agg canvas (no pyplot), as in ``shwm_jax.analysis.plots``.
+``record_replay``: ``trajectory.record_episodes`` (``agent.act_fn``'s step, greedy or
+``sampled=True``), each episode cut to its length (``trajectory.select_episode``); ``python -m
+shwm_jax.evaluate RUN_DIR --replay out.gif`` does it for a saved run.  Frames are ``REPLAY_FIGSIZE``
+at ``plots.DPI`` (960 x 540 px), ``REPLAY_FPS`` per second; frame t (after step t's map write)
+shows left the grid (walls, start, goal, path, agent), middle the map's U per cell (``viridis``
+on [0, 1], cropped to the grid: map cell = grid cell + map_size // 2 - start), right strips of
+U_enc, U_dyn, U_map, U_total up to t (y range fixed per replay, x range the longest episode).
+A final frame is held ``HOLD_FRAMES`` frames.  Fixed layout (nothing moves), Agg canvas, no
+pyplot.  Drawing details: docs/design-choices.md, "shwm_jax.analysis.replay".
 """
 
 from __future__ import annotations

@@ -1,43 +1,19 @@
 """Tables 3-5 of the paper, measured, and the results report of an experiment directory.
 
-    python -m shwm_jax.report results/paper          # (re)write table{3,4,5}.md/.csv and report.md
+    shwm-report results/paper                       # (re)write table{3,4,5}.md/.csv and report.md
 
-Input: an experiment directory written by ``shwm_jax.run.experiments``::
-
-    experiment.json                 command, config, versions, seeds, timing per variant, ...
-    runs/<variant>/metrics.json     DESIGN §5 schema (one per trained variant)
-    runs/references.json            the random and oracle reference policies, per seed
-    figures/*.png                   Figs. 2-8 (embedded when present)
-
-Output: ``table3.md/.csv`` (the paper's Table 3 rows plus an oracle row), ``table4.md/.csv``
-(ablations), ``table5.md/.csv`` (+ ``table5_variants.csv``: calibration of every trained
-variant), ``headline.md`` (the short table for the README) and ``report.md``.
-
-Evaluations.  The measured columns are the greedy evaluation (``per_seed[].eval``: argmax of
-pi, no epsilon), except the "Sampled success %" columns of Tables 3 and 4 and the headline
-(``per_seed[].eval_sampled``: actions drawn from pi, no epsilon, as many fresh episodes).
-Runs written before the sampled evaluation existed (no ``eval_sampled``) show "–" there, and
-so do the reference policies, which have one action rule each (their numbers are in the
-greedy columns).
-
-Statistics (all across seeds; one value per seed = the mean over that seed's evaluation
-episodes; ``shwm_jax.analysis.stats``):
-
-* mean ± sample std (ddof = 1), the 95 % percentile-bootstrap CI of the mean
-  (``scipy.stats.bootstrap``, 10,000 resamples, seeded) and the IQM
-  (``scipy.stats.trim_mean(x, 0.25)``);
-* every row against ``shwm-nm``: two-sided Welch t-test and two-sided permutation test
-  (difference of means, exact when there are at most 10,000 relabellings) on the per-seed
-  success rate and return.  The p-values are not corrected for multiple comparisons.
-
-Beside every measured value stands the paper's reported value (``PAPER_*`` below, copied
-from its §4) so the gap is visible.  Nothing here imports JAX; the module works on the
-JSON files alone, so a report can be rebuilt (or tested) without training.
+Input: an experiment directory of ``shwm_jax.run.experiments`` (experiment.json,
+runs/<variant>/metrics.json, runs/references.json, figures/).  Output: ``table3.md/.csv`` (+ an
+oracle row), ``table4.md/.csv`` (ablations), ``table5.md/.csv`` (+ ``table5_variants.csv``),
+``headline.md`` and ``report.md``.  Measured columns are the greedy evaluation except "Sampled
+success %".  Statistics across seeds (one value per seed, ``analysis.stats``): mean ± std, 95%
+bootstrap CI, IQM; against ``shwm-nm`` a Welch and a permutation test on success and return,
+uncorrected and Holm-corrected across the trained ablations of the table (``holm_family``).
+The paper's values stand beside the measured ones (``PAPER_*``).  No JAX: it works on the JSON
+files alone.  Details: docs/design-choices.md, "shwm_jax.analysis.report".
 """
-
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -295,6 +271,23 @@ def _tests(run, row, key) -> tuple[float | None, float | None]:
     return stats.welch_t_test(a, b), stats.permutation_test(a, b)
 
 
+TESTED_METRICS = ("success_rate", "avg_reward")
+
+
+def holm_family(run, rows: Sequence[str], key: str) -> dict[str, tuple[float, float]]:
+    """Holm-adjusted (Welch, permutation) p-values of the trained ablations among ``rows`` against
+    ``shwm-nm`` on ``key``: one family per table, metric and test (``stats.holm``).  The baseline
+    and the reference policies (``random``, ``oracle``) are not in the family."""
+    family = [r for r in rows if r != BASELINE and r not in REFERENCES]
+    tests = {r: _tests(run, r, key) for r in family}
+    family = [r for r in family if tests[r][0] is not None]
+    if not family:
+        return {}
+    hw = stats.holm([np.nan if tests[r][0] is None else tests[r][0] for r in family])
+    hp = stats.holm([np.nan if tests[r][1] is None else tests[r][1] for r in family])
+    return {r: (float(a), float(b)) for r, a, b in zip(family, hw, hp, strict=True)}
+
+
 def _status(run, row) -> str | None:
     failed = run["experiment"].get("failed", {})
     if row in failed:
@@ -374,13 +367,25 @@ def _nav_table(run: dict, spec, metrics: Sequence[str], title_rows: Sequence[tup
                     row_md[SAMPLED_COL] = f"{_fmt(ss, 100.0, digits)}; IQM {_num(ss['iqm'], digits, 100.0)}"
                 cells = _csv_metric_cells(SAMPLED_COL, ss)
                 row_csv.update({c: v for c, v in cells.items() if c != f"{SAMPLED_COL}_paper"})
-        for m in ("success_rate", "avg_reward"):
+        for m in TESTED_METRICS:
             pw, pp = _tests(run, key, m)
-            row_md[f"p_{m}"] = "–" if key == BASELINE or pw is None else f"{_p(pw)} / {_p(pp)}"
             row_csv[f"p_welch_{m}"] = pw
             row_csv[f"p_perm_{m}"] = pp
         md_rows.append(row_md)
         csv_rows.append(row_csv)
+    keys = [key for key, _, _ in spec]
+    for m in TESTED_METRICS:
+        adj = holm_family(run, keys, m)
+        for key, row_md, row_csv in zip(keys, md_rows, csv_rows, strict=True):
+            pw, pp = row_csv[f"p_welch_{m}"], row_csv[f"p_perm_{m}"]
+            hw, hp = adj.get(key, (None, None))
+            row_csv[f"p_welch_holm_{m}"], row_csv[f"p_perm_holm_{m}"] = hw, hp
+            if key == BASELINE or pw is None:
+                row_md[f"p_{m}"] = "–"
+            elif hw is None:
+                row_md[f"p_{m}"] = f"{_p(pw)} / {_p(pp)}"
+            else:
+                row_md[f"p_{m}"] = f"{_p(pw)} / {_p(pp)} (Holm {_p(hw)} / {_p(hp)})"
     md_cols, headers = ["Method", "seeds"], ["Method", "seeds"]
     for m, name in title_rows:
         md_cols += [m, m + "_paper"]
@@ -404,7 +409,9 @@ def _legend_nav() -> str:
         "Cells: mean ± std [95% bootstrap CI]; IQM, across seeds (one value per seed: the mean over its "
         "evaluation episodes; IQM = interquartile mean); success in %; paper = the value "
         "the paper reports; p = two-sided Welch t-test / permutation test of the per-seed values against "
-        "`shwm-nm` (uncorrected). Every column is the **greedy** evaluation (argmax of π, no ε; "
+        "`shwm-nm`, uncorrected, then in brackets Holm-corrected across the trained ablations of the "
+        "table (one family per metric and test; the reference policies are not in it). "
+        "Every column is the **greedy** evaluation (argmax of π, no ε; "
         "metrics.json `eval`) except **Sampled success %**: the same agent on as many fresh episodes "
         "with actions drawn from π (no ε; `eval_sampled`). " + SAMPLED_MISSING
     )
@@ -567,13 +574,13 @@ def _table_section(n: int, run: dict) -> str:
     return f"## {TABLE_TITLES[n]}\n\n{_context(run)}\n\n{md}{extra}"
 
 
-
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file and ``os.replace`` (never half a file)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     tmp.write_text(text)
     os.replace(tmp, path)
+
 
 def _atomic_write(path: Path, text: str) -> None:
     path = Path(path)
@@ -691,23 +698,24 @@ def findings(run: dict) -> list[str]:
             + verdict
         )
         sig = []
+        adj = holm_family(run, list(trained), "success_rate")
         for k in trained:
-            if k == BASELINE:
+            if k not in adj:
                 continue
-            pw, pp = _tests(run, k, "success_rate")
-            if pw is not None and pp is not None and pw < 0.05 and pp < 0.05:
+            hw, hp = adj[k]
+            if hw < 0.05 and hp < 0.05:
                 d = _mean(run, BASELINE, "success_rate") - _mean(run, k, "success_rate")
                 sig.append(f"`{k}` ({'+' if d > 0 else '−'}{100 * abs(d):.1f} points for `shwm-nm`)")
         n = len(run["experiment"].get("seeds") or []) or _n_seeds(run, BASELINE)
         if sig:
             out.append(
-                f"Differences in success rate against `shwm-nm` with both p < 0.05 (uncorrected, {n} "
-                "seeds): " + ", ".join(sig) + "."
+                "Differences in success rate against `shwm-nm` with both Holm-corrected p < 0.05 "
+                f"({len(adj)} ablations, {n} seeds): " + ", ".join(sig) + "."
             )
         else:
             out.append(
-                f"No trained variant differs from `shwm-nm` in success rate with both p < 0.05 "
-                f"(uncorrected, {n} seeds)."
+                f"No trained variant differs from `shwm-nm` in success rate with both Holm-corrected "
+                f"p < 0.05 ({len(adj)} ablations, {n} seeds)."
             )
     g, smp = _mean(run, BASELINE, "success_rate"), _mean(run, BASELINE, "success_rate", SAMPLED)
     if g is not None and smp is not None:
@@ -893,7 +901,7 @@ def build_report(run_dir) -> str:
         "Produced by\n\n```bash\n" + e.get("command", "python -m shwm_jax.experiments") + "\n```\n\n"
         f"{_context(run)} (seeds {_seed_text(e.get('seeds') or [])}); started {e.get('started', '?')}, "
         f"finished {e.get('finished') or 'never (see below)'}. Rebuild this report from the JSON files with "
-        f"`python -m shwm_jax.report {run_dir}`."
+        f"`shwm-report {run_dir}` (or `python -m shwm_jax report {run_dir}`)."
     )
     appended = e.get("appended") or []
     if appended:
@@ -927,7 +935,8 @@ def build_report(run_dir) -> str:
         "(`scipy.stats.bootstrap`, 10,000 resamples, seeded); IQM = `scipy.stats.trim_mean(x, 0.25)`. "
         "Against `shwm-nm`: two-sided Welch t-test (`scipy.stats.ttest_ind(equal_var=False)`) and two-sided "
         "permutation test of the difference of means (`scipy.stats.permutation_test`, exact when there are "
-        "at most 10,000 relabellings), uncorrected for multiple comparisons. The reference policies are "
+        "at most 10,000 relabellings); each uncorrected, and Holm-corrected (`stats.holm`) across the "
+        "trained ablations of a table, one family per metric and test. The reference policies are "
         "evaluated with the same seeds and episode counts as the agents (`evaluate.evaluate_reference`). "
         "The paper ran no significance tests and reports mean ± std over an unstated number of runs."
     )
@@ -961,17 +970,3 @@ def write_report(run_dir) -> Path:
     path = Path(run_dir) / "report.md"
     _atomic_write(path, build_report(run_dir))
     return path
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m shwm_jax.report", description=__doc__.split("\n\n")[0])
-    p.add_argument("run_dir", help="an experiment directory written by shwm_jax.run.experiments")
-    a = p.parse_args(argv)
-    if not (Path(a.run_dir) / "runs").is_dir():
-        p.error(f"{a.run_dir}: no runs/ directory; allowed: a directory written by shwm_jax.run.experiments")
-    print(write_report(a.run_dir))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

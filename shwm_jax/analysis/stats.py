@@ -2,20 +2,15 @@
 
 All functions are plain NumPy/SciPy (not jitted) and deterministic given ``seed``.
 
-* ``summarize``: mean, sample std (ddof=1), a bootstrap confidence interval of the
-  mean and the interquartile mean (IQM), the ``summary`` schema of ``metrics.json``.
-  The interval is the **percentile** bootstrap (``scipy.stats.bootstrap(method=
-  "percentile")``) by default.  BCa is available (``method="BCa"``) but with the
-  handful of seeds typical here its jackknife acceleration is unstable and SciPy
-  returns NaN (with a warning) for degenerate resamples, while the percentile
-  interval is always defined and always inside the sample's range.  With fewer than
-  2 values or zero variance the interval is the point ``[mean, mean]``.
+* ``summarize``: mean, sample std (ddof=1), a bootstrap confidence interval of the mean and the
+  interquartile mean (IQM, ``scipy.stats.trim_mean(values, 0.25)``), the ``summary`` schema of
+  ``metrics.json``.  The interval is the **percentile** bootstrap by default (``method="BCa"``
+  is available); with fewer than 2 values or zero variance it is the point ``[mean, mean]``.
 * ``welch_t_test``: two-sided Welch t-test p-value, made total for constant samples.
 * ``permutation_test``: two-sided permutation test of the difference of means.
 * ``format_mean_ci`` / ``markdown_table`` / ``write_csv``: table output.
 
-``rliable`` is not used (it does not import next to pandas 3); IQM is
-``scipy.stats.trim_mean(values, 0.25)`` as rliable computes it.
+Why percentile and not BCa, why not rliable: docs/design-choices.md, "shwm_jax.analysis.stats".
 """
 
 from __future__ import annotations
@@ -67,8 +62,8 @@ def summarize(
     * ``mean``: arithmetic mean;
     * ``std``: sample standard deviation (``ddof=1``), 0.0 for a single value;
     * ``ci95``: ``[lo, hi]``, a ``confidence`` bootstrap interval of the mean
-      (``scipy.stats.bootstrap``, ``method`` = ``"percentile"`` by default, see the module
-      docstring; resampling from ``np.random.default_rng(seed)``, so deterministic given
+      (``scipy.stats.bootstrap``, ``method`` = ``"percentile"`` by default, see
+      docs/design-choices.md; resampling from ``np.random.default_rng(seed)``, so deterministic given
       ``seed``).  ``[mean, mean]`` for fewer than 2 values or zero variance.  The key is
       ``ci95`` whatever ``confidence`` is (the schema of ``metrics.json``);
     * ``iqm``: interquartile mean, ``scipy.stats.trim_mean(values, 0.25)`` (25 % cut from

@@ -1,26 +1,17 @@
 """One greedy episode of a trained agent, recorded step by step (for the paper's Figs. 4-7).
 
-``record_episodes(key, agent_params, wm_params, config, num_episodes)`` plays ``num_episodes``
-independent greedy episodes (argmax, no epsilon, the latent of ``config.policy_latent``: the step of
-``evaluate.agent_act_fn``, i.e. ``ppo.agent_forward``) for exactly
-``max_steps`` steps with ``env.reset`` + ``env.step_env`` (no auto-reset) and keeps, for every
-step ``t``:
-
-* ``pos`` [T + 1, 2]: the agent's cell before step t (row T: after the last step);
-* ``obs`` [T, N, N, C]: the observation the action of step t responds to;
-* ``action``, ``reward``, ``alive`` (the episode was still running at step t);
-* ``u_enc``, ``u_dyn``, ``u_map``, ``u_total``, ``map_norm``: the agent's uncertainty
-  components at step t (U_map is the read *before* the write of step t);
-* ``map_features`` [T, H, W, F], ``map_uncertainty`` [T, H, W]: the dense
-  ``neural_map.MapState`` right *after* the write of step t (start-relative frame, DESIGN §3:
-  ``map cell = grid cell + map_size // 2 - start``).
-
-After the episode ends nothing changes (the env state, observation and map are frozen): the
-masked scan is ``evaluate.run_episodes``' (``evaluate.scan_episodes``).  ``select_episode`` cuts
-one episode to its own length.  Everything is one jitted ``lax.scan`` vmapped over episodes.
-
-``reconstruct(wm_params, obs, config)`` is the world model's reconstruction of observations
-(encode with the latent mean, decode), for Fig. 7.
+``record_episodes(key, agent_params, wm_params, config, num_episodes)`` plays independent greedy
+episodes (argmax, no epsilon, the latent of ``config.policy_latent``: ``agent.act_fn``'s step,
+i.e. ``agent.forward``) for exactly ``max_steps`` = T steps with ``env.reset`` +
+``env.step_env`` (no auto-reset), one jitted ``lax.scan`` vmapped over episodes, and keeps:
+``pos`` [T + 1, 2] (the agent's cell before step t; row T after the last step), ``obs``
+[T, N, N, C] (what step t's action responds to), ``action``, ``reward``, ``alive`` (still running
+at t), ``u_enc``, ``u_dyn``, ``u_map`` (read *before* step t's write), ``u_total``, ``map_norm``
+[T], and the dense ``neural_map.MapState`` right *after* step t's write: ``map_features``
+[T, H, W, F], ``map_uncertainty`` [T, H, W] (start-relative frame, DESIGN §3: map cell = grid cell
++ map_size // 2 - start).  After the episode ends nothing changes (``evaluate.scan_episodes``'s
+masked scan); ``select_episode`` cuts one episode to its own length.  ``reconstruct(wm_params,
+obs, config)``: the world model's reconstruction (encode with the latent mean, decode), Fig. 7.
 """
 
 from __future__ import annotations
@@ -30,15 +21,15 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from shwm_jax.core import evaluate, world_model
+from shwm_jax.core import agent, evaluate, world_model
 
 __all__ = ["record_episodes", "select_episode", "pick_episode", "reconstruct", "record_greedy_episode"]
 
 
 def _record(key, agent_params, wm_params, config, num_episodes: int, sampled: bool = False):
     env, params = envs.make(config.env_id)
-    act = evaluate.agent_act_fn(agent_params, wm_params, config, sampled=sampled)
-    carry0 = evaluate.agent_carry_init(config)
+    act = agent.act_fn(agent_params, wm_params, config, sampled=sampled)
+    carry0 = agent.carry_init(config)
 
     def one(key):
         k_reset, k_run = jax.random.split(key)
@@ -78,7 +69,7 @@ def record_episodes(
     key, agent_params, wm_params, config, num_episodes: int = 4, sampled: bool = False
 ) -> dict[str, np.ndarray]:
     """``num_episodes`` recorded greedy episodes (``sampled=True``: actions drawn from pi, no epsilon,
-    as ``evaluate.agent_act_fn``); numpy arrays with a leading episode axis (module doc)."""
+    as ``agent.act_fn``); numpy arrays with a leading episode axis (module doc)."""
     if not isinstance(num_episodes, int) or num_episodes < 1:
         raise ValueError(f"num_episodes={num_episodes!r} is invalid; allowed: an integer >= 1")
     out = _record_jit(key, agent_params, wm_params, config, num_episodes, sampled)

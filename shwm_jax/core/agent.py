@@ -1,28 +1,15 @@
-"""The SHWM-NM agent's per-step computation (DESIGN §3, paper §3.2.2-3.2.3).
+"""The SHWM-NM agent's per-step computation: the one owner of perceive, map step and act.
 
-Per step, in this order:
-
-1. encode o_t -> z_t = [d_t; s_t] and U_enc (Eq. 8-11);
-2. U_dyn from the ensemble's prediction of z_t given (z_{t-1}, a_{t-1}) (Eq. 12-14;
-   0 on an episode's first step);
-3. read the neural map with q = MLP_query(z_t) -> context c_t and U_map (Eq. 19-22);
-4. U_total = clip(U_enc/10 + U_dyn/10 + U_map, 0, 1) (Eq. 7, 15);
-5. write f(z_t) at the agent's cell (Eq. 17-18) with the write uncertainty of
-   ``config.map_write_uncertainty`` ("local" = clip(U_enc/10 + U_dyn/10, 0, 1), the
-   default; "total" = U_total as Eq. 18 reads literally);
-6. policy and value on [z_t; c_t; U_total] (Eq. 24), epsilon of Eq. 25.
-
-Steps 1-2 depend only on the (frozen) world model, so the rollout stores z, U_enc and
-U_dyn and the PPO loss *replays* steps 3-6 (``map_step``) from the map state stored at
-the segment start; that is how gradients reach f and MLP_query.
-
-Variants (DESIGN §4, switches on ``Config``):
-
-* ``no-map``: c = 0 and U_map = 0; nothing is written.
-* ``no-uncertainty-propagation``: U_total is computed for the bonus only.  The policy
-  sees 0 in its place, the map write uses u = 0 (a plain neural map), the read's
-  penalty gamma is 0, and epsilon is the un-modulated schedule
-  max(eps_min, eps_max * decay^u).
+Per step (DESIGN §3, paper §3.2.2-3.2.3): 1. z_t = [d_t; s_t] and U_enc (Eq. 8-11); 2. U_dyn of
+the ensemble's prediction of z_t from (z_{t-1}, a_{t-1}) (Eq. 12-14; 0 on a first step);
+3. read the map with q = MLP_query(z_t): context c_t and U_map (Eq. 19-22); 4. U_total
+(Eq. 7, 15); 5. write f(z_t) at the agent's cell (Eq. 17-18, write uncertainty of
+``config.map_write_uncertainty``); 6. policy and value on [z_t; c_t; U_total] (Eq. 24), epsilon
+(Eq. 25).  ``perceive`` is steps 1-2, ``map_step`` steps 3-6, ``forward`` all six on an
+``ActorCarry`` (one env; the rollout vmaps it), ``act_fn``/``carry_init`` the evaluation's
+policy step.  PPO replays steps 3-6 from the segment's first map (``replay_segment``), which is
+how gradients reach f and MLP_query.  Variants switch parts off (``Config.for_variant``;
+docs/design-choices.md, "shwm_jax.core.agent").
 """
 
 from __future__ import annotations
@@ -33,8 +20,10 @@ import distrax
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+from flax import struct
 
-from shwm_jax.core import neural_map, uncertainty
+import envs
+from shwm_jax.core import neural_map, uncertainty, world_model
 from shwm_jax.core.config import Config
 
 
@@ -187,8 +176,6 @@ def perceive(wm_params, obs, prev_z, prev_action, first, key, config: Config):
 
     Depends on the world model only, which is frozen in phase 3.
     """
-    from shwm_jax.core import world_model  # late import: world_model imports networks
-
     latent = world_model.encode(wm_params, obs, config, key)
     u_enc = world_model.latent_u_enc(latent, config)
     members = world_model.predict_next(wm_params, prev_z, prev_action, config)
@@ -285,3 +272,113 @@ def replay_segment(
         post_tot = uncertainty.u_total(post.u_enc, post.u_dyn, post_u_map, config)
         post_values = _heads(params, nets, post.z, post_ctx, post_tot, config)[1]
     return logits, values_out, smooth, post_values
+
+
+# --------------------------------------------------------------------- one agent step
+@struct.dataclass
+class ActorCarry:
+    """Per-environment recurrent state carried between steps (leading axis = env)."""
+
+    env_state: envs.EnvState
+    obs: jax.Array
+    map_state: neural_map.SlotMap  # the written cells only (``neural_map.SlotMap``: K = max_init_cells)
+    prev_z: jax.Array
+    prev_action: jax.Array
+    first: jax.Array  # the current obs is an episode's first
+    u_dyn: jax.Array  # U_dyn of the current obs, from the ensemble's prediction at the previous step
+
+
+def map_size_for(config: Config) -> int:
+    return config.resolved_map_size(envs.PRESETS[config.env_id].size)
+
+
+def max_init_cells(config: Config) -> int:
+    """At most how many cells the map carried into a segment holds: one per step of the episode."""
+    m = map_size_for(config)
+    return min(m * m, int(envs.PRESETS[config.env_id].max_steps))
+
+
+def fresh_maps(config: Config, num_envs: int) -> neural_map.SlotMap:
+    one = neural_map.init_slots(map_size_for(config), config.feature_dim, max_init_cells(config))
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (num_envs, *x.shape)), one)
+
+
+def forward(
+    agent_params,
+    wm_params,
+    c: ActorCarry,
+    key,
+    updates_done,
+    config: Config,
+    known_u_dyn: bool = False,
+):
+    """One agent's steps 1-6 (unbatched ``c``).
+
+    With ``known_u_dyn`` the carry's ``u_dyn`` (computed by the rollout right after the
+    previous action, see ``rollout``) is used instead of re-running the ensemble on
+    (prev_z, prev_action): same number, one ensemble pass per step instead of two.
+    """
+    nets = make_nets(config)
+    # the latent the policy sees, in training and evaluation alike (config.policy_latent)
+    k = key if config.policy_latent == "sample" else None
+    if known_u_dyn:
+        latent = world_model.encode(wm_params, c.obs, config, k)
+        z, u_enc = latent.z, world_model.latent_u_enc(latent, config)
+        u_dyn = jnp.where(c.first, 0.0, c.u_dyn)
+    else:
+        z, u_enc, u_dyn = perceive(wm_params, c.obs, c.prev_z, c.prev_action, c.first, k, config)
+    m = map_size_for(config)
+    map_state = neural_map.reset_where(c.map_state, c.first, m, config.feature_dim)
+    cell = neural_map.cell_index(c.env_state.agent_pos, c.env_state.start_pos, m)
+    map_state, out = map_step(agent_params, nets, map_state, cell, z, u_enc, u_dyn, updates_done, config)
+    return z, u_enc, u_dyn, cell, map_state, out
+
+
+def act_fn(agent_params, wm_params, config, sampled: bool = False):
+    """SHWM-NM policy step for ``run_episodes``, no epsilon, the latent of ``config.policy_latent``
+    (the mean by default, as in training).
+
+    Greedy (``sampled=False``, DESIGN §5's ``eval``): the argmax of pi; the step's key goes to
+    ``forward`` as is (it is used only for a sampled latent).  Sampled
+    (``sampled=True``, ``eval_sampled``): the key is split in two, one for the latent and one
+    for the action, drawn from ``distrax.Categorical(logits)`` (pi itself, not the
+    epsilon-mixture of training).
+
+    The carry is (map state, previous latent, previous action); aux holds the
+    uncertainty components of each step and the map's mean feature norm.
+    """
+
+    def act(carry, key, obs, env_state, first):
+        map_state, prev_z, prev_action = carry
+        c = ActorCarry(env_state, obs, map_state, prev_z, prev_action, first, jnp.float32(0))
+        if sampled:
+            k_z, k_act = jax.random.split(key)
+        else:
+            k_z, k_act = key, None  # greedy: the key exactly as before (the latent's only)
+        z, u_enc, u_dyn, _, map_after, out = forward(agent_params, wm_params, c, k_z, jnp.int32(0), config)
+        if sampled:
+            action = distrax.Categorical(logits=out.logits).sample(seed=k_act).astype(jnp.int32)
+        else:
+            action = jnp.argmax(out.logits).astype(jnp.int32)
+        aux = {
+            "u_enc": u_enc,
+            "u_dyn": u_dyn,
+            "u_map": out.u_map,
+            "u_total": out.u_total,
+            "map_norm": out.map_norm,
+        }
+        return action, (map_after, z, action), aux
+
+    return act
+
+
+def carry_init(config, slots: bool = False):
+    """(empty map, previous latent, previous action) of an episode's start; ``slots`` holds the map as
+    a ``neural_map.SlotMap`` (its written cells only: the same numbers, far less memory per episode),
+    else as the dense ``MapState`` that ``trajectory`` and ``policy`` show."""
+    m = map_size_for(config)
+    if slots:
+        empty = neural_map.init_slots(m, config.feature_dim, max_init_cells(config))
+    else:
+        empty = neural_map.init(m, config.feature_dim)
+    return (empty, jnp.zeros((config.latent_dim,)), jnp.int32(0))

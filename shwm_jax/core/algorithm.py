@@ -4,7 +4,7 @@
     out = jax.jit(jax.vmap(train))(jax.random.split(key, num_seeds))
 
 Phases: 1 collect random-policy episodes (``data.collect``), 2 pre-train the world model
-(``world_model.pretrain``, Eq. 28-35), 3 PPO with the uncertainty bonus (``ppo``, Eq. 25-27),
+(``pretrain.pretrain``, Eq. 28-35), 3 PPO with the uncertainty bonus (``ppo``, Eq. 25-27),
 4 evaluation: greedy (``TrainOutput.eval``) and sampled from pi (``TrainOutput.eval_sampled``,
 with ``fold_in(eval key, 1)``, so the greedy numbers do not depend on it).  The seed's key is
 split once into one key per phase (``phase_keys``), so the chunked driver
@@ -21,7 +21,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from shwm_jax.core import calibration, data, evaluate, ppo, world_model
+from shwm_jax.core import calibration, data, evaluate, ppo, pretrain
 from shwm_jax.core.config import Config
 
 
@@ -51,13 +51,13 @@ def phase1(key, config: Config):
 
 
 def phase2(key, dataset, config: Config):
-    params, history = world_model.pretrain(key, dataset, config)
+    params, history = pretrain.pretrain(key, dataset, config)
     return params, history, phase2_metrics(params, dataset, config)
 
 
 def phase2_metrics(params, dataset, config: Config) -> dict:
     """The test-split metrics (Eq. 33-35) and calibration inputs of the pre-trained world model."""
-    metrics = world_model.world_model_metrics(params, dataset, config, "test")
+    metrics = pretrain.world_model_metrics(params, dataset, config, "test")
     metrics.update(calibration.calibration_inputs(params, dataset, config))
     return metrics
 

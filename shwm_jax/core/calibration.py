@@ -1,24 +1,18 @@
 """Calibration of the ensemble's regression uncertainty (paper Table 5, done properly).
 
-For every valid transition of a split the ensemble predicts the next latent; per
-latent dimension d the *predicted variance* is the ensemble's (population) variance
-``var_m z^(m)_d`` and the *observed error* the squared error of the ensemble mean
-``(zbar_d - z*_d)^2`` against the target ``sg([d_{t+1}; mu_{t+1}])``.  From these:
+Per valid transition of a split and latent dim d: predicted variance ``var_m z^(m)_d`` (the
+ensemble's population variance) and observed error ``(zbar_d - z*_d)^2`` of the ensemble mean
+against the target z* = sg([d_{t+1}; mu_{t+1}]).  ``calibration_inputs`` is jittable (it runs in
+the seed-vmapped phase 2); ``calibration_metrics`` runs on the host (numpy/scipy) and gives:
 
-* ``ece``: regression expected calibration error over (transition, dimension) pairs —
-  sort by predicted variance, cut into ``num_bins`` (10) *equal-count* bins, and take
-  ``sum_b (n_b / n) |mean_b(var) - mean_b(err)|``;
-* ``unc_err_pearson`` / ``unc_err_spearman``: correlation across transitions of
-  U_dyn (the sum of the per-dimension variances, Eq. 14) with the squared error
-  ``||zbar - z*||^2`` (Eq. 31/33);
-* ``nll``: mean Gaussian negative log-likelihood per dimension,
-  ``0.5 (log(2 pi var) + err / var)``, with ``var`` floored at 1e-6;
-* the same three after fitting one variance scale ``s`` on the validation split
-  (``s = mean(err / var)``, the NLL minimiser): ``ece_scaled``, ``nll_scaled``,
-  ``variance_scale`` (the "temperature scaling" the paper names as future work).
-
-``calibration_inputs`` is jittable (it runs inside the seed-vmapped phase 2);
-``calibration_metrics`` runs on the host with numpy/scipy.
+* ``ece``: regression ECE over (transition, dim) pairs: sort by predicted variance, ``num_bins``
+  (10) equal-count bins, ``sum_b (n_b / n) |mean_b(var) - mean_b(err)|``;
+* ``unc_err_pearson`` / ``unc_err_spearman``: correlation across transitions of U_dyn (Eq. 14,
+  the summed variances) with ``||zbar - z*||^2`` (Eq. 31/33);
+* ``nll``: mean Gaussian NLL per dim ``0.5 (log(2 pi var) + err / var)``, var floored at 1e-6;
+* ``ece_scaled``, ``nll_scaled``, ``variance_scale``: the same after one variance scale ``s =
+  mean(err / var)`` (the NLL minimiser) fitted on the validation split (the "temperature scaling"
+  the paper names as future work).
 """
 
 from __future__ import annotations
@@ -105,12 +99,12 @@ def calibration_inputs(params, dataset, config) -> dict[str, jax.Array]:
 
     Uses the latent mean z = [d; mu] as input and target, like ``world_model_metrics``.
     """
-    from shwm_jax.core import data, world_model
+    from shwm_jax.core import data, pretrain, world_model
 
     out = {}
     for split, prefix in (("test", "calib_"), ("val", "calib_val_")):
         ds = data.split_episodes(dataset, split, config)
-        (d, mu, _), (d1, mu1, _) = world_model.encode_split(params, ds, config)
+        (d, mu, _), (d1, mu1, _) = pretrain.encode_split(params, ds, config)
         z = jnp.concatenate([d, mu], axis=-1)
         target = jnp.concatenate([d1, mu1], axis=-1)
         members = world_model.predict_next(params, z, ds.action, config)

@@ -1,22 +1,18 @@
-"""Configuration: every hyperparameter of the paper's Table 2 and §3.3.2, the budgets
-of Algorithm 1 and the variant switches of DESIGN §4, in one frozen dataclass.
+"""Configuration: every hyperparameter of the paper's Table 2 and §3.3.2, the budgets of
+Algorithm 1 and the variant switches of DESIGN §4, in one frozen dataclass.
 
 ``Config`` is a ``flax.struct`` dataclass, i.e. a pytree:
 
-* fields declared with ``static(...)`` change shapes or Python control flow (network
-  sizes, budgets, the variant, the env preset).  They live in the tree *definition*,
-  so two configs that differ in them compile separately;
-* every other field is a float leaf.  A sweep over, say, ``policy_lr`` or ``eta``
-  passes configs that differ only in leaves, so ``jax.jit(train)`` compiles once and
-  the points can be stacked and ``vmap``ped.
-
-Inside jitted code always read numeric hyperparameters from the config argument (do
-not close over Python floats) so they stay traced.
+* fields declared with ``static(...)`` change shapes or Python control flow (network sizes,
+  budgets, the variant, the env preset); they live in the tree *definition*, so two configs that
+  differ in them compile separately;
+* every other field is a float leaf: configs that differ only in leaves share one compilation of
+  ``jax.jit(train)`` and can be stacked and ``vmap``ped.  Jitted code reads numeric
+  hyperparameters from the config argument (never a closed-over Python float).
 
 Presets: ``paper`` (Algorithm 1 as written), ``full`` (more envs and updates), ``rooms``
-(``full``'s pre-training, a phase 3 tuned for GridNav-Rooms-13x13), ``smoke`` (seconds, for
-tests).  ``Config.validate()`` rejects out-of-range values with a message naming the field, the
-value and the allowed range.
+(``full``'s pre-training, phase 3 tuned for GridNav-Rooms-13x13), ``smoke`` (seconds, for tests).
+``Config.validate()`` rejects out-of-range values, naming the field, the value and the range.
 """
 
 from __future__ import annotations
@@ -79,7 +75,7 @@ class Config:
     # Free bits (Kingma et al. 2016): the KL term of the loss is sum_j max(kl_free_bits, E_batch KL_j)
     # over the stochastic dims j (nats per dim; a dim below the threshold gets no KL gradient).
     # 0 = the plain Eq. 30 KL, with which s collapsed to the prior (test U_enc 1.000); 0.5 gives
-    # U_enc 0.25 at the paper preset (paper: 0.241), recon unchanged (world_model docstring).
+    # U_enc 0.25 at the paper preset (paper: 0.241), recon unchanged (docs/design-choices.md).
     kl_free_bits: float = 0.5
     # Pre-training runs in compiled chunks of this many epochs, with a checkpoint of the partial state
     # (world-model parameters, Adam state, epochs done, history so far) after every chunk but the

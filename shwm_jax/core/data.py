@@ -1,28 +1,16 @@
 """Phase 1 of Algorithm 1: random-policy episodes, the 70/15/15 split by episode, minibatches.
 
-``collect(key, config)`` runs ``config.collect_episodes`` episodes of the uniform random policy
-with the environment ``vmap``ped over episodes and ``lax.scan``ned over time, in one jitted
-call, into fixed-shape arrays ``[E, T, ...]`` (T = the env's ``max_steps``) with a validity
-``mask``.  Step t of episode e holds the transition (o_t, a_t, r_t, o_{t+1}, done_t) and the
-agent's positions before and after it.  Every episode ends (terminated or truncated) by
-t = T - 1, so ``mask[e]`` is a prefix of ``length[e]`` ones; the padding after it is all
-zeros.  Within an episode ``next_obs[e, t] == obs[e, t + 1]`` exactly (the env returns the
-observation it is then stepped from), which lets the world model encode each observation once
-(``world_model``); ``next_obs[e, length - 1]`` is the episode's final observation.
-
-Episodes are split by a random permutation: ``int(E * train_frac)`` train (id 0),
-``int(E * val_frac)`` validation (id 1), the rest test (id 2), so the split sizes are static
-and no episode is shared between splits.  ``split_episodes`` gathers one split into a
-``Dataset`` with a static episode count (jit/vmap friendly: which episodes is traced, how many is
-not).
-
-Minibatches without a host round-trip: ``epoch_orders`` draws random orders of a split's
-transitions with the valid ones first (one per consumer); step k of an epoch takes positions
-``[k*B, (k+1)*B)`` of an order (a ``dynamic_slice``), for k < ``num_batches(n_valid, B)`` =
-ceil(n_valid / B).  So an epoch visits each valid transition exactly once per order, only the last
-batch can be partial (its padding has mask 0), and no fully padded batch is computed.
-``world_model.pretrain`` takes its minibatches this way, with a further per-member permutation
-inside each block of M batches.
+``collect(key, config)``: ``config.collect_episodes`` episodes of the uniform random policy (env
+``vmap``ped over episodes, ``lax.scan`` over time, one jitted call) into fixed-shape ``[E, T, ...]``
+arrays (T = the env's ``max_steps``) with a validity ``mask``.  Step t of episode e holds
+(o_t, a_t, r_t, o_{t+1}, done_t) and the agent's positions before and after it.  Invariants:
+``mask[e]`` is a prefix of ``length[e]`` ones (every episode ends by t = T - 1), padding is all
+zeros, and ``next_obs[e, t] == obs[e, t + 1]`` within an episode.  ``split_episodes``: a random
+permutation gives ``int(E * train_frac)`` train (id 0), ``int(E * val_frac)`` validation (id 1),
+the rest test (id 2); static sizes, disjoint splits.  ``epoch_orders``: random orders of a split's
+transitions, valid first; step k < ``num_batches(n_valid, B)`` = ceil(n_valid / B) takes positions
+``[k*B, (k+1)*B)`` (a ``dynamic_slice``), so each valid transition comes once per order and only
+the last batch can be partial.  Notes: docs/design-choices.md, "shwm_jax.core.data".
 """
 
 from __future__ import annotations

@@ -1,36 +1,15 @@
-"""Generic episode runner and reference-policy evaluation (DESIGN §5).
+"""Episode runner and reference-policy evaluation (DESIGN §5).
 
-``run_episodes`` plays ``num_episodes`` independent episodes in parallel with any policy
-written as a per-episode step function, for exactly ``params.max_steps`` steps inside one
-``lax.scan`` with an "alive" mask (``env.reset`` + ``env.step_env``, no auto-reset).  It is
-a pure function of its key, so it can be jitted (``env``, ``act_fn`` and ``num_episodes``
-static, see ``run_episodes_jit``) or traced inside a larger jitted program.
-
-The policy step ``act_fn(carry, key, obs, env_state, first) -> (action, new_carry, aux)``
-sees one episode (it is vmapped over episodes):
-
-* ``carry`` -- the policy's per-episode recurrent state (e.g. a neural map), any pytree;
-* ``key``   -- a fresh PRNG key for this episode and step;
-* ``obs``   -- float32[N, N, C], the observation the action responds to;
-* ``env_state`` -- the ``EnvState`` (privileged; reference policies use it);
-* ``first`` -- bool scalar, True on the episode's first step;
-* ``aux``   -- dict of float scalars (may be empty) averaged over the episode's alive steps.
-
-``carry_init`` is a single episode's initial carry, broadcast to every episode
-(``jnp.broadcast_to``); a policy that needs per-episode random initialisation can do it in
-``act_fn`` when ``first`` is True.  After an episode ends its env state, observation and
-carry are frozen, so ``act_fn`` never sees a finished episode's successor states change.
-
-Conventions (DESIGN §5): the return is undiscounted; ``length`` counts steps and equals the
-step limit for failures; ``optimal_length`` is the BFS distance start -> goal;
-``path_efficiency`` is ``optimal_length / length`` for successes and 0 for failures;
-``timed_out`` marks the episodes the env truncated at the step limit without reaching the goal;
-``timeout_rate`` (``summarize``) is their fraction.  GridNav episodes end only at the goal or
-at the step limit, so there ``success_rate + timeout_rate == 1``.
-
-The agent (``agent_act_fn``, ``evaluate_agent``) is evaluated two ways: greedy (the default:
-argmax of pi, no epsilon; DESIGN §5's ``eval``) and sampled (``sampled=True``: actions drawn
-from pi, no epsilon; ``eval_sampled``).  Both use the latent of ``config.policy_latent``.
+``run_episodes`` plays ``num_episodes`` episodes in parallel for exactly ``max_steps`` steps in
+one ``lax.scan`` with an "alive" mask (no auto-reset; a finished episode's state, observation
+and carry are frozen); a pure function of its key.  A policy is a per-episode step
+``act_fn(carry, key, obs[N, N, C], env_state, first) -> (action, carry, aux)`` (vmapped over
+episodes; ``aux``: float scalars averaged over the alive steps), started from ``carry_init``.
+Conventions: undiscounted return; ``length`` = the step limit for failures; ``optimal_length``
+= the shortest path start -> goal; ``path_efficiency`` = optimal / length for successes, else
+0; on GridNav ``success_rate + timeout_rate == 1``.  ``evaluate_agent`` runs the agent
+(``agent.act_fn``) greedily (argmax of pi, no epsilon: ``eval``) or sampled from pi
+(``eval_sampled``); ``evaluate_reference`` the random and oracle policies.
 """
 
 from __future__ import annotations
@@ -39,13 +18,13 @@ import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
-import distrax
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import envs
 from envs.grid_nav import EnvParams, EnvState, GridNav
+from shwm_jax.core import agent
 
 ActFn = Callable[
     [Any, jax.Array, jax.Array, EnvState, jax.Array], tuple[jax.Array, Any, dict[str, jax.Array]]
@@ -257,67 +236,11 @@ __all__ = [
 ]
 
 
-# --------------------------------------------------------------------- the agent
-def agent_act_fn(agent_params, wm_params, config, sampled: bool = False):
-    """SHWM-NM policy step for ``run_episodes``, no epsilon, the latent of ``config.policy_latent``
-    (the mean by default, as in training).
-
-    Greedy (``sampled=False``, DESIGN §5's ``eval``): the argmax of pi; the step's key goes to
-    ``ppo.agent_forward`` as is (it is used only for a sampled latent).  Sampled
-    (``sampled=True``, ``eval_sampled``): the key is split in two, one for the latent and one
-    for the action, drawn from ``distrax.Categorical(logits)`` (pi itself, not the
-    epsilon-mixture of training).
-
-    The carry is (map state, previous latent, previous action); aux holds the
-    uncertainty components of each step and the map's mean feature norm.
-    """
-    from shwm_jax.core import ppo
-
-    def act(carry, key, obs, env_state, first):
-        map_state, prev_z, prev_action = carry
-        c = ppo.ActorCarry(env_state, obs, map_state, prev_z, prev_action, first, jnp.float32(0))
-        if sampled:
-            k_z, k_act = jax.random.split(key)
-        else:
-            k_z, k_act = key, None  # greedy: the key exactly as before (the latent's only)
-        z, u_enc, u_dyn, _, map_after, out = ppo.agent_forward(
-            agent_params, wm_params, c, k_z, jnp.int32(0), config
-        )
-        if sampled:
-            action = distrax.Categorical(logits=out.logits).sample(seed=k_act).astype(jnp.int32)
-        else:
-            action = jnp.argmax(out.logits).astype(jnp.int32)
-        aux = {
-            "u_enc": u_enc,
-            "u_dyn": u_dyn,
-            "u_map": out.u_map,
-            "u_total": out.u_total,
-            "map_norm": out.map_norm,
-        }
-        return action, (map_after, z, action), aux
-
-    return act
-
-
-def agent_carry_init(config, slots: bool = False):
-    """(empty map, previous latent, previous action) of an episode's start; ``slots`` holds the map as
-    a ``neural_map.SlotMap`` (its written cells only: the same numbers, far less memory per episode),
-    else as the dense ``MapState`` that ``trajectory`` and ``policy`` show."""
-    from shwm_jax.core import neural_map, ppo
-
-    m = ppo.map_size_for(config)
-    if slots:
-        empty = neural_map.init_slots(m, config.feature_dim, ppo.max_init_cells(config))
-    else:
-        empty = neural_map.init(m, config.feature_dim)
-    return (empty, jnp.zeros((config.latent_dim,)), jnp.int32(0))
-
-
 def evaluate_agent(
     key, agent_params, wm_params, config, num_episodes: int | None = None, sampled: bool = False
 ) -> dict:
     """Evaluation on ``config.eval_episodes`` fresh episodes (jittable, vmappable over seeds):
-    greedy by default, actions drawn from pi with ``sampled=True`` (``agent_act_fn``).
+    greedy by default, actions drawn from pi with ``sampled=True`` (``agent.act_fn``).
 
     Returns jnp scalars: avg_reward, success_rate, trajectory_length, optimal_length,
     path_efficiency, timeout_rate and the mean (over each episode's steps, then episodes) of
@@ -325,8 +248,8 @@ def evaluate_agent(
     """
     env, params = envs.make(config.env_id)
     n = config.eval_episodes if num_episodes is None else num_episodes
-    act = agent_act_fn(agent_params, wm_params, config, sampled=sampled)
-    metrics, aux = run_episodes(key, env, params, act, agent_carry_init(config, slots=True), n)
+    act = agent.act_fn(agent_params, wm_params, config, sampled=sampled)
+    metrics, aux = run_episodes(key, env, params, act, agent.carry_init(config, slots=True), n)
     return {
         **summarize_jnp(metrics),
         **{k: jnp.mean(v) for k, v in aux.items()},
@@ -336,4 +259,3 @@ def evaluate_agent(
 def summarize_jnp(metrics: EpisodeMetrics) -> dict:
     """``summarize`` in jnp (traceable; float32 means, without aux)."""
     return _means(metrics, lambda x: jnp.mean(x.astype(jnp.float32)))
-

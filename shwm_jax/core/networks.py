@@ -1,47 +1,18 @@
 """Flax linen modules of the stochastic hybrid world model (paper §3.2.1, §3.3.2; DESIGN §3).
 
-* ``Encoder`` (Eq. 8-10): 3 x Conv(3x3, stride 2, padding 1) with 32/64/128 channels and ReLU,
-  flatten, three Dense(16) heads ``d``, ``mu`` and ``log sigma^2`` (clipped to
-  ``[logvar_min, logvar_max]``).  The hybrid latent is z = [d; s] with
-  s ~ N(mu, diag(sigma^2)) (``sample_stochastic``, a ``distrax.Normal``).  d is layer-normalised
-  over its 16 dims without a learned scale or shift (``normalize_d``): nothing else fixes its
-  scale, which otherwise grows without bound under reconstruction training (``world_model``).
-* ``Decoder``: Dense(32 -> h3*w3*128) -> 3 x ConvTranspose(3x3, stride 2) with 64/32/C channels
-  (ReLU between) -> sigmoid, cropped to exactly ``out_shape`` = (N, N, C).  h3 = ceil(N/8) is
-  the encoder's last spatial size, so the decoder mirrors the encoder for any grid size:
-  8x8 -> 1x1 -> 2, 4, 8; 13x13 -> 2x2 -> 4, 8, 16 -> crop 13.
-* ``TransitionEnsemble`` (Eq. 12): M members, each MLP(32+4 -> 256 -> 256 -> 32) with ReLU,
-  written as *one* ``nn.vmap``-lifted ``TransitionMLP``: parameters are stacked with a leading
-  member axis and ``split_rngs={"params": True}`` gives every member its own initialisation.
+* ``Encoder`` (Eq. 8-10): 3 x Conv(3x3, stride 2, padding 1; 32/64/128 channels, ReLU), flatten,
+  three Dense(16) heads ``d``, ``mu``, ``log sigma^2`` (clipped to ``[logvar_min, logvar_max]``);
+  z = [d; s], s ~ N(mu, diag(sigma^2)) (``sample_stochastic``); d is layer-normalised over its
+  16 dims without scale or shift (``normalize_d``).
+* ``Decoder``: Dense(32 -> h3*w3*128) -> 3 x ConvTranspose(3x3, stride 2; 64/32/C channels) ->
+  sigmoid, cropped to ``out_shape`` = (N, N, C); h3 = ceil(N/8) (8x8 -> 1x1; 13x13 -> 2x2).
+* ``TransitionEnsemble`` (Eq. 12): M members MLP(32+4 -> 256 -> 256 -> 32), one ``nn.vmap`` of
+  ``TransitionMLP`` (parameters stacked on a leading member axis, each member its own init).
 * ``RewardHead``: MLP(32 -> 128 -> 64 -> 1), r_hat_t = head(z_{t+1}).
 
-Convolutions as im2col + matmul
--------------------------------
-``flax.linen.Conv``/``ConvTranspose`` on these tiny (8x8) inputs run at about 15-20 GFLOP/s on
-the 2-core CPU, while the same arithmetic as one matmul runs several times faster, so both are
-written here as small linen modules with the parameter layout of ``nn.Conv`` (``kernel``
-[kh, kw, C_in, C_out], ``bias`` [C_out], LeCun-normal init):
-
-* ``Conv2dIm2col``: pad, gather the 3x3 patches with 9 strided slices (no gather op), one
-  ``[B*Ho*Wo, 9*C_in] @ [9*C_in, C_out]`` matmul.  Identical to
-  ``lax.conv_general_dilated(x, kernel, (2, 2), ((1, 1), (1, 1)))`` and to
-  ``nn.Conv(features, (3, 3), strides=2, padding=1)`` with the same parameters.
-* ``ConvTranspose2dIm2col``: PyTorch ``ConvTranspose2d(k=3, stride=2, padding=1,
-  output_padding=1)`` semantics (output 2H x 2W; input pixel i feeds outputs o = 2i + k - 1 for
-  tap k).  Computed as one ``[B*H*W, C_in] @ [C_in, 9*C_out]`` matmul (every tap of every input
-  pixel, no multiplications by inserted zeros) followed by a col2im that is only shifts, adds
-  and a reshape: even outputs 2i take tap 1 of pixel i, odd outputs 2i+1 take tap 2 of pixel i
-  plus tap 0 of pixel i+1.  Identical to ``lax.conv_general_dilated`` of the 2x-dilated input
-  with the spatially flipped kernel and padding ((1, 2), (1, 2)).
-
-Taps that only ever read the zero padding (e.g. 5 of the 9 taps of the encoder's last conv on a
-2x2 map, and of the first transposed conv on a 1x1 map) are left out of the matmul
-(``live_taps``): they add exact zeros, so the outputs and gradients are unchanged, and it saves
-~30% of the encoder's and decoder's FLOPs on 8x8.  Convolutions use He-normal init (they all feed
-a ReLU); with LeCun init the autoencoder sat about twice as long on the mean-image plateau.
-
-All leading axes are batch axes: every module reshapes ``[..., N, N, C]`` to ``[B, N, N, C]``
-and back, so the same module serves one observation, a batch and a [E, T] episode array.
+Convolutions are im2col + matmul with ``nn.Conv``'s parameter layout and outputs (``Conv2dIm2col``,
+``ConvTranspose2dIm2col``; padding-only taps skipped: ``live_taps``), He-normal init.  All leading
+axes are batch axes.  Reasoning: docs/design-choices.md, "shwm_jax.core.networks".
 """
 
 from __future__ import annotations

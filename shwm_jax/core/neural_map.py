@@ -1,24 +1,17 @@
 """Uncertainty-aware neural map memory (paper §3.2.2, Eq. 16-23; DESIGN §3).
 
-``MapState`` is an immutable pytree: ``features`` M float32[H, W, F], ``uncertainty`` U
-float32[H, W] in [0, 1] (Eq. 16) and ``written`` bool[H, W] (cells written this episode).
-An episode starts from ``init``: M = 0, U = 1, nothing written.  Every function is pure,
-jittable and ``vmap``-able; a batch of maps is a leading axis.
-
-Per step (DESIGN §3): ``read`` (Eq. 20-22) with q = ``QueryMLP(z)``, then ``write`` (Eq.
-17-18) of ``MapProjection(z)`` at the agent's cell (start-relative frame: ``cell_index``).
-
-Reads (``mode``, ``Config.map_read``):
-
-* ``"literal"``: Eq. 20-22 as written: a softmax over all H*W cells.
-* ``"pooled"`` (default): the unwritten cells all hold the same key (M = 0, U = 1), so they
-  count as one "unknown" slot: their logits get ``-log(n_unwritten)``.  An empty map reads
-  U_map = 1 and c = 0; gamma, the attention and its gradient are kept.  Read literally,
-  ~280 unwritten cells outweigh the visited ones and U_total is clipped at 1 on nearly
-  every step (docs/design-choices.md has the numbers).
-
-``segment_replay`` computes all reads of a rollout segment in closed form (no dense map
-carry), from an optional initial map; it equals the step-by-step recursion (tested).
+``MapState`` (a pytree): ``features`` M float32[H, W, F], ``uncertainty`` U float32[H, W] in
+[0, 1] (Eq. 16), ``written`` bool[H, W] (cells written this episode); ``SlotMap`` holds the same
+map as its K written cells only.  An episode starts from ``init``: M = 0, U = 1, nothing written.
+Per step: ``read`` (Eq. 20-22) with q = ``QueryMLP(z)`` (Eq. 19), then ``write`` (Eq. 17-18) of
+``MapProjection(z)`` at the agent's cell in the start-relative frame (``cell_index``).
+Reads (``mode``, ``Config.map_read``): ``"literal"`` is Eq. 20-22's softmax over all H*W cells;
+``"pooled"`` (default) counts the unwritten cells (all M = 0, U = 1, one shared logit) as one
+"unknown" slot, their logits shifted by ``-log(n_unwritten)``: an empty map reads U_map = 1,
+c = 0.  ``segment_replay`` gives all reads of a rollout segment in closed form (no dense map
+carry) from an optional initial map, equal to the step-by-step recursion (tested).  Every
+function is pure, jittable and ``vmap``-able (a batch of maps is a leading axis).
+Why pooled: docs/design-choices.md, "The neural-map read".
 """
 
 from __future__ import annotations
@@ -444,23 +437,20 @@ def segment_replay(
     post_index=None,
 ) -> SegmentReads:
     """All reads of one segment in closed form (Eq. 17-23), without a per-step map carry:
-    ``segment_reads(segment_plan(...), ...)``.
+    ``segment_reads(segment_plan(...), ...)``.  Shapes: values [T, F], u_write [T], cells int[T, 2],
+    first bool[T], queries [T, F]; post_queries [T, F] (or [P, F] with ``post_index`` int[P]).
 
     Equals, for t = 0..T-1 from ``init`` (a fresh map if None): ``reset_where(first[t])`` ->
-    ``read(queries[t])`` -> write ``values[t]`` (already ``(1-alpha)(1-u) f(z)``) with
-    ``u_write[t]`` at ``cells[t]`` -> Eq. 23, plus a read with ``post_queries[t]`` after the
-    write (for bootstrap values; with ``post_index`` int[P], ``post_queries`` [P, F] are read after
-    the writes at those steps).  Valid when the written values do not depend on the reads
-    (``map_write_uncertainty="local"``).  ``init`` is stop-gradiented (truncated BPTT) and may
-    hold at most ``max_init_cells`` written cells (default H*W); no gradient reaches ``u_write``.
-
-    Exactness: entries are the init map's written cells (time -1, episode 0) and the T writes;
-    a cell's value after entry e is ``R_e = sum alpha^(rank_e - rank_e') v_e'`` over earlier
-    entries of the same cell and episode (Eq. 17 unrolled; likewise U, Eq. 18).  The read at t
-    sees each written cell through its latest entry before t; unwritten cells share the logit
-    ``-gamma/sqrt(F)`` and enter as one term (``"pooled"``) or weighted by their count
-    (``"literal"``).  Eq. 23 = ``sum deg(c)||M_c||^2 - sum_{c~c'} M_c . M_c'`` over written cells.
-    Shapes: values [T, F], u_write [T], cells int[T, 2], first bool[T], queries [T, F].
+    ``read(queries[t])`` -> write ``values[t]`` (already ``(1-alpha)(1-u) f(z)``) with ``u_write[t]``
+    at ``cells[t]`` -> Eq. 23, plus a read with ``post_queries`` after the write (bootstrap values).
+    Valid when the written values do not depend on the reads (``map_write_uncertainty="local"``).
+    ``init`` is stop-gradiented (truncated BPTT), holds at most ``max_init_cells`` written cells
+    (default H*W); no gradient reaches ``u_write``.  Entries are the init map's written cells (time
+    -1, episode 0) and the T writes; after entry e a cell holds ``R_e = sum alpha^(rank_e - rank_e')
+    v_e'`` over earlier entries of its cell and episode (Eq. 17 unrolled; likewise U, Eq. 18).  The
+    read at t sees each cell's latest entry before t; unwritten cells share the logit -gamma/sqrt(F),
+    entering once (``"pooled"``) or by count (``"literal"``).  Eq. 23 = ``sum deg(c)||M_c||^2 -
+    sum_{c~c'} M_c . M_c'`` over written cells.
     """
     _check_mode(mode)
     plan = segment_plan(

@@ -1,18 +1,15 @@
 """Phase 3: uncertainty-driven PPO (paper §3.2.3, Eq. 24-27; DESIGN §3).
 
-* Runner state (PureJaxRL style): env, map, previous latent/action and U_dyn of every env
-  carry over from one update to the next (``PPOState.actor``), so episodes span segments.
-* Rollout: ``lax.scan`` over ``rollout_steps`` of ``num_envs`` vmapped envs (auto-reset; the
-  map is reset at every episode start).  It stores each step's next observation, so the value
-  of s_{t+1} (map after the write at t) is computed for all steps at once by the replay.
-* GAE (gamma, lambda) on r_t + eta * U_total_t (Eq. 27); termination does not bootstrap,
-  truncation bootstraps from the pre-reset observation, the segment end from the next one.
-* Loss: clipped objective (Eq. 26) with the epsilon-mixture ratio, value loss, entropy and
-  lambda_map * Eq. 23.  It replays the map from the map stored at the segment start
-  (``neural_map.segment_replay``; gradients stop there, as truncated BPTT), so gradients
-  reach f and MLP_query; minibatches split environments, not time.
-* ``joint_training``: after the PPO epochs, ``num_minibatches`` world-model steps of Eq. 28
-  on random ``wm_batch_size`` subsets of the segment's transitions; otherwise frozen.
+* ``PPOState.actor`` (PureJaxRL-style runner state: env, map, previous latent/action, U_dyn
+  per env) carries over between updates, so episodes span segments.
+* ``rollout``: ``lax.scan`` over ``rollout_steps`` of ``num_envs`` vmapped ``agent.forward``
+  steps (auto-reset; the map resets at each episode start); ``Transition`` is [T, E].
+* ``gae`` on r_t + eta * U_total_t (Eq. 27): termination does not bootstrap; a truncation and
+  the segment end bootstrap from V of the next observation (``bootstrap_values``).
+* ``ppo_loss``: clipped objective with the epsilon-mixture ratio (Eq. 26), value loss, entropy
+  and lambda_map * Eq. 23, replaying the map from the segment's first map (``replay``;
+  truncated BPTT), minibatches over envs.  ``update`` = rollout + ``ppo_epochs`` epochs.
+* ``joint_training``: world-model steps of Eq. 28 after the PPO epochs; otherwise frozen.
 """
 
 from __future__ import annotations
@@ -28,19 +25,6 @@ from flax import struct
 import envs
 from shwm_jax.core import agent, neural_map, uncertainty, world_model
 from shwm_jax.core.config import Config
-
-
-@struct.dataclass
-class ActorCarry:
-    """Per-environment recurrent state carried between steps (leading axis = env)."""
-
-    env_state: envs.EnvState
-    obs: jax.Array
-    map_state: neural_map.SlotMap  # the written cells only (``neural_map.SlotMap``: K = max_init_cells)
-    prev_z: jax.Array
-    prev_action: jax.Array
-    first: jax.Array  # the current obs is an episode's first
-    u_dyn: jax.Array  # U_dyn of the current obs, from the ensemble's prediction at the previous step
 
 
 class Transition(NamedTuple):
@@ -75,7 +59,7 @@ class PPOState:
     agent_params: dict
     opt_state: optax.OptState
     wm_params: dict
-    actor: ActorCarry  # the runner state, carried across updates
+    actor: agent.ActorCarry  # the runner state, carried across updates
     key: jax.Array
     updates_done: jax.Array
     wm_opt_state: optax.OptState | None = None  # joint_training only
@@ -99,15 +83,11 @@ def env_and_params(config: Config):
     return envs.make(config.env_id)
 
 
-def map_size_for(config: Config) -> int:
-    return config.resolved_map_size(envs.PRESETS[config.env_id].size)
-
-
-def init_actor(key: jax.Array, config: Config, num_envs: int) -> ActorCarry:
+def init_actor(key: jax.Array, config: Config, num_envs: int) -> agent.ActorCarry:
     env, env_params = env_and_params(config)
     obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), env_params)
-    maps = fresh_maps(config, num_envs)
-    return ActorCarry(
+    maps = agent.fresh_maps(config, num_envs)
+    return agent.ActorCarry(
         env_state=env_state,
         obs=obs,
         map_state=maps,
@@ -116,11 +96,6 @@ def init_actor(key: jax.Array, config: Config, num_envs: int) -> ActorCarry:
         first=jnp.ones((num_envs,), bool),
         u_dyn=jnp.zeros((num_envs,)),
     )
-
-
-def fresh_maps(config: Config, num_envs: int) -> neural_map.SlotMap:
-    one = neural_map.init_slots(map_size_for(config), config.feature_dim, max_init_cells(config))
-    return jax.tree.map(lambda x: jnp.broadcast_to(x, (num_envs, *x.shape)), one)
 
 
 def init_ppo(key: jax.Array, wm_params: dict, config: Config) -> PPOState:
@@ -137,46 +112,13 @@ def init_ppo(key: jax.Array, wm_params: dict, config: Config) -> PPOState:
     )
 
 
-def agent_forward(
-    agent_params,
-    wm_params,
-    c: ActorCarry,
-    key,
-    updates_done,
-    config: Config,
-    known_u_dyn: bool = False,
-):
-    """One agent's steps 1-6 (unbatched ``c``).
-
-    With ``known_u_dyn`` the carry's ``u_dyn`` (computed by the rollout right after the
-    previous action, see ``rollout``) is used instead of re-running the ensemble on
-    (prev_z, prev_action): same number, one ensemble pass per step instead of two.
-    """
-    nets = agent.make_nets(config)
-    # the latent the policy sees, in training and evaluation alike (config.policy_latent)
-    k = key if config.policy_latent == "sample" else None
-    if known_u_dyn:
-        latent = world_model.encode(wm_params, c.obs, config, k)
-        z, u_enc = latent.z, world_model.latent_u_enc(latent, config)
-        u_dyn = jnp.where(c.first, 0.0, c.u_dyn)
-    else:
-        z, u_enc, u_dyn = agent.perceive(wm_params, c.obs, c.prev_z, c.prev_action, c.first, k, config)
-    m = map_size_for(config)
-    map_state = neural_map.reset_where(c.map_state, c.first, m, config.feature_dim)
-    cell = neural_map.cell_index(c.env_state.agent_pos, c.env_state.start_pos, m)
-    map_state, out = agent.map_step(
-        agent_params, nets, map_state, cell, z, u_enc, u_dyn, updates_done, config
-    )
-    return z, u_enc, u_dyn, cell, map_state, out
-
-
 def rollout(state: PPOState, config: Config) -> tuple[PPOState, Transition]:
     """Collect ``rollout_steps`` x ``num_envs`` transitions from the carried runner state."""
     env, env_params = env_and_params(config)
 
-    def one_env(c: ActorCarry, key):
+    def one_env(c: agent.ActorCarry, key):
         k_z, k_act, k_env = jax.random.split(key, 3)
-        z, u_enc, u_dyn, cell, map_after, out = agent_forward(
+        z, u_enc, u_dyn, cell, map_after, out = agent.forward(
             state.agent_params, state.wm_params, c, k_z, state.updates_done, config, known_u_dyn=True
         )
         action = agent.sample_action(k_act, out.logits, out.eps)
@@ -186,7 +128,7 @@ def rollout(state: PPOState, config: Config) -> tuple[PPOState, Transition]:
         # goes on, and the bootstrap value's of the pre-reset observation either way.
         u_dyn_next = uncertainty.u_dyn(world_model.predict_next(state.wm_params, z, action, config))
         done = term | trunc
-        new_c = ActorCarry(env_state2, obs2, map_after, z, action, done, u_dyn_next)
+        new_c = agent.ActorCarry(env_state2, obs2, map_after, z, action, done, u_dyn_next)
         tr = Transition(
             z, u_enc, u_dyn, cell, c.first, action, blp, out.eps, out.value, reward, term, trunc,
             out.u_map, out.u_total, out.u_total_raw, out.map_norm, info["episode_return"],
@@ -290,20 +232,13 @@ def gae(rewards, values, final_values, last_value, terminated, truncated, discou
     return adv, adv + values
 
 
-def max_init_cells(config: Config) -> int:
-    """At most how many cells the map carried into a segment holds: one per step of the episode."""
-    env, env_params = env_and_params(config)
-    m = map_size_for(config)
-    return min(m * m, int(env_params.max_steps))
-
-
 def segment_plans(init_map, traj: Transition, config: Config):
     """The closed-form replay's parameter-free part (``neural_map.SegmentPlan``) of every env [B],
     built once per update and shared by its gradient steps; None when there is none to build (no
     map, or the sequential literal "total" write)."""
     if not config.use_map or agent.sequential_writes(config):
         return None
-    m, k = map_size_for(config), max_init_cells(config)
+    m, k = agent.map_size_for(config), agent.max_init_cells(config)
 
     def fn(x, mp):
         return agent.segment_plan(x.u_enc, x.u_dyn, x.cell, x.first, m, config, mp, k)
@@ -321,12 +256,12 @@ def replay(agent_params, init_map, traj: Transition, updates_done, config: Confi
     reads, is replayed step by step on the dense map.
     """
     nets = agent.make_nets(config)
-    m = map_size_for(config)
+    m = agent.map_size_for(config)
     init_map = jax.lax.stop_gradient(init_map)  # truncated BPTT: no gradient into earlier segments
     if isinstance(init_map, neural_map.SlotMap) and agent.sequential_writes(config):
         init_map = jax.vmap(neural_map.to_dense)(init_map)  # the dense step-by-step replay below
     if not agent.sequential_writes(config):
-        k = max_init_cells(config)
+        k = agent.max_init_cells(config)
 
         def fn(x, mp, ps, plan):
             return agent.replay_segment(

@@ -1,79 +1,17 @@
-"""Checkpoint and resume of an arbitrary training carry with orbax's ``CheckpointManager``.
+"""Checkpoints of a training carry (any pytree of arrays and numbers) with orbax's ``CheckpointManager``.
 
-A *carry* is any JAX pytree: flax param dicts, optax optimizer states, ``flax.struct`` dataclasses,
-PRNG keys (raw ``uint32`` keys from ``jax.random.PRNGKey`` or typed keys from ``jax.random.key``),
-``int32`` counters, and host-side leaves such as a "history so far" list of dicts of numpy arrays.
+    ck = Checkpointer("runs/x/ckpt", fingerprint=fingerprint(cfg.to_dict(), code_version()))
+    carry, meta = ck.restore(like=jax.eval_shape(init_carry, key))  # the latest step
+    ck.save(step, carry, meta={"phase": "ppo", "updates_done": n})
 
-    ckpt = Checkpointer("runs/x/ckpt", fingerprint=fingerprint(cfg.to_dict(), code_version()))
-    step = ckpt.latest_step()
-    if step is not None:
-        carry, meta = ckpt.restore(like=jax.eval_shape(init_carry, key))
-    ...
-    ckpt.save(step, carry, meta={"phase": "ppo", "updates_done": n})
-    ckpt.close()
-
-Layout of one step (orbax composite checkpoint, one directory per step, the last ``max_to_keep`` kept)::
-
-    <directory>/<step>/state/...   the carry's leaves as a flat dict {"leaf_00000": array, ...}
-                                   (orbax StandardSave: OCDBT/zarr via tensorstore)
-    <directory>/<step>/meta/...    JSON (orbax JsonSave): format version, fingerprint, one spec per
-                                   leaf (key path, shape, dtype, kind, sha256 of its bytes) and the
-                                   caller's ``meta`` dict
-
-Design notes:
-
-* **Atomicity.** orbax writes a step into ``<step>.orbax-checkpoint-tmp`` (older orbax versions add a
-  ``-<timestamp>`` suffix) and renames it to ``<step>`` only once every item is written (its
-  ``AtomicRenameTemporaryPath`` finalize, which also drops a ``commit_success.txt``).  Only
-  finalized step directories are listed by ``latest_step``/``restore``, so a step whose save was
-  interrupted (even by SIGKILL) is never picked up.  Saves are synchronous
-  (``enable_async_checkpointing=False`` plus ``wait_until_finished``): when :meth:`Checkpointer.save`
-  returns, the step is on disk and finalized.  Leftover tmp directories are removed by orbax
-  (``cleanup_tmp_directories=True``) the first time a :class:`Checkpointer` saves; reading never
-  touches the directory.
-* **Refuse before reading arrays.** ``restore`` reads the small JSON item first and checks the
-  fingerprint and the leaf specs (key paths, shapes, dtypes) against ``like``; only then are arrays
-  read.  After reading, every leaf's sha256 is compared with the stored one, so a corrupt or
-  truncated file can never produce a silently wrong carry.  A refused restore neither deletes nor
-  writes anything (the read path uses a ``read_only`` manager).
-* **Flat storage.** The carry is flattened with ``jax.tree_util`` and saved as a flat dict of numpy
-  arrays; the tree structure comes from ``like`` at restore time.  This sidesteps orbax's handling of
-  empty nodes (``optax.EmptyState()``, ``None``), NamedTuples and custom dataclasses, and makes the
-  round trip bitwise exact (NaN payloads, ``-0.0``, bfloat16 included).
-* **Leaf kinds.** ``jax.Array`` leaves are restored as ``jax.Array`` (placed with the sharding of the
-  ``like`` leaf when it is not a plain single-device array), numpy arrays/scalars as numpy, Python
-  ``int``/``float``/``bool`` as the same Python type, and ``jax.ShapeDtypeStruct`` leaves (from
-  ``jax.eval_shape``) as ``jax.Array``.  Leading "seed" axes (e.g. a ``vmap``-ed init) need nothing
-  special: they are just part of the shapes.
-* **PRNG keys.** Raw ``uint32`` keys (``jax.random.PRNGKey``) are ordinary ``uint32`` arrays.  Typed
-  keys (``jax.random.key``, dtype ``key<impl>``) cannot be serialized directly: they are saved as
-  ``jax.random.key_data(k)`` with the implementation name recorded, and restored with
-  ``jax.random.wrap_key_data(data, impl=...)``.  A raw key and a typed key are different leaves: a
-  checkpoint with one does not restore into a ``like`` with the other.  With ``jax.eval_shape`` a
-  typed key becomes a ``ShapeDtypeStruct`` with a key dtype, which is understood.
-* **Counters.** Keep counters as ``jnp.int32`` arrays: ``jax.eval_shape`` turns a Python ``int`` into
-  an ``int32`` ShapeDtypeStruct while the saved Python ``int`` is ``int64``, which is refused as a dtype
-  mismatch.  Likewise keep host-side (numpy, Python) leaves concrete in ``like``: ``jax.eval_shape``
-  would turn float64 numpy arrays into float32.
-* **Variable-length host data.** ``like`` must have the saved structure, so for a history list that
-  grows, record its length in ``meta`` and read it with :meth:`Checkpointer.read_meta` (which checks
-  the fingerprint but reads no array) before building ``like``.
-* **Mixing runs.** ``save`` refuses to write into a directory whose latest checkpoint carries
-  another fingerprint (start a fresh directory or delete the old one), and refuses a step that is not
-  larger than the latest saved step (orbax would otherwise refuse or mis-order them).
-* **Logging.** orbax logs through absl (the ``"absl"`` Python logger), which by default prints
-  warnings to stderr (e.g. "Given directory is read only").  ``Checkpointer(..., quiet=True)`` (the
-  default) calls :func:`quiet_orbax_logging`, which raises the ``"absl"`` logger's level to ERROR
-  (this affects every absl user in the process); pass ``quiet=False`` to keep absl as configured, or
-  call ``logging.getLogger("absl").setLevel(logging.INFO)`` afterwards to see orbax's chatter.
-* **One writer per directory.** The first save of a :class:`Checkpointer` deletes every
-  ``*.orbax-checkpoint-tmp*`` directory it finds, so do not let two processes save into one directory.
-* **Corrupt files.** When tensorstore fails to read a damaged file, orbax abandons its event loop while
-  other reads are in flight; asyncio may then log "Task exception was never retrieved" / "Event loop is
-  closed".  That is noise: the :class:`CheckpointError` raised is what matters.
-* **Durability.** A completed save survives the death of the process (SIGKILL; tested).  Surviving a
-  power loss is not verified: tensorstore writes the array files with ``file_io_sync``, but whether the
-  JSON item and the final rename reach the disk is up to orbax and the filesystem.
+One directory per step, the last ``max_to_keep`` kept: ``<step>/state`` holds the carry (orbax
+``StandardSave``; typed PRNG keys included) and ``<step>/meta/metadata`` one JSON record (orbax
+``JsonSave``: format, fingerprint, sha256 of the carry's bytes, the caller's ``meta``).  Invariants: a
+step is listed only once orbax has finalized it (saves are synchronous and atomic); ``restore`` gives
+the saved bits in the structure and leaf types of ``like``, or raises :class:`CheckpointError` (one
+line: what, where, what to do) for another fingerprint or format, a tree, shape or dtype that is not
+``like``'s, and missing, corrupt or truncated files; reading never writes.  Why it is built this way:
+docs/design-choices.md, "Checkpoints".
 """
 
 from __future__ import annotations
@@ -88,22 +26,13 @@ from collections.abc import Mapping
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-__all__ = [
-    "CheckpointError",
-    "Checkpointer",
-    "code_version",
-    "fingerprint",
-    "quiet_orbax_logging",
-]
+__all__ = ["CheckpointError", "Checkpointer", "code_version", "fingerprint", "quiet_orbax_logging"]
 
-FORMAT_VERSION = 1
-_STATE = "state"
-_META = "meta"
-_ITEMS = (_STATE, _META)
+FORMAT_VERSION = 2  # 1: a flat dict of leaves and one spec per leaf in the JSON record
+_STATE, _META = "state", "meta"
 
 
 class CheckpointError(Exception):
@@ -201,114 +130,60 @@ def quiet_orbax_logging(level: int = logging.ERROR) -> None:
         logger.setLevel(level)
 
 
-# --------------------------------------------------------------------------- leaf handling
+# --------------------------------------------------------------------------- leaves
 
 
-def _is_key_dtype(dtype: Any) -> bool:
-    try:
-        return jnp.issubdtype(dtype, jax.dtypes.prng_key)
-    except TypeError:
-        return False
+def _is_key(x: Any) -> bool:
+    return jax.dtypes.issubdtype(getattr(x, "dtype", None), jax.dtypes.prng_key)
 
 
-def _key_impl_name(leaf: Any) -> str:
-    """The PRNG implementation name of a typed-key array or ShapeDtypeStruct, e.g. ``"threefry2x32"``."""
-    if isinstance(leaf, jax.Array):
-        return str(jax.random.key_impl(leaf))
-    names: list[str] = []
-
-    def probe(x):  # key_impl needs a (traced) array; eval_shape provides one without computing anything
-        names.append(str(jax.random.key_impl(x)))
-        return jax.random.key_data(x)
-
-    jax.eval_shape(probe, leaf)
-    return names[0]
+def _spec(x: Any) -> tuple[tuple[int, ...], Any]:
+    """(shape, dtype) of a carry or ``like`` leaf; a Python number has the dtype numpy gives it."""
+    if isinstance(x, jax.ShapeDtypeStruct | jax.Array | np.ndarray):
+        return tuple(x.shape), x.dtype
+    a = np.asarray(x)
+    return a.shape, a.dtype
 
 
-def _leaf_spec(path: str, leaf: Any) -> dict[str, Any]:
-    """Kind, shape and dtype of one carry or ``like`` leaf (no data is touched)."""
-    if isinstance(leaf, jax.ShapeDtypeStruct):
-        kind = "jax"
-        shape, dtype = tuple(leaf.shape), leaf.dtype
-    elif isinstance(leaf, jax.Array):
-        kind = "jax"
-        shape, dtype = tuple(leaf.shape), leaf.dtype
-    elif isinstance(leaf, np.ndarray | np.generic):
-        kind = "numpy"
-        shape, dtype = tuple(np.shape(leaf)), np.asarray(leaf).dtype
-    elif isinstance(leaf, bool | int | float | complex):
-        kind = "python"
-        shape, dtype = (), np.asarray(leaf).dtype
-    else:
+def _describe(spec: tuple[tuple[int, ...], Any]) -> str:
+    return f"shape {spec[0]} dtype {spec[1]}"
+
+
+def _storable(path, x: Any) -> Any:
+    """A carry leaf as orbax saves it (numpy scalars as 0-d arrays); other types are refused."""
+    if isinstance(x, np.generic):
+        return np.asarray(x)
+    if isinstance(x, jax.Array | np.ndarray) or type(x) in (int, float):
+        return x
+    if isinstance(x, jax.ShapeDtypeStruct):
         raise CheckpointError(
-            f"carry leaf {path or '<root>'} has unsupported type {type(leaf).__name__}; "
-            "use jax/numpy arrays or Python numbers (mark other fields pytree_node=False)"
+            f"carry leaf {jax.tree_util.keystr(path)} is a ShapeDtypeStruct (no data); save arrays"
         )
-    if _is_key_dtype(dtype):
-        impl = _key_impl_name(leaf)
-        return {"path": path, "kind": "key", "shape": list(shape), "dtype": "key", "impl": impl}
-    # The dtype *name* ("float32", "bfloat16"): ``np.dtype(...).str`` is "<V2" for bfloat16 and does not
-    # round-trip; ``jnp.dtype(name)`` does.
-    return {"path": path, "kind": kind, "shape": list(shape), "dtype": str(np.dtype(dtype))}
+    raise CheckpointError(
+        f"carry leaf {jax.tree_util.keystr(path)} has unsupported type {type(x).__name__}; use jax/numpy "
+        "arrays or Python ints and floats (mark other fields pytree_node=False)"
+    )
 
 
-def _flatten(tree: Any) -> tuple[list[str], list[Any], Any]:
-    flat, treedef = jax.tree_util.tree_flatten_with_path(tree)
-    paths = [jax.tree_util.keystr(p) for p, _ in flat]
-    return paths, [leaf for _, leaf in flat], treedef
+def _target(x: Any) -> Any:
+    """A ``like`` leaf as orbax's restore target: numpy scalars as 0-d arrays, and shape-only leaves on
+    this process's first device (orbax would use the sharding saved with them)."""
+    if isinstance(x, np.generic):
+        return np.asarray(x)
+    if isinstance(x, jax.ShapeDtypeStruct) and x.sharding is None:
+        device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+        return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device)
+    return x
 
 
-def _to_host(spec: dict[str, Any], leaf: Any) -> np.ndarray:
-    """The numpy array actually written for one leaf (typed keys as their ``uint32`` key data)."""
-    if spec["kind"] == "key":
-        leaf = jax.random.key_data(leaf)
-    arr = np.asarray(jax.device_get(leaf))
-    if not arr.dtype.isnative:
-        arr = arr.astype(arr.dtype.newbyteorder("="))
-    return arr
-
-
-def _digest(arr: np.ndarray) -> str:
-    flat = np.ascontiguousarray(arr).reshape(-1)
-    return hashlib.sha256(flat.view(np.uint8)).hexdigest()
-
-
-def _describe(spec: dict[str, Any]) -> str:
-    dtype = f"key<{spec['impl']}>" if spec["kind"] == "key" else spec["dtype"]
-    return f"shape {tuple(spec['shape'])} dtype {dtype}"
-
-
-def _from_host(arr: np.ndarray, like_leaf: Any, spec: dict[str, Any]) -> Any:
-    """Turn a restored numpy array into the same kind of leaf as ``like_leaf``."""
-    if spec["kind"] == "key":
-        arr = jax.random.wrap_key_data(jnp.asarray(arr), impl=spec["impl"])
-        if isinstance(like_leaf, jax.Array) and not _is_plain_single_device(like_leaf.sharding):
-            arr = jax.device_put(arr, like_leaf.sharding)
-        return arr
-    if isinstance(like_leaf, jax.ShapeDtypeStruct | jax.Array):
-        sharding = getattr(like_leaf, "sharding", None)
-        if sharding is not None and not _is_plain_single_device(sharding):
-            return jax.device_put(arr, sharding)
-        return jnp.asarray(arr)
-    if isinstance(like_leaf, np.generic):
-        return arr[()]
-    if isinstance(like_leaf, np.ndarray):
-        return arr
-    return type(like_leaf)(arr.item())  # Python bool/int/float/complex
-
-
-def _stored_placeholder(spec: dict[str, Any]) -> np.ndarray:
-    """A zero array with the shape/dtype actually stored for one leaf (the restore target)."""
-    if spec["kind"] == "key":
-        return np.zeros(tuple(spec["data_shape"]), dtype=jnp.dtype(spec["data_dtype"]))
-    return np.zeros(tuple(spec["shape"]), dtype=jnp.dtype(spec["dtype"]))
-
-
-def _is_plain_single_device(sharding: Any) -> bool:
-    """True for a single-device sharding on the default device (restore uncommitted, like ``jnp.asarray``)."""
-    if not isinstance(sharding, jax.sharding.SingleDeviceSharding):
-        return False
-    return next(iter(sharding.device_set)) == jax.devices()[0]
+def _digest(tree: Any) -> str:
+    """sha256 of every leaf's path, dtype, shape and bytes (typed keys as their key data)."""
+    h = hashlib.sha256()
+    for path, x in sorted(ocp.tree.to_flat_dict(tree).items()):
+        a = np.asarray(jax.device_get(jax.random.key_data(x) if _is_key(x) else x))
+        h.update(repr((path, str(a.dtype), a.shape)).encode())
+        h.update(np.ascontiguousarray(a).reshape(-1).view(np.uint8))
+    return h.hexdigest()
 
 
 def _one_line(exc: BaseException, limit: int = 240) -> str:
@@ -330,11 +205,9 @@ class Checkpointer:
             a checkpoint with another fingerprint is refused.
         max_to_keep: how many of the most recent steps orbax keeps (older ones are deleted on save).
         quiet: silence orbax's absl logging below ERROR (see :func:`quiet_orbax_logging`).
-        process_local: for multi-process runs (``sharding.checkpointer``): orbax's managers and item
-            handlers treat this process as the primary and only active one
-            (``MultiprocessingOptions(primary_host=<this process>, active_processes={<this
-            process>})``), so ``save`` on process 0 alone meets no cross-process barrier and every
-            process may read.  The caller makes sure only one process writes.
+        process_local: for multi-process runs (``sharding.checkpointer``): orbax treats this process
+            as the primary and only active one, so ``save`` on process 0 alone meets no cross-process
+            barrier and every process may read.  The caller makes sure only one process writes.
     """
 
     def __init__(
@@ -357,10 +230,8 @@ class Checkpointer:
         self.max_to_keep = int(max_to_keep)
         self._reader: ocp.CheckpointManager | None = None
         self._writer: ocp.CheckpointManager | None = None
-        self._mp = None
+        self._mp = ocp.options.MultiprocessingOptions()
         if process_local:
-            import jax
-
             pid = jax.process_index()
             self._mp = ocp.options.MultiprocessingOptions(
                 primary_host=pid, active_processes={pid}, barrier_sync_key_prefix=f"shwm-process-{pid}"
@@ -369,16 +240,13 @@ class Checkpointer:
     # ------------------------------------------------------------------ managers
 
     def _manager(self, **options) -> ocp.CheckpointManager:
-        """An orbax manager of the two items (process-local ones with ``process_local``)."""
-        if self._mp is None:
-            return ocp.CheckpointManager(
-                self.directory, options=ocp.CheckpointManagerOptions(**options), item_names=_ITEMS
-            )
         handlers = {
             _STATE: ocp.StandardCheckpointHandler(multiprocessing_options=self._mp),
             _META: ocp.JsonCheckpointHandler(multiprocessing_options=self._mp),
         }
-        opts = ocp.CheckpointManagerOptions(multiprocessing_options=self._mp, **options)
+        opts = ocp.CheckpointManagerOptions(
+            multiprocessing_options=self._mp, enable_async_checkpointing=False, **options
+        )
         return ocp.CheckpointManager(self.directory, options=opts, item_handlers=handlers)
 
     def _read_manager(self) -> ocp.CheckpointManager | None:
@@ -388,59 +256,46 @@ class Checkpointer:
         if self._writer is not None:
             self._writer.reload()  # pick up step directories deleted by hand since the last call
             return self._writer
-        if self._reader is None:
-            try:
-                self._reader = self._manager(
-                    read_only=True,
-                    create=False,
-                    save_interval_steps=0,
-                    max_to_keep=None,
-                    enable_async_checkpointing=False,
-                    save_root_metadata=False,
-                )
-            except Exception as e:  # noqa: BLE001 - orbax raises many types
-                raise CheckpointError(
-                    f"cannot open checkpoint directory {self.directory} ({_one_line(e)}); "
-                    "check that it is an orbax checkpoint directory"
-                ) from e
-        else:
+        if self._reader is not None:
             self._reader.reload()
+            return self._reader
+        try:
+            self._reader = self._manager(
+                read_only=True,
+                create=False,
+                save_interval_steps=0,
+                max_to_keep=None,
+                save_root_metadata=False,
+            )
+        except Exception as e:  # noqa: BLE001 - orbax raises many types
+            raise CheckpointError(
+                f"cannot open checkpoint directory {self.directory} ({_one_line(e)}); "
+                "check that it is an orbax checkpoint directory"
+            ) from e
         return self._reader
 
     def _write_manager(self) -> ocp.CheckpointManager:
         if self._writer is None:
             if self.directory.exists() and not self.directory.is_dir():
                 raise CheckpointError(f"checkpoint path {self.directory} exists and is not a directory")
-            self._check_dir_fingerprint()
+            step = self.latest_step()  # refuse to add checkpoints to another run's directory
+            if step is not None and (stored := self._read_json(step).get("fingerprint")) != self.fingerprint:
+                raise CheckpointError(
+                    f"{self.directory} holds checkpoints written by another config or code version "
+                    f"(step {step}: stored {stored}, current {self.fingerprint}); "
+                    "save into a fresh directory or delete the old one"
+                )
             if self._reader is not None:
                 self._reader.close()
                 self._reader = None
             try:
-                self._writer = self._manager(
-                    max_to_keep=self.max_to_keep,
-                    enable_async_checkpointing=False,
-                    cleanup_tmp_directories=True,
-                    create=True,
-                )
+                self._writer = self._manager(max_to_keep=self.max_to_keep, cleanup_tmp_directories=True)
             except Exception as e:  # noqa: BLE001
                 raise CheckpointError(
                     f"cannot open checkpoint directory {self.directory} for writing ({_one_line(e)}); "
                     "check the path and its permissions"
                 ) from e
         return self._writer
-
-    def _check_dir_fingerprint(self) -> None:
-        """Refuse to add checkpoints to a directory whose latest checkpoint is another run's."""
-        step = self.latest_step()
-        if step is None:
-            return
-        stored = self._read_meta_raw(step).get("fingerprint")
-        if stored != self.fingerprint:
-            raise CheckpointError(
-                f"{self.directory} holds checkpoints written by another config or code version "
-                f"(step {step}: stored {stored}, current {self.fingerprint}); "
-                "save into a fresh directory or delete the old one"
-            )
 
     def _step_dir(self, step: int) -> pathlib.Path:
         return self.directory / str(step)
@@ -471,27 +326,14 @@ class Checkpointer:
             raise CheckpointError(f"cannot save step {step} to {self.directory}: {e}") from e
         if not isinstance(user_meta, dict):
             raise CheckpointError(f"meta must be a dict, got {type(meta).__name__}")
-
-        paths, leaves, _ = _flatten(carry)
-        specs, arrays = [], {}
-        for i, (path, leaf) in enumerate(zip(paths, leaves, strict=True)):
-            spec = _leaf_spec(path, leaf)
-            if isinstance(leaf, jax.ShapeDtypeStruct):
-                raise CheckpointError(f"carry leaf {path} is a ShapeDtypeStruct (no data); save real arrays")
-            arr = _to_host(spec, leaf)
-            if spec["kind"] == "key":  # what is stored: the key data, e.g. uint32 (..., 2) for threefry
-                spec["data_shape"], spec["data_dtype"] = list(arr.shape), str(arr.dtype)
-            spec["sha256"] = _digest(arr)
-            specs.append(spec)
-            arrays[f"leaf_{i:05d}"] = arr
+        state = jax.tree_util.tree_map_with_path(_storable, carry)
         record = {
             "format": FORMAT_VERSION,
             "fingerprint": self.fingerprint,
             "step": step,
-            "leaves": specs,
+            "sha256": _digest(state),
             "meta": user_meta,
         }
-
         mngr = self._write_manager()
         latest = self.latest_step()
         if latest is not None and step <= latest:
@@ -499,7 +341,7 @@ class Checkpointer:
                 f"cannot save step {step} to {self.directory}: step {latest} is already saved there; "
                 "save increasing steps (or delete the newer step directories to go back)"
             )
-        args = ocp.args.Composite(**{_STATE: ocp.args.StandardSave(arrays), _META: ocp.args.JsonSave(record)})
+        args = ocp.args.Composite(**{_STATE: ocp.args.StandardSave(state), _META: ocp.args.JsonSave(record)})
         try:
             saved = mngr.save(step, args=args)
             mngr.wait_until_finished()
@@ -517,62 +359,91 @@ class Checkpointer:
         Reads no array: use it to size variable-length parts of ``like`` (e.g. history rows).
         """
         step = self._resolve_step(step)
-        record = self._read_meta_raw(step)
-        self._check_record(step, record)
-        return record["meta"]
+        return self._checked_json(step)["meta"]
 
     def read_record(self, step: int | None = None) -> dict:
-        """The stored JSON record of ``step`` (default: the latest) *without* any check: ``format``,
-        ``fingerprint``, ``leaves`` (one spec per leaf: path, shape, dtype, ...) and ``meta``.
+        """The JSON record of ``step`` (default: the latest) *without* any check: ``format``,
+        ``fingerprint``, ``sha256`` and ``meta``.  Reads no array; for callers that want to say
+        precisely why a checkpoint does not fit before :meth:`restore` refuses it."""
+        return self._read_json(self._resolve_step(step))
 
-        Reads no array.  For callers that want to say precisely why a checkpoint does not fit (another
-        format, another fingerprint, other leaves) before :meth:`restore` refuses it.
-        """
-        return self._read_meta_raw(self._resolve_step(step))
+    def mismatch(self, like: Any, step: int | None = None) -> str | None:
+        """How the tree, shapes or dtypes of ``like`` differ from those saved as ``step`` (default: the
+        latest), from orbax's metadata of the step (no array is read); None if they agree."""
+        step = self._resolve_step(step)
+        try:
+            stored = ocp.tree.to_flat_dict(self._read_manager().item_metadata(step)[_STATE].tree)
+        except Exception as e:  # noqa: BLE001 - tensorstore/orbax raise many types
+            raise CheckpointError(
+                f"checkpoint step {step} in {self._step_dir(step)} is corrupt or truncated: its array "
+                f"metadata cannot be read ({_one_line(e)}); delete {self._step_dir(step)} to fall back "
+                "to an older step"
+            ) from e
+        flat = jax.tree_util.tree_flatten_with_path(like)[0]
+        names = dict(
+            zip(ocp.tree.to_flat_dict(like), (jax.tree_util.keystr(p) for p, _ in flat), strict=True)
+        )
+        missing = ["".join(f"[{k!r}]" for k in p) for p in stored if p not in names]
+        extra = [s for p, s in names.items() if p not in stored]
+        if missing or extra:
+            detail = [f"saved but not in like: {', '.join(missing[:3])}"] if missing else []
+            detail += [f"in like but not saved: {', '.join(extra[:3])}"] if extra else []
+            return (
+                f"tree structure of like differs from step {step} ({len(names)} leaves vs {len(stored)} "
+                f"saved; {'; '.join(detail)})"
+            )
+        for p, leaf in ocp.tree.to_flat_dict(like).items():
+            want = _spec(jax.eval_shape(jax.random.key_data, leaf) if _is_key(leaf) else leaf)
+            have = (tuple(stored[p].shape), np.dtype(stored[p].dtype))
+            if want != have:
+                got = _describe(_spec(leaf))
+                return f"leaf {names[p]} of like has {got} but step {step} has {_describe(have)}"
+        return None
 
     def restore(self, like: Any, step: int | None = None) -> tuple[Any, dict]:
         """Restore ``step`` (default: the latest) into the structure of ``like``; return ``(carry, meta)``.
 
         ``like`` gives the tree structure, shapes and dtypes (a freshly initialised carry or
-        ``jax.eval_shape`` of the init).  The saved arrays are restored bitwise.  Raises
-        :class:`CheckpointError` if there is no checkpoint, the fingerprint differs, the structure,
-        shapes or dtypes differ from ``like``, or the files are corrupt or truncated; the directory is
-        left untouched in every case.
+        ``jax.eval_shape`` of the init; keep numpy and Python leaves concrete, since ``eval_shape``
+        makes float64 float32 and ``int`` int32).  Leaves come back as the type of their ``like`` leaf
+        (``ShapeDtypeStruct``: ``jax.Array``), bit for bit.  Raises :class:`CheckpointError` if there
+        is no checkpoint, the fingerprint differs, the structure, shapes or dtypes differ from
+        ``like``, or the files are corrupt or truncated; the directory is left untouched in every case.
         """
         step = self._resolve_step(step)
         step_dir = self._step_dir(step)
-        record = self._read_meta_raw(step)
-        self._check_record(step, record)
-
-        paths, like_leaves, treedef = _flatten(like)
-        stored = record["leaves"]
-        self._check_structure(step, stored, paths, like_leaves)
-
-        target = {f"leaf_{i:05d}": _stored_placeholder(s) for i, s in enumerate(stored)}
-        mngr = self._read_manager()
+        record = self._checked_json(step)
+        problem = self.mismatch(like, step)
+        if problem is not None:
+            raise CheckpointError(
+                f"{problem} (checkpoint {step_dir}); build like with the saved structure, shapes and dtypes"
+            )
+        target = jax.tree.map(_target, like)
         try:
-            out = mngr.restore(step, args=ocp.args.Composite(**{_STATE: ocp.args.StandardRestore(target)}))
-            restored = out[_STATE]
+            out = self._read_manager().restore(
+                step, args=ocp.args.Composite(**{_STATE: ocp.args.StandardRestore(target)})
+            )[_STATE]
         except Exception as e:  # noqa: BLE001 - tensorstore/orbax raise many types
             raise CheckpointError(
                 f"checkpoint step {step} in {step_dir} is corrupt or truncated: its arrays cannot be read "
                 f"({_one_line(e)}); delete {step_dir} to fall back to an older step"
             ) from e
-
-        leaves = []
-        for i, (spec, like_leaf) in enumerate(zip(stored, like_leaves, strict=True)):
-            name = f"leaf_{i:05d}"
-            arr = restored.get(name) if isinstance(restored, Mapping) else None
-            arr = None if arr is None else np.asarray(arr)
-            want = target[name]
-            intact = arr is not None and arr.shape == want.shape and arr.dtype == want.dtype
-            if not intact or _digest(arr) != spec["sha256"]:
+        for (path, got), want in zip(
+            jax.tree_util.tree_flatten_with_path(out)[0], jax.tree.leaves(like), strict=True
+        ):  # typed keys: orbax restores the kind of key that was saved, whatever like says
+            if _spec(got) != _spec(want):
                 raise CheckpointError(
-                    f"checkpoint step {step} in {step_dir} is corrupt: leaf {spec['path']} does not match "
-                    f"its stored checksum/shape; delete {step_dir} to fall back to an older step"
+                    f"leaf {jax.tree_util.keystr(path)} of like has {_describe(_spec(want))} but checkpoint "
+                    f"step {step} in {step_dir} has {_describe(_spec(got))}; build like with the saved "
+                    "shapes/dtypes"
                 )
-            leaves.append(_from_host(arr, like_leaf, spec))
-        return jax.tree_util.tree_unflatten(treedef, leaves), record["meta"]
+        if _digest(out) != record.get("sha256"):
+            raise CheckpointError(
+                f"checkpoint step {step} in {step_dir} is corrupt: its arrays do not match the checksum "
+                f"saved with them; delete {step_dir} to fall back to an older step"
+            )
+        out = jax.tree.map(lambda w, x: x[()] if isinstance(w, np.generic) else x, like, out)
+        return out, record["meta"]
 
     def close(self) -> None:
         """Finish pending work and release orbax's resources (idempotent)."""
@@ -613,25 +484,26 @@ class Checkpointer:
             )
         return int(step)
 
-    def _read_meta_raw(self, step: int) -> dict:
-        mngr = self._read_manager()
+    def _read_json(self, step: int) -> dict:
         meta_dir = self._step_dir(step) / _META
         try:
-            out = mngr.restore(step, args=ocp.args.Composite(**{_META: ocp.args.JsonRestore()}))
-            record = out[_META]
+            record = self._read_manager().restore(
+                step, args=ocp.args.Composite(**{_META: ocp.args.JsonRestore()})
+            )[_META]
         except Exception as e:  # noqa: BLE001 - JSON decode errors, missing files, orbax errors
             raise CheckpointError(
                 f"checkpoint metadata in {meta_dir} is corrupt or missing ({_one_line(e)}); "
                 f"delete {self._step_dir(step)} to fall back to an older step"
             ) from e
-        if not isinstance(record, dict) or not isinstance(record.get("leaves"), list) or "meta" not in record:
+        if not isinstance(record, dict) or not isinstance(record.get("meta"), dict):
             raise CheckpointError(
                 f"checkpoint metadata in {meta_dir} is not in the expected format; "
                 f"delete {self._step_dir(step)} to fall back to an older step"
             )
         return record
 
-    def _check_record(self, step: int, record: dict) -> None:
+    def _checked_json(self, step: int) -> dict:
+        record = self._read_json(step)
         if record.get("format") != FORMAT_VERSION:
             raise CheckpointError(
                 f"checkpoint step {step} in {self._step_dir(step)} has format {record.get('format')!r}, "
@@ -644,29 +516,4 @@ class Checkpointer:
                 f"current {self.fingerprint} (in {self._step_dir(step)}); "
                 "use the matching config/code or a fresh checkpoint directory"
             )
-
-    def _check_structure(self, step: int, stored: list, paths: list[str], like_leaves: list) -> None:
-        where = self._step_dir(step)
-        stored_paths = [s.get("path") for s in stored]
-        if stored_paths != paths:
-            missing = [p for p in stored_paths if p not in set(paths)]
-            extra = [p for p in paths if p not in set(stored_paths)]
-            detail = []
-            if missing:
-                detail.append(f"saved but not in like: {', '.join(map(str, missing[:3]))}")
-            if extra:
-                detail.append(f"in like but not saved: {', '.join(extra[:3])}")
-            if not detail:
-                detail.append("same leaves in another order")
-            raise CheckpointError(
-                f"tree structure of like differs from checkpoint step {step} in {where} "
-                f"({len(paths)} leaves vs {len(stored_paths)} saved; {'; '.join(detail)}); "
-                "build like with the same structure as the saved carry"
-            )
-        for s, path, leaf in zip(stored, paths, like_leaves, strict=True):
-            want = _leaf_spec(path, leaf)
-            if any(want.get(k) != s.get(k) for k in ("shape", "dtype", "impl")):
-                raise CheckpointError(
-                    f"leaf {path} of like has {_describe(want)} but checkpoint step {step} in {where} has "
-                    f"{_describe(s)}; build like with the saved shapes/dtypes"
-                )
+        return record

@@ -1,61 +1,23 @@
 """The paper's evaluation (§4), measured: Tables 3-5, Figures 2-8 and a results report, from one command.
 
-    python -m shwm_jax.experiments --tables 3 4 5 --preset paper --num-seeds 10 --out results/paper
-    python -m shwm_jax.experiments --preset full --env GridNav-PO-8x8 --num-seeds 10
-    python -m shwm_jax.experiments --preset smoke --num-seeds 2 --out /tmp/exp_smoke
-    python -m shwm_jax.experiments --preset smoke --variants shwm-nm no-map --out /tmp/exp_two
+    shwm-experiments --tables 3 4 5 --preset full --env GridNav-PO-8x8 --num-seeds 10
 
-What runs.  Every trained row of the chosen tables — Table 3: ``deterministic-latent`` (the
-paper's "deterministic world model"), ``no-ensemble`` ("neural map only"), ``no-map``
-("ensemble world model"), ``shwm-nm``; Table 4: each ablation; Table 5: ``shwm-nm`` — is a
-variant of ``shwm_jax.core.config``.  The variants run **one after another** (each is a different
-compiled program: the variant is a static field of ``Config``), each with all its seeds
-vmapped inside one ``runner.SeedRunner`` (Algorithm 1: collect, pre-train, PPO, greedy
-evaluation and the evaluation with actions sampled from pi).  The reference policies ``random``
-and ``oracle`` (BFS shortest path; no table of the paper has it) are evaluated with the same
-seeds and episode counts (``evaluate.evaluate_reference``, as ``train.py`` does).  ``--variants``
-restricts the trained variants (rows of the others are reported as "not run").
-
-Output directory (``--out``, default ``results/<preset>`` for the paper env and
-``results/<preset>-<env>`` otherwise)::
-
-    experiment.json            exact command, config, versions, seeds, wall-clock per variant
-    runs/<variant>/            metrics.json (DESIGN §5 schema), history.csv, config.json
-    runs/references.json       random and oracle, per seed and summarised
-    artifacts/*.npz            what the figures are drawn from (histories, episode, calibration)
-    figures/*.png              Figs. 2-8 (``shwm_jax.analysis.plots``)
-    table{3,4,5}.md/.csv       the tables with statistics and the paper's values (``analysis.report``)
-    report.md                  everything above assembled
-
-Figures 4-7 come from one greedy episode of seed 0's trained ``shwm-nm`` agent
-(``shwm_jax.analysis.trajectory``: the first successful one of ``--trajectory-candidates`` episodes,
-else the first; the report says which), Fig. 8 from seed 0's test-split calibration arrays.
-Per seed, ``metrics.json`` also carries the scaled calibration numbers
-(``ece_scaled``, ``nll_scaled``, ``variance_scale``; ``shwm_jax.core.calibration``).
-
-``--append`` extends an existing ``--out``: it trains the requested variants the directory does
-not have yet (the others are kept, not rerun), refusing with exit 2 unless env, preset, seeds,
-evaluation episodes, ``--set`` overrides and every present variant's stored config equal what this
-command builds; ``experiment.json`` lists each appended command with its code version, and the
-tables, figures and report are rebuilt over all rows.  Rows trained by the first command and by
-an append are comparable because every variant is a pure function of (config, seed).
-
-A variant whose training hits a non-finite loss (``runner.NonFiniteError``) is recorded as
-failed and the sweep goes on.  ``experiment.json`` and the run's files are written after every
-variant, so ``python -m shwm_jax.report DIR`` can report a partial sweep.
-
-Exit status: 0 done (also with failed variants, which the report names); 2 bad argument, an
-existing non-empty ``--out`` without ``--overwrite`` or ``--append``, or an ``--append`` that does
-not match the run it would extend.
+Every trained row of the chosen tables is a variant of ``shwm_jax.core.config``; the variants run
+one after another (the variant is a static field of ``Config``), each with all its seeds vmapped
+inside one ``runner.SeedRunner``; variants with equal ``algorithm.pretrain_signature`` share the
+pre-training.  The reference policies (``random``, ``oracle``) use the same seeds and episode
+counts (``driver.reference_rows``).  ``--out`` gets ``experiment.json``, ``runs/<variant>/``
+(metrics.json, history.csv, config.json), ``runs/references.json``, ``artifacts/*.npz``,
+``figures/*.png``, ``table{3,4,5}.md/.csv`` and ``report.md`` (``analysis.report``); they are
+written after every variant, so a partial sweep can be reported.  ``--append`` adds missing
+variants to a matching ``--out``.  A non-finite variant is recorded as failed and the sweep goes on.
+Details: docs/design-choices.md, "shwm_jax.run.experiments"; flags: docs/cli.md.
 """
-
 from __future__ import annotations
 
-import argparse
 import datetime
 import json
 import os
-import shlex
 import shutil
 import subprocess
 import sys
@@ -63,11 +25,19 @@ import time
 from collections.abc import Sequence
 from importlib import metadata
 from pathlib import Path
+from typing import Any
 
+import jax
 import numpy as np
 
-from shwm_jax.analysis import report
-from shwm_jax.core.config import PRESETS, VARIANTS
+from shwm_jax.analysis import plots, report, trajectory
+from shwm_jax.core import calibration
+from shwm_jax.core.algorithm import ppo_env_steps, pretrain_signature
+from shwm_jax.core.config import VARIANTS
+from shwm_jax.run import checkpoint, results, sweep
+from shwm_jax.run.driver import build_config, reference_rows
+from shwm_jax.run.errors import fail
+from shwm_jax.run.runner import NO_HOOKS, NonFiniteError, SeedRunner, TestHooks
 
 TABLE_VARIANTS = {
     3: ("deterministic-latent", "no-ensemble", "no-map", "shwm-nm"),
@@ -91,147 +61,6 @@ def log(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
-def fail(msg: str, code: int = 2):
-    print(f"error: {msg}", file=sys.stderr)
-    raise SystemExit(code)
-
-
-# ----------------------------------------------------------------------------- arguments
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m shwm_jax.experiments",
-        description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument(
-        "--tables",
-        type=int,
-        nargs="+",
-        default=[3, 4, 5],
-        choices=[3, 4, 5],
-        help="which of the paper's tables to reproduce (default: 3 4 5)",
-    )
-    p.add_argument("--preset", default="paper", choices=PRESETS, help="budget preset (default: paper)")
-    p.add_argument(
-        "--env",
-        default="GridNav-Paper-8x8",
-        help="GridNav-Paper-8x8 | GridNav-PO-8x8 | GridNav-Rooms-13x13 (default: the paper's env)",
-    )
-    p.add_argument("--num-seeds", type=int, default=10, help="seeds per row, vmapped (default: 10)")
-    p.add_argument("--seed", type=int, default=0, help="first seed; seeds are seed, seed+1, ... (default: 0)")
-    p.add_argument(
-        "--eval-episodes", type=int, default=None, help="override the evaluation episodes per seed"
-    )
-    p.add_argument(
-        "--variants",
-        nargs="+",
-        default=None,
-        help="train only these variants (default: every variant the tables need)",
-    )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        nargs="+",
-        default=[],
-        metavar="KEY=VALUE",
-        help="config overrides applied to the preset before each variant's switch",
-    )
-    p.add_argument("--out", default=None, help="output directory (default: results/<preset>[-<env>])")
-    p.add_argument("--overwrite", action="store_true", help="allow writing into an existing directory")
-    p.add_argument(
-        "--append",
-        action="store_true",
-        help="add the variants missing from an existing --out of the same env, preset, seeds and config "
-        "(the variants it already has are kept, not rerun); figures and report are rebuilt",
-    )
-    p.add_argument("--no-figures", dest="figures", action="store_false", help="skip the figures")
-    p.add_argument(
-        "--trajectory-candidates",
-        type=int,
-        default=4,
-        help="greedy episodes played for Figs. 4-7; the first success is drawn (default: 4)",
-    )
-    p.add_argument("--quiet", action="store_true", help="one log line per variant and phase only")
-    p.add_argument(
-        "--devices",
-        type=int,
-        default=None,
-        help="CPU devices for the seed mesh, capped at --num-seeds (default: one per core, at most "
-        "--num-seeds; JAX_NUM_CPU_DEVICES wins if set)",
-    )
-    return p
-
-
-def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    args = build_parser().parse_args(argv)
-    import envs
-
-    if args.env not in envs.PRESETS:
-        fail(f"--env {args.env!r} is not an environment; allowed: {', '.join(envs.PRESETS)}")
-    if args.num_seeds < 1:
-        fail(f"--num-seeds {args.num_seeds} is invalid; allowed: an integer >= 1")
-    if args.seed < 0:
-        fail(f"--seed {args.seed} is invalid; allowed: an integer >= 0")
-    if args.eval_episodes is not None and args.eval_episodes < 1:
-        fail(f"--eval-episodes {args.eval_episodes} is invalid; allowed: an integer >= 1")
-    if args.devices is not None and args.devices < 1:
-        fail(f"--devices {args.devices} is invalid; allowed: an integer >= 1")
-    if args.trajectory_candidates < 1:
-        fail(f"--trajectory-candidates {args.trajectory_candidates} is invalid; allowed: an integer >= 1")
-    if args.append and args.overwrite:
-        fail("--append and --overwrite exclude each other; allowed: one of them")
-    for v in args.variants or []:
-        if v not in VARIANTS:
-            fail(
-                f"--variants {v!r} is not a variant; allowed: {', '.join(VARIANTS)} "
-                "(the reference policies random and oracle are always evaluated)"
-            )
-    args.tables = sorted(set(args.tables))
-    if args.out is None:
-        name = args.preset if args.env == "GridNav-Paper-8x8" else f"{args.preset}-{args.env}"
-        args.out = str(Path("results") / name)
-    return args
-
-
-def canonical_command(args: argparse.Namespace) -> str:
-    """The command with every option explicit (so it reproduces the run even if defaults change)."""
-    parts = [
-        "python",
-        "-m",
-        "shwm_jax.run.experiments",
-        "--tables",
-        *map(str, args.tables),
-        "--preset",
-        args.preset,
-        "--env",
-        args.env,
-        "--num-seeds",
-        str(args.num_seeds),
-        "--seed",
-        str(args.seed),
-    ]
-    if args.eval_episodes is not None:
-        parts += ["--eval-episodes", str(args.eval_episodes)]
-    if args.variants:
-        parts += ["--variants", *args.variants]
-    if args.overrides:
-        parts += ["--set", *args.overrides]
-    parts += ["--out", args.out]
-    if args.overwrite:
-        parts.append("--overwrite")
-    if args.append:
-        parts.append("--append")
-    if not args.figures:
-        parts.append("--no-figures")
-    if args.trajectory_candidates != 4:
-        parts += ["--trajectory-candidates", str(args.trajectory_candidates)]
-    if args.quiet:
-        parts.append("--quiet")
-    if args.devices is not None:
-        parts += ["--devices", str(args.devices)]
-    return " ".join(shlex.quote(p) for p in parts)
-
-
 def variants_for(tables: Sequence[int], only: Sequence[str] | None = None) -> list[str]:
     """The trained variants the tables need, in run order (``shwm-nm`` first), restricted to ``only``."""
     need = {v for t in tables for v in TABLE_VARIANTS[t]}
@@ -240,21 +69,17 @@ def variants_for(tables: Sequence[int], only: Sequence[str] | None = None) -> li
     return [v for v in RUN_ORDER if v in need]
 
 
-def build_configs(args: argparse.Namespace, variants: Sequence[str]) -> dict:
-    from shwm_jax.core.config import get_preset
-    from shwm_jax.run import sweep
-
+def build_configs(args: Any, variants: Sequence[str]) -> dict:
+    """``{variant: Config}``: ``driver.build_config`` with the ``--set`` values applied to the preset
+    before each variant's switch."""
     try:
         overrides = sweep.parse_set(args.overrides)
     except sweep.SweepError as e:
         fail(str(e))
-    base = {"env_id": args.env, **overrides}
-    if args.eval_episodes is not None:
-        base["eval_episodes"] = args.eval_episodes
     out = {}
     for v in variants:
         try:
-            out[v] = get_preset(args.preset, **base).for_variant(v).validate()
+            out[v] = build_config(args.preset, v, args.env, args.eval_episodes, base=overrides)
         except (ValueError, TypeError) as e:
             fail(f"{e} (variant {v})")
     return out
@@ -291,16 +116,21 @@ def _now() -> str:
 
 
 # ----------------------------------------------------------------------------- one variant
-def run_variant(cfg, seeds: Sequence[int], label: str, quiet: bool, pretrained: dict | None = None):
+def run_variant(
+    cfg,
+    seeds: Sequence[int],
+    label: str,
+    quiet: bool,
+    pretrained: dict | None = None,
+    hooks: TestHooks = NO_HOOKS,
+):
     """Train ``cfg`` for every seed (one SeedRunner); returns (TrainOutput, runner.timing, wall seconds).
 
     ``pretrained``: another variant's world model for the same seeds (equal ``pretrain_signature``),
-    which phases 1-2 would reproduce exactly; they are skipped.
+    which phases 1-2 would reproduce exactly; they are skipped.  ``hooks``: the tests' ``TestHooks``.
     """
-    from shwm_jax.run.runner import SeedRunner
-
     t0 = time.perf_counter()
-    runner = SeedRunner(cfg, seeds)
+    runner = SeedRunner(cfg, seeds, hooks=hooks)
 
     def on_phase(name):
         log(f"{label}: {name}")
@@ -319,9 +149,6 @@ def run_variant(cfg, seeds: Sequence[int], label: str, quiet: bool, pretrained: 
 def per_seed_rows(tout, seeds: Sequence[int]) -> list[dict]:
     """``[{"seed", "eval", "eval_sampled"}]``: DESIGN §5's greedy eval block plus the scaled calibration
     numbers, and the sampled evaluation's block."""
-    from shwm_jax.core import calibration
-    from shwm_jax.run import results
-
     calib = calibration.calibration_metrics(tout.wm_metrics)
     rows = []
     for i, seed in enumerate(seeds):
@@ -332,23 +159,6 @@ def per_seed_rows(tout, seeds: Sequence[int]) -> list[dict]:
         ev_sampled = results.per_seed_sampled_eval(i, tout.eval_sampled)
         rows.append({"seed": int(seed), "eval": ev, "eval_sampled": ev_sampled})
     return rows
-
-
-def reference_rows(env_id: str, seeds: Sequence[int], episodes: int) -> dict:
-    """random and oracle per seed, with the keys ``train.py`` uses (``evaluate_reference(PRNGKey(seed))``)."""
-    import jax
-
-    from shwm_jax.core import evaluate
-    from shwm_jax.run import results
-
-    out = {}
-    for name in report.REFERENCES:
-        per_seed = []
-        for s in seeds:
-            ev = evaluate.evaluate_reference(jax.random.PRNGKey(int(s)), env_id, name, episodes)
-            per_seed.append({"seed": int(s), "eval": {k: float(v) for k, v in ev.items()}})
-        out[name] = {"per_seed": per_seed, "summary": results.summarize_seeds(per_seed, results.TABLE_KEYS)}
-    return out
 
 
 def _per_step(history: dict) -> dict:
@@ -365,10 +175,6 @@ def save_history(path: Path, tout) -> None:
 
 def save_episode_artifacts(art: Path, tout, cfg, seed: int, candidates: int, variance_scale=None) -> dict:
     """Seed 0's greedy episode (Figs. 4-7) and calibration arrays (Fig. 8); returns the episode's summary."""
-    import jax
-
-    from shwm_jax.analysis import trajectory
-
     agent0 = jax.tree.map(lambda x: x[0], tout.agent_params)
     wm0 = jax.tree.map(lambda x: x[0], tout.wm_params)
     key = jax.random.fold_in(jax.random.PRNGKey(int(seed)), 2024)
@@ -409,8 +215,6 @@ def save_episode_artifacts(art: Path, tout, cfg, seed: int, candidates: int, var
 # ----------------------------------------------------------------------------- figures
 def make_figures(out_dir, variants: Sequence[str], main_variant: str = "shwm-nm") -> dict[str, str]:
     """Draw Figs. 2-8 from ``artifacts/`` into ``figures/``; returns {file: error} for figures that failed."""
-    from shwm_jax.analysis import plots
-
     out_dir = Path(out_dir)
     art, figs = out_dir / "artifacts", out_dir / "figures"
     figs.mkdir(parents=True, exist_ok=True)
@@ -484,7 +288,7 @@ def make_figures(out_dir, variants: Sequence[str], main_variant: str = "shwm-nm"
 
 
 # ----------------------------------------------------------------------------- the sweep
-def prepare_out(args: argparse.Namespace) -> Path:
+def prepare_out(args: Any) -> Path:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         fail(f"--out {out} exists and is not a directory; allowed: a new or empty directory")
@@ -504,12 +308,10 @@ def prepare_out(args: argparse.Namespace) -> Path:
 
 
 def _jsonable_config(cfg) -> dict:
-    from shwm_jax.run import results
-
     return json.loads(json.dumps(results.to_jsonable(cfg.to_dict())))
 
 
-def prepare_append(args: argparse.Namespace, seeds: Sequence[int], eval_episodes: int) -> tuple[dict, list]:
+def prepare_append(args: Any, seeds: Sequence[int], eval_episodes: int) -> tuple[dict, list]:
     """Check that ``--out`` holds an experiment this command may extend; returns (its experiment.json,
     the trained variants it already has).  Nothing is written; every mismatch exits 2 naming the field."""
     out = Path(args.out)
@@ -517,7 +319,7 @@ def prepare_append(args: argparse.Namespace, seeds: Sequence[int], eval_episodes
     if not exp_path.is_file() or not (out / "runs" / "references.json").is_file():
         fail(
             f"--append: {out} has no experiment.json and runs/references.json; "
-            "allowed: a directory written by python -m shwm_jax.experiments"
+            "allowed: a directory written by shwm-experiments"
         )
     try:
         experiment = json.loads(exp_path.read_text())
@@ -553,10 +355,9 @@ def prepare_append(args: argparse.Namespace, seeds: Sequence[int], eval_episodes
     return experiment, present
 
 
-def run(args: argparse.Namespace) -> Path:
-    """Run the sweep described by ``args`` (see ``parse_args``); returns the report's path."""
-    from shwm_jax.run import results
-
+def run(args: Any, hooks: TestHooks = NO_HOOKS) -> Path:
+    """Run the sweep described by ``args`` (checked ``cli.ExperimentsArgs``, ``cli.parse_experiments_args``);
+    returns the report's path.  ``hooks``: the tests' ``TestHooks`` (default none)."""
     t_start = time.perf_counter()
     variants = variants_for(args.tables, args.variants)
     configs = build_configs(args, variants)
@@ -565,12 +366,12 @@ def run(args: argparse.Namespace) -> Path:
     seeds = list(range(args.seed, args.seed + args.num_seeds))
     first = next(iter(configs.values()))
     if args.append:
-        return _run_append(args, t_start, configs, seeds, first)
+        return _run_append(args, t_start, configs, seeds, first, hooks)
     out = prepare_out(args)
     (out / "runs").mkdir(exist_ok=True)
     (out / "artifacts").mkdir(exist_ok=True)
     experiment = {
-        "command": canonical_command(args),
+        "command": args.canonical_command(),
         "preset": args.preset, "env": args.env, "seeds": seeds, "tables": args.tables, "variants": variants,
         "eval_episodes": first.eval_episodes, "overrides": list(args.overrides),
         "versions": versions(), "environment": results.environment_info(), "code_version": _code_version(),
@@ -600,14 +401,12 @@ def run(args: argparse.Namespace) -> Path:
         f"({experiment['timing']['references_s']:.1f} s)"
     )
     main_variant = "shwm-nm" if "shwm-nm" in configs else variants[0]
-    _train_variants(args, out, experiment, configs, seeds, refs, main_variant, save_experiment)
+    _train_variants(args, out, experiment, configs, seeds, refs, main_variant, save_experiment, hooks)
     return _finish(args, out, experiment, variants, main_variant, save_experiment)
 
 
-def _run_append(args, t_start, configs, seeds, first) -> Path:
+def _run_append(args, t_start, configs, seeds, first, hooks: TestHooks = NO_HOOKS) -> Path:
     """``--append``: train the requested variants that ``--out`` lacks, keep the rest, rebuild the report."""
-    from shwm_jax.run import results
-
     out = Path(args.out)
     experiment, present = prepare_append(args, seeds, first.eval_episodes)
     todo = {v: c for v, c in configs.items() if v not in present}
@@ -617,7 +416,7 @@ def _run_append(args, t_start, configs, seeds, first) -> Path:
     refs = json.loads((out / "runs" / "references.json").read_text())
     previous_total = float(experiment["timing"].get("total_s") or 0.0)
     record = {
-        "command": canonical_command(args),
+        "command": args.canonical_command(),
         "variants": list(todo),
         "code_version": _code_version(),
         "git_commit": git_commit(),
@@ -640,19 +439,17 @@ def _run_append(args, t_start, configs, seeds, first) -> Path:
     save_experiment()
     log(f"{args.env}, preset {args.preset}: appending {', '.join(todo) or 'nothing'} to {out}")
     main_variant = "shwm-nm" if "shwm-nm" in experiment["variants"] else experiment["variants"][0]
-    _train_variants(args, out, experiment, todo, seeds, refs, main_variant, save_experiment)
+    _train_variants(args, out, experiment, todo, seeds, refs, main_variant, save_experiment, hooks)
     record["finished"] = _now()
     if not todo:
         experiment["finished"] = was_finished
     return _finish(args, out, experiment, experiment["variants"], main_variant, save_experiment)
 
 
-def _train_variants(args, out, experiment, configs, seeds, refs, main_variant, save_experiment) -> None:
+def _train_variants(
+    args, out, experiment, configs, seeds, refs, main_variant, save_experiment, hooks: TestHooks = NO_HOOKS
+) -> None:
     """Train each variant of ``configs`` in turn and write its run directory (see ``run``)."""
-    from shwm_jax.core.algorithm import ppo_env_steps, pretrain_signature
-    from shwm_jax.run import results
-    from shwm_jax.run.runner import NonFiniteError
-
     world_models = {}  # pretrain_signature -> (variant, phase-2 results): shared by the variants
     for k, (v, cfg) in enumerate(configs.items()):
         label = f"{v} ({k + 1}/{len(configs)})"
@@ -661,7 +458,7 @@ def _train_variants(args, out, experiment, configs, seeds, refs, main_variant, s
         if shared_from is not None:
             log(f"{label}: phases 1-2 are those of {shared_from} (same data and world-model config)")
         try:
-            tout, timing, wall = run_variant(cfg, seeds, label, args.quiet, pretrained)
+            tout, timing, wall = run_variant(cfg, seeds, label, args.quiet, pretrained, hooks)
         except NonFiniteError as e:
             experiment["failed"][v] = str(e)
             log(f"{label}: FAILED: {e}")
@@ -738,34 +535,11 @@ def _loadavg() -> list[float] | None:
 
 
 def _devices() -> int:
-    import jax
-
     return jax.device_count()
 
 
 def _code_version() -> str | None:
     try:
-        from shwm_jax.run import checkpoint
-
         return checkpoint.code_version()
     except Exception:  # noqa: BLE001 - provenance only
         return None
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    args = parse_args(argv)
-    from shwm_jax.run import sharding
-
-    args.devices = sharding.cap_devices(args.devices, args.num_seeds)  # each variant: num_seeds rows
-    try:
-        sharding.configure_cpu_devices(args.devices, args.num_seeds)
-    except RuntimeError as e:
-        fail(str(e))
-    path = run(args)
-    print(Path(path).read_text().split("## Headline", 1)[-1].split("\n## ", 1)[0].strip())
-    print(f"\nreport: {path}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

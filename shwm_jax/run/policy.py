@@ -1,40 +1,19 @@
-"""A trained agent as a policy object: ``load_policy(run_dir, seed=0)``.
-
-    import gymnasium as gym, jax, envs
-    from shwm_jax import load_policy
+"""A trained agent as a policy object: ``load_policy(run_dir, seed=0)`` (a full gymnasium loop is in
+docs/cli.md)::
 
     policy = load_policy("runs/full-shwm-nm-GridNav-Paper-8x8", seed=0)   # greedy; sampled=True: a ~ pi
-    env = gym.make("shwm/GridNav-Paper-8x8-v0")
-    obs, _ = env.reset(seed=0)
     state = policy.reset(jax.random.key(0))
-    key = jax.random.key(1)
-    done = False
-    while not done:
-        key, k = jax.random.split(key)
-        action, state = policy.act(k, obs, state)
-        obs, reward, terminated, truncated, _ = env.step(action)
-        done = terminated or truncated
+    action, state = policy.act(key, obs, state)          # obs [N, N, C] or [B, N, N, C]
 
-``Policy.reset(key) -> PolicyState`` and ``Policy.act(key, obs, state) -> (action, state)`` are pure
-and jittable (``act`` is jitted already; ``jax.jit``/``jax.vmap`` of either works).  ``act`` takes one
-observation ``[N, N, C]`` or a batch ``[B, N, N, C]`` (then ``state`` is batched too:
-``reset(key, num_envs=B)``, and ``key`` is split into one key per row).  With
-``envs.gym_adapter.GridNavVectorEnv`` (same-step autoreset: the observation returned on the step an
-episode ends is the next episode's first) call ``state = policy.reset_done(state, terminated |
-truncated)`` after every step.
-
-The step is exactly the functional evaluation's (``evaluate.agent_act_fn``: the DESIGN §3 order,
-no epsilon, the latent of ``config.policy_latent``); greedy = argmax of pi (metrics.json ``eval``),
-``sampled=True`` = a ~ pi (``eval_sampled``).  It needs only the observation: the agent's cell is
-the argmax of observation channel 0 (the agent one-hot, never masked by the view radius, DESIGN
-§2), and the start cell of the start-relative map frame (``neural_map.cell_index``) is the agent's
-cell at the episode's first observation, kept in the state.  ``PolicyState`` holds the map
-(``neural_map.MapState``: features, uncertainty, written), the previous latent and action, the
-start cell, whether the next observation is an episode's first, and the uncertainty components
-U_enc, U_dyn, U_map, U_total of the latest step.
-
-A policy works on any env whose observations have the trained shape (``Policy.obs_shape``): trained
-on GridNav-Paper-8x8, it runs on GridNav-PO-8x8 (both 8x8x3), not on GridNav-Rooms-13x13 (13x13x4).
+``reset(key) -> PolicyState`` and ``act(key, obs, state) -> (action, state)`` are pure and jittable
+(``act`` is jitted); a batch ``[B, N, N, C]`` needs ``reset(key, num_envs=B)`` (``act`` splits
+``key`` per row), and with ``GridNavVectorEnv``'s same-step autoreset ``state = policy.reset_done(state,
+terminated | truncated)`` after every step.  The step is ``agent.act_fn``'s (DESIGN §3
+order, no epsilon, ``config.policy_latent``): greedy = ``eval``, sampled = ``eval_sampled``.  It
+needs only observations: the agent's cell is the argmax of channel 0, the map's start cell the one
+at the episode's first observation.  ``PolicyState``: map, previous latent and action, start cell,
+first-observation flag, latest U_enc, U_dyn, U_map, U_total.  Works on any env with the trained
+``Policy.obs_shape``.  Notes: docs/design-choices.md, "shwm_jax.run.policy".
 """
 
 from __future__ import annotations
@@ -46,7 +25,7 @@ import jax.numpy as jnp
 from flax import struct
 
 import envs
-from shwm_jax.core import neural_map
+from shwm_jax.core import agent, neural_map
 from shwm_jax.core.config import Config
 
 __all__ = ["Policy", "PolicyState", "agent_cell", "from_params", "load_policy"]
@@ -76,7 +55,7 @@ def agent_cell(obs: jax.Array) -> jax.Array:
 
 def _fake_env_state(pos, start, n: int) -> envs.EnvState:
     """An ``EnvState`` with the two fields the agent's step reads (``agent_pos``, ``start_pos``: the
-    map cell, ``ppo.agent_forward``); the others are zeros and never read (the policy is not privileged)."""
+    map cell, ``agent.forward``); the others are zeros and never read (the policy is not privileged)."""
     zero_i = jnp.int32(0)
     return envs.EnvState(
         agent_pos=pos,
@@ -90,9 +69,8 @@ def _fake_env_state(pos, start, n: int) -> envs.EnvState:
 
 
 def _fresh(config: Config) -> PolicyState:
-    from shwm_jax.core import evaluate
 
-    map_state, prev_z, prev_action = evaluate.agent_carry_init(config)
+    map_state, prev_z, prev_action = agent.carry_init(config)
     zero = jnp.float32(0.0)
     return PolicyState(
         map=map_state,
@@ -108,13 +86,12 @@ def _fresh(config: Config) -> PolicyState:
 
 
 def _act_one(policy: Policy, key, obs, state: PolicyState):
-    from shwm_jax.core import evaluate
 
     obs = jnp.asarray(obs, jnp.float32)
     pos = agent_cell(obs)
     start = jnp.where(state.first, pos, state.start)
     env_state = _fake_env_state(pos, start, obs.shape[-2])
-    act = evaluate.agent_act_fn(policy.agent_params, policy.wm_params, policy.config, sampled=policy.sampled)
+    act = agent.act_fn(policy.agent_params, policy.wm_params, policy.config, sampled=policy.sampled)
     carry = (state.map, state.prev_z, state.prev_action)
     action, (map_after, z, _), aux = act(carry, key, obs, env_state, state.first)
     new = PolicyState(

@@ -1,22 +1,18 @@
-"""Run directories and their files (DESIGN §5): ``config.json``, ``metrics.json``,
-``history.csv``, and the results table printed by ``train.py``.
+"""Run directories and their files (DESIGN §5): ``config.json``, ``metrics.json``, ``history.csv``,
+and the results table printed by ``train.py``.
 
-A run directory is written atomically file by file (write to a temporary name, then
-``os.replace``), so an interrupted write never leaves a half-written JSON behind.
+Files are written atomically one by one (a temporary name, then ``os.replace``), so an interrupted
+write never leaves a half-written JSON.  Evaluation blocks of ``metrics.json`` (DESIGN §5):
 
-Evaluation blocks of ``metrics.json`` (DESIGN §5):
+* ``per_seed[].eval``: greedy evaluation (argmax of pi, latent of ``policy_latent``, no epsilon)
+  plus the world-model and calibration metrics (``EVAL_KEYS``);
+* ``per_seed[].eval_sampled``: the navigation and uncertainty metrics with actions drawn from pi
+  (no epsilon) on as many fresh episodes (``SAMPLED_EVAL_KEYS``);
+* ``summary`` / ``summary_sampled`` (same layout) summarise them across seeds.
 
-* ``per_seed[].eval`` -- greedy evaluation (argmax of pi, latent of ``policy_latent``, the mean
-  by default, no epsilon) plus the world-model and calibration metrics (``EVAL_KEYS``);
-* ``per_seed[].eval_sampled`` -- the same navigation and uncertainty metrics with actions drawn
-  from pi (no epsilon) on as many fresh episodes (``SAMPLED_EVAL_KEYS``);
-* ``summary`` summarises ``eval`` across seeds, ``summary_sampled`` (same layout) summarises
-  ``eval_sampled``; the keys of ``summary`` are those of older files.
-
-``timeout_rate`` is the fraction of episodes truncated at the step limit without reaching the
-goal (on GridNav ``success_rate + timeout_rate == 1``).  Files written before the sampled
-evaluation existed lack ``eval_sampled``, ``summary_sampled`` and ``timeout_rate``; the report
-(``shwm_jax.analysis.report``) shows "–" for them, ``validate_metrics`` rejects them.
+``timeout_rate``: the fraction of episodes truncated at the step limit without reaching the goal
+(on GridNav ``success_rate + timeout_rate == 1``).  Older files without ``eval_sampled``,
+``summary_sampled`` and ``timeout_rate``: docs/design-choices.md, "shwm_jax.run.results".
 """
 
 from __future__ import annotations

@@ -1,70 +1,22 @@
-"""Algorithm 1 as one pure function of a PRNG key (paper §3.2.5), and the sharded, checkpointed driver.
+"""The chunked, sharded, checkpointed driver of Algorithm 1: ``SeedRunner`` (one per static group).
 
-    train = make_train(config)          # PureJaxRL style
-    out = jax.jit(jax.vmap(train))(jax.random.split(key, num_seeds))
+Runs the phase functions of ``shwm_jax.core.algorithm`` (collect, pre-train in chunks, PPO in
+chunks of ``config.updates_per_chunk`` updates, greedy and sampled evaluation) as one
+``jit(shard_map(vmap(fn)))`` call each over rows = (sweep point, seed), point-major, sharded on
+the ``"seed"`` mesh (``sharding.SeedMesh``; padding rows repeat the last row and are dropped).
+Between calls: progress callbacks, checkpoints (``checkpoint.Checkpointer``), non-finite checks
+(``NonFiniteError``, raised before a bad carry is saved) and ``should_stop`` (``Interrupted``).
 
-Phases: 1 collect random-policy episodes (``data.collect``), 2 pre-train the world
-model (``world_model.pretrain``), 3 PPO with the uncertainty bonus (``ppo``), then
-evaluation (``evaluate.evaluate_agent``): greedy (``TrainOutput.eval``, with the eval phase's
-key) and sampled from pi (``TrainOutput.eval_sampled``, with ``fold_in(key, 1)`` of that key,
-so the greedy numbers do not depend on whether the sampled evaluation runs).  The seed's key
-is split once into one key per phase (``phase_keys``), so the chunked driver ``SeedRunner`` — which runs
-the same phase functions one jitted call at a time, with phase 3 as chunks of
-``config.updates_per_chunk`` updates and a Python loop (progress, logging, checkpoints,
-non-finite checks) between chunks — computes the same numbers as ``train``.
-
-``train_fn(key, config)`` takes the config as an argument: configs that differ only in
-numeric leaves share one compilation and can be vmapped together (sweeps).
-
-``SeedRunner`` (the only driver; ``train.py`` and the benchmarks use it)
------------------------------------------------------------------------
-
-* **Rows.**  A run is a list of rows = (sweep point, seed), point-major.  Every row carries its
-  own PRNG key *and its own copy of the config's numeric leaves* (the configs are stacked along
-  the row axis), so a sweep over numbers (``policy_lr``, ``eta``, ...) is one compiled program
-  per phase, vmapped over rows; a plain seed run is a one-point sweep.  Configs whose static
-  fields differ (ensemble size, map size, variant, ...) cannot share rows: build one runner per
-  static group (``shwm_jax.run.sweep.groups``).
-* **Devices.**  Rows are sharded over a 1-D ``"seed"`` mesh (``shwm_jax.run.sharding.SeedMesh``):
-  every phase is ``jit(shard_map(vmap(fn)))``; the row count is padded to a multiple of the
-  device count by repeating the last row, and the padding is dropped from every result.  One
-  device is a one-device mesh (same code path).  Multi-host: each process reports (``host``)
-  the rows on its own devices; loss checks and checkpoints see all rows (``gather``).
-* **Checkpoints.**  With a ``shwm_jax.run.checkpoint.Checkpointer``, ``run`` saves the carry after
-  phase 1 (step 0: the dataset), after every phase-2 chunk of ``config.pretrain_checkpoint_every``
-  epochs but the last (phase ``pretrain_epochs``: world-model parameters, Adam state and the
-  pre-training history so far, ``epochs_done`` in ``meta``; the epochs' PRNG keys are a function
-  of the seed and the epoch, and the dataset is not saved again: a resume recomputes phase 1),
-  after phase 2 (world-model parameters, pre-training history and test metrics) and after every
-  phase-3 chunk (the whole ``PPOState`` — agent and world-model parameters, optimizer state, env
-  and map states, PRNG key, update counter — plus the pre-training results and the PPO history
-  so far).  Steps are numbered 0, 1, ... in that order (with ``wm_epochs <=
-  pretrain_checkpoint_every``: 0 collect, 1 pretrain, 1+k policy chunk k).  Saved are the real
-  rows (host numpy; padding is rebuilt on restore, so a run may resume on another device
-  count); with several processes the rows are gathered and process 0 writes (see
-  ``sharding.checkpointer``).  ``meta`` records the phase, ``updates_done`` and the row count.
-  Since every phase and chunk is a deterministic function of its inputs, a resumed run computes
-  bit-for-bit what the uninterrupted run does (on the same device count), and so does a run
-  with other chunk sizes: phase 2 in chunks computes what one ``world_model.pretrain`` does
-  (``world_model.pretrain_epochs``).
-* **Failures.**  After phase 2 its loss history and a jitted all-finite flag of the parameters
-  are checked; after every chunk its per-update losses and the parameters' flag.  A non-finite
-  value raises ``NonFiniteError`` (phase, update/epoch, loss terms, seeds) *before* the bad carry
-  would be saved, so the latest checkpoint is the last good one.  ``should_stop()`` (e.g. the
-  Ctrl-C / SIGTERM flag of train.py) is polled after every checkpoint (also after every chunk when
-  checkpoints are off); when true, ``Interrupted`` is raised.
-* **Test hooks** (environment variables, read when the runner is built):
-  ``SHWM_DEBUG_NAN=policy:<u>`` makes PPO update ``u`` (1-based) use eta = NaN, i.e. a NaN
-  reward bonus, so that update's value and policy losses are NaN (the selection is always
-  compiled in: ``where(updates_done == nan_at, nan, eta)``, with ``nan_at = -1`` normally, so the
-  hook changes no program); ``SHWM_DEBUG_NAN=pretrain`` runs phase 2 with kl_weight = NaN.
-  ``SHWM_TEST_PAUSE_AT_STEP=<k>`` makes ``run`` print ``paused after checkpoint step k`` to
-  stderr after saving step k and wait until ``should_stop()`` (or a signal kills it).
+Invariants: every row computes what ``algorithm.train_fn`` computes for its (config, seed), bit
+for bit on the same device count, whatever the chunk sizes, and so does a run resumed from any of
+its checkpoints.  ``TestHooks`` (the tests' NaN and pause injection) change no compiled program.
+The detailed reasoning (rows, devices, checkpoint steps, failures, hooks) is in
+docs/design-choices.md, "The seed runner".
 """
 
 from __future__ import annotations
 
-import os
+import dataclasses
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -74,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from shwm_jax.core import ppo, world_model
+from shwm_jax.core import ppo, pretrain
 from shwm_jax.core.algorithm import (
     PhaseKeys,
     TrainOutput,
@@ -97,14 +49,14 @@ def _collect_row(key, cfg):
 
 
 def _pretrain_init_row(key, dataset, cfg):
-    return world_model.pretrain_init(key, dataset, cfg)
+    return pretrain.pretrain_init(key, dataset, cfg)
 
 
 def _pretrain_epochs_row(n: int):
-    """Phase 2 as chunks: ``n`` epochs from epoch ``start`` (``world_model.pretrain_epochs``)."""
+    """Phase 2 as chunks: ``n`` epochs from epoch ``start`` (``pretrain.pretrain_epochs``)."""
 
     def _pretrain_epochs_fn(key, dataset, params, opt_state, start, cfg):
-        params, opt_state, hist = world_model.pretrain_epochs(key, dataset, params, opt_state, start, n, cfg)
+        params, opt_state, hist = pretrain.pretrain_epochs(key, dataset, params, opt_state, start, n, cfg)
         return params, opt_state, hist, all_finite(params)
 
     return _pretrain_epochs_fn
@@ -121,7 +73,7 @@ def _init_row(key, wm_params, cfg):
 def _chunk_row(n: int):
     def _chunk_fn(state, cfg, nan_at):
         def body(s, _):
-            # The NaN test hook (module docstring): eta is exactly cfg.eta unless updates_done == nan_at.
+            # The NaN test hook (TestHooks): eta is exactly cfg.eta unless updates_done == nan_at.
             c = cfg.replace(eta=jnp.where(s.updates_done == nan_at, jnp.nan, cfg.eta))
             return ppo.update(s, c)
 
@@ -240,12 +192,38 @@ def _canon_row_leaf(x):
     return x
 
 
+@dataclasses.dataclass(frozen=True)
+class TestHooks:
+    """Fault and pause injection for the tests; the default injects nothing.
+
+    ``nan_at_policy_update=u``: PPO update ``u`` (1-based) runs with eta = NaN (a NaN reward bonus,
+    so that update's value and policy losses are NaN); the selection ``where(updates_done == u - 1,
+    nan, eta)`` is compiled in always, so the hook changes no program.  ``nan_in_pretrain``: phase 2
+    runs with kl_weight = NaN.  ``pause_at_step=k``: after saving checkpoint step ``k``, ``run``
+    prints ``paused after checkpoint step k`` to stderr and waits until ``should_stop()`` (or a
+    signal kills the process).  ``code_version`` replaces the code version in the checkpoint
+    fingerprint (``shwm_jax.run.driver.run_fingerprint``), so that tests running beside edits of the
+    source tree can resume their own checkpoints.  The command-line front ends read these from
+    environment variables (``shwm_jax.run.cli.hooks_from_env``, docs/testing.md)."""
+
+    __test__ = False  # not a pytest test class
+
+    nan_at_policy_update: int | None = None
+    nan_in_pretrain: bool = False
+    pause_at_step: int | None = None
+    code_version: str | None = None
+
+
+NO_HOOKS = TestHooks()
+
+
 class SeedRunner:
     """Runs Algorithm 1 for rows = (config, seed) pairs, one sharded, vmapped, jitted call per phase.
 
     ``config`` is one ``Config`` or a list of configs with the same static fields (a numeric
     sweep); rows are ``[(p, s) for p in points for s in seeds]``.  ``devices`` is the number of
-    devices per process for the ``"seed"`` mesh (default all), or pass a ``mesh``.  ``timing``
+    devices per process for the ``"seed"`` mesh (default all), or pass a ``mesh``; ``hooks``: the
+    tests' fault injection (``TestHooks``, default none).  ``timing``
     records compile and run seconds per phase; ``compiles`` counts compilations per program.
     Methods ``collect``/``pretrain`` (or ``pretrain_init``/``pretrain_epochs``/``pretrain_metrics``,
     the chunked phase 2 that ``run`` uses)/``init_policy``/``chunk``/``evaluate`` take and return global
@@ -260,6 +238,7 @@ class SeedRunner:
         *,
         devices: int | None = None,
         mesh: SeedMesh | None = None,
+        hooks: TestHooks = NO_HOOKS,
     ):
         configs = [config] if isinstance(config, Config) else list(config)
         if not configs:
@@ -293,17 +272,16 @@ class SeedRunner:
         )
         self.cfg_rows = self.mesh.put(self._pad(cfg_rows))
 
+        self.hooks = hooks
         nan_at = np.full((self.num_rows,), -1, np.int32)
-        hook = os.environ.get("SHWM_DEBUG_NAN", "")
-        if hook.startswith("policy:"):
-            nan_at[:] = int(hook.split(":", 1)[1]) - 1
+        if hooks.nan_at_policy_update is not None:
+            nan_at[:] = int(hooks.nan_at_policy_update) - 1
         self._nan_at = self.mesh.put(self._pad(nan_at))
         self._pretrain_cfg = self.cfg_rows
-        if hook == "pretrain":
+        if hooks.nan_in_pretrain:
             bad = cfg_rows.replace(kl_weight=np.full_like(cfg_rows.kl_weight, np.nan))
             self._pretrain_cfg = self.mesh.put(self._pad(bad))
-        pause = os.environ.get("SHWM_TEST_PAUSE_AT_STEP")
-        self._pause_at = int(pause) if pause not in (None, "") else None
+        self._pause_at = hooks.pause_at_step
 
         self.timing = {"compile_s": 0.0, "collect_s": 0.0, "pretrain_s": 0.0, "policy_s": 0.0, "eval_s": 0.0}
         self.compiles: dict[str, int] = {}

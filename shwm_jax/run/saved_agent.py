@@ -1,33 +1,19 @@
 """Saved agents: the ``agent/`` directory of a run directory, and ``load_run``.
 
-Every ``train.py`` run (plain, sweep, multi-process, resumed) ends by writing the final trained
-parameters of every seed (the agent's networks and the world model, ``PPOState.agent_params`` and
-``PPOState.wm_params``) with the project's orbax ``shwm_jax.run.checkpoint.Checkpointer`` (atomic
-steps, per-leaf sha256, refusal before reading arrays)::
-
-    <run>/agent/0/state/...   {"agent_params": ..., "wm_params": ...}: every leaf with a leading
-                              seed axis (the order of config.json's "seeds"), float32
-    <run>/agent/0/meta/...    format, fingerprint, one spec per leaf, and meta:
-                              {"agent_format", "config", "seeds", "env", "variant", "preset",
-                               "code_version", "point"}
-
-A sweep writes one per point, ``<run>/points/<NNN-key=value...>/agent/`` (a point directory is a
-run directory of its own: config.json, metrics.json, history.csv, agent/); its root has none.
+Every ``train.py`` run ends by writing every seed's final ``PPOState.agent_params`` and
+``PPOState.wm_params`` with ``shwm_jax.run.checkpoint.Checkpointer``: ``<run>/agent/0/state/``
+holds ``{"agent_params", "wm_params"}``, every leaf float32 with a leading seed axis (the order of
+config.json's "seeds"); ``<run>/agent/0/meta/`` the format, fingerprint, the arrays' sha256 and meta.  A
+sweep writes one per point (``<run>/points/<NNN-key=value...>/agent/``), none at its root.
 
     run = load_run("runs/full-shwm-nm-GridNav-Paper-8x8")
     run.config, run.seeds                  # Config, [0, 1, 2, 3, 4]
     run.agent_params, run.wm_params        # pytrees, leading axis = seed: ready for jax.vmap
     agent0, wm0 = run.params(seed=0)       # one seed's parameters
 
-Compatibility.  The fingerprint of ``agent/`` hashes the config and seeds of the ``config.json``
-beside it and the agent format version ``AGENT_FORMAT`` (not the source hash of
-``checkpoint.code_version``, which changes with every edit; it is recorded in ``meta`` for
-provenance only).  ``load_run`` refuses, with one line naming the problem (``AgentLoadError``):
-a directory that is not a run directory or is a sweep root, a missing ``agent/`` (runs made
-before agents were saved), an unfinished save, corrupt or truncated metadata or arrays (checked
-against their sha256), another agent format, a fingerprint that does not match ``config.json``,
-and leaves whose paths, shapes or dtypes differ from what this code's networks have (the agent
-was saved by an incompatible code version).
+The fingerprint hashes the sibling config.json's config and seeds and ``AGENT_FORMAT``;
+``load_run`` refuses anything else with one line (``AgentLoadError``).  Layout and refusals in
+full: docs/design-choices.md, "shwm_jax.run.saved_agent".
 """
 
 from __future__ import annotations
@@ -224,8 +210,12 @@ def load_run(run_dir) -> SavedRun:
                 "seed list); keep every run's agent/ next to its own config.json"
             )
         like = params_like(config, len(seeds))
-        _check_leaves(where, record.get("leaves") or [], like)
         try:
+            problem = ck.mismatch(like)  # another tree, shape or dtype than this code's networks
+            if problem is not None:
+                raise AgentLoadError(
+                    f"{where} was saved by an incompatible code version: {problem}; train again"
+                )
             tree, _ = ck.restore(like)
         except checkpoint.CheckpointError as e:
             raise AgentLoadError(f"{where} is corrupt or truncated: {_short(e)}") from None
@@ -237,29 +227,3 @@ def load_run(run_dir) -> SavedRun:
 def _short(e: Exception) -> str:
     text = " ".join(str(e).split())
     return text.split("; delete ")[0]  # drop the Checkpointer's "delete <step> to fall back" hint
-
-
-def _check_leaves(where: Path, stored: list, like) -> None:
-    paths, leaves, _ = checkpoint._flatten(like)
-    want = {p: checkpoint._leaf_spec(p, leaf) for p, leaf in zip(paths, leaves, strict=True)}
-    have = {s.get("path"): s for s in stored}
-    missing = [p for p in want if p not in have]
-    extra = [p for p in have if p not in want]
-    problem = None
-    if missing or extra:
-        problem = (
-            f"this code's networks have leaves the save lacks ({', '.join(missing[:2])})"
-            if missing
-            else f"the save has leaves this code's networks lack ({', '.join(map(str, extra[:2]))})"
-        )
-    else:
-        for p, w in want.items():
-            s = have[p]
-            if list(s.get("shape", [])) != w["shape"] or s.get("dtype") != w["dtype"]:
-                problem = (
-                    f"leaf {p} is saved with shape {tuple(s.get('shape', []))} {s.get('dtype')}, "
-                    f"this code builds {tuple(w['shape'])} {w['dtype']}"
-                )
-                break
-    if problem:
-        raise AgentLoadError(f"{where} was saved by an incompatible code version: {problem}; train again")

@@ -1,27 +1,17 @@
 """Seeds and sweep points sharded over devices: one mesh axis ``"seed"``, ``vmap`` inside each shard.
 
-A run is a list of *rows* (sweep point x seed).  ``SeedMesh`` lays the rows out on a 1-D device
-mesh (``jax.make_mesh((D,), ("seed",))``): the row count is padded up to a multiple of D by
-repeating the last row (its inputs, hence its whole computation: a padded row is an exact copy of
-the last real row and is dropped from every result), device d holds rows
-``[d*R'/D, (d+1)*R'/D)``, and every phase function runs as
+A run is a list of *rows* (sweep point x seed).  ``SeedMesh`` lays them out on a 1-D mesh
+(``jax.make_mesh((D,), ("seed",))``): the row count is padded to a multiple of D by repeating the
+last row (a padded row is an exact copy of it and is dropped from every result), device d holds
+rows ``[d*R'/D, (d+1)*R'/D)``, and every phase function runs as
 
     jax.jit(jax.shard_map(jax.vmap(fn), mesh=mesh, in_specs=P("seed"), out_specs=P("seed")))
 
-so each device runs a ``vmap`` over its own rows and no data crosses devices.  One device is a
-1-device mesh: there is one code path.
-
-Devices.  On CPU, ``set_cpu_device_count(n)`` must run before JAX initialises its backends (before
-the first JAX operation); with jax 0.10 both ``JAX_NUM_CPU_DEVICES=n`` (the ``jax_num_cpu_devices``
-option) and ``XLA_FLAGS=--xla_force_host_platform_device_count=n`` work; we set the former (and
-the option itself if ``jax`` is already imported).  On accelerators ``--devices n`` selects the
-first n local devices of every process.  A device count above the rows (per process) would only
-run padding rows; ``cap_devices`` lowers it to the row count, with a one-line notice.
-
-Hosts.  ``initialize_distributed`` wraps ``jax.distributed.initialize``.  The mesh then spans the
-devices of all processes; inputs are built with ``jax.make_array_from_callback`` (every process
-computes the full, small, per-row inputs), outputs are read back per process from its addressable
-shards (``local_rows``): each process sees exactly the rows on its own devices, in order.
+so no data crosses devices; one device is a 1-device mesh (one code path).  ``set_cpu_device_count``
+must run before JAX initialises its backends; ``cap_devices`` lowers a device count above the rows
+to the row count.  ``initialize_distributed`` wraps ``jax.distributed.initialize``: inputs are
+built with ``jax.make_array_from_callback``, and ``local_rows`` reads back each process's own rows,
+in order.  Details: docs/design-choices.md, "shwm_jax.run.sharding".
 """
 
 from __future__ import annotations
