@@ -12,6 +12,7 @@ uncorrected and Holm-corrected across the trained ablations of the table (``holm
 The paper's values stand beside the measured ones (``PAPER_*``).  No JAX: it works on the JSON
 files alone.  Details: docs/design-choices.md, "shwm_jax.analysis.report".
 """
+
 from __future__ import annotations
 
 import json

@@ -12,6 +12,7 @@ ends in ``errors.fail``: one line ``error: ...`` on stderr, exit 2, before anyth
 No JAX is imported before the arguments are checked, so ``--help`` and errors are fast.
 ``hooks_from_env`` is the one place that reads the tests' environment hooks (docs/testing.md).
 """
+
 from __future__ import annotations
 
 import dataclasses

@@ -12,6 +12,7 @@ Shared with the other front ends: ``build_config`` (the one config builder), ``r
 Exit statuses (``errors.fail``): 2 bad value or unusable checkpoint or agent, 3 a non-finite
 loss, 1 a failed write; 130 / 143 after Ctrl-C / SIGTERM (``Interrupt``).
 """
+
 from __future__ import annotations
 
 import dataclasses

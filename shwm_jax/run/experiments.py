@@ -13,6 +13,7 @@ written after every variant, so a partial sweep can be reported.  ``--append`` a
 variants to a matching ``--out``.  A non-finite variant is recorded as failed and the sweep goes on.
 Details: docs/design-choices.md, "shwm_jax.run.experiments"; flags: docs/cli.md.
 """
+
 from __future__ import annotations
 
 import datetime
