@@ -269,8 +269,8 @@ def parse_train_args(argv: Sequence[str] | None = None, prog: str | None = None)
     return args
 
 
-def check_train_args(args: TrainArgs) -> None:
-    """Checks of the arguments alone (no config is built, no JAX backend is started)."""
+def check_common_args(args) -> None:
+    """The checks train and experiments share: ``--preset``, ``--num-seeds``, ``--seed``, ``--devices``."""
     from shwm_jax.core.config import PRESETS
 
     if args.preset not in PRESETS:
@@ -281,6 +281,11 @@ def check_train_args(args: TrainArgs) -> None:
         fail(f"--seed {args.seed} is invalid; allowed: an integer >= 0")
     if args.devices is not None and args.devices < 1:
         fail(f"--devices {args.devices} is invalid; allowed: an integer >= 1")
+
+
+def check_train_args(args: TrainArgs) -> None:
+    """Checks of the arguments alone (no config is built, no JAX backend is started)."""
+    check_common_args(args)
     if args.num_processes < 1:
         fail(f"--num-processes {args.num_processes} is invalid; allowed: an integer >= 1")
     if not 0 <= args.process_id < args.num_processes:
@@ -408,23 +413,16 @@ def parse_experiments_args(argv: Sequence[str] | None = None, prog: str | None =
     """Parse and check; ``tables`` becomes a sorted list and ``out`` gets its default."""
     args = parse(ExperimentsArgs, argv, prog=prog, description=EXPERIMENTS_DESCRIPTION)
     import envs
-    from shwm_jax.core.config import PRESETS, VARIANTS
+    from shwm_jax.core.config import VARIANTS
 
     for t in args.tables:
         if t not in (3, 4, 5):
             fail(f"--tables {t} is invalid; allowed: 3, 4, 5")
-    if args.preset not in PRESETS:
-        fail(f"--preset {args.preset!r} is not a preset; allowed: {', '.join(PRESETS)}")
+    check_common_args(args)
     if args.env not in envs.PRESETS:
         fail(f"--env {args.env!r} is not an environment; allowed: {', '.join(envs.PRESETS)}")
-    if args.num_seeds < 1:
-        fail(f"--num-seeds {args.num_seeds} is invalid; allowed: an integer >= 1")
-    if args.seed < 0:
-        fail(f"--seed {args.seed} is invalid; allowed: an integer >= 0")
     if args.eval_episodes is not None and args.eval_episodes < 1:
         fail(f"--eval-episodes {args.eval_episodes} is invalid; allowed: an integer >= 1")
-    if args.devices is not None and args.devices < 1:
-        fail(f"--devices {args.devices} is invalid; allowed: an integer >= 1")
     if args.trajectory_candidates < 1:
         fail(f"--trajectory-candidates {args.trajectory_candidates} is invalid; allowed: an integer >= 1")
     if args.append and args.overwrite:
