@@ -4,6 +4,7 @@ untouched, corrupt/truncated files, unfinished (tmp) saves and a SIGKILL in the 
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import pathlib
 import queue
@@ -304,12 +305,6 @@ def _largest_data_file(step_dir: pathlib.Path) -> pathlib.Path:
     return max(files, key=lambda p: p.stat().st_size)
 
 
-# orbax closes its event loop on the first failing tensorstore read while other reads are still in flight;
-# their late callbacks raise "Event loop is closed" inside asyncio (harmless, reported as unraisable).
-_ORBAX_LOOP_NOISE = pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
-
-
-@_ORBAX_LOOP_NOISE
 @pytest.mark.parametrize("target", ["data", "manifest", "state_metadata"])
 def test_truncated_array_files_refused(saved, target):
     d, _ = saved
@@ -335,15 +330,57 @@ def test_truncated_array_files_refused(saved, target):
     assert tree_hash(d) == before
 
 
-@_ORBAX_LOOP_NOISE
 def test_flipped_bits_in_data_file_refused(saved, carry):
     d, ck = saved
     victim = _largest_data_file(d / "2")
     raw = bytearray(victim.read_bytes())
     raw[len(raw) // 2] ^= 0xFF
     victim.write_bytes(bytes(raw))
-    with pytest.raises(CheckpointError, match="corrupt"):
+    with pytest.raises(CheckpointError, match=r"state/ocdbt.process_0/d/\w+ does not match the checksum"):
         ck.restore(carry)
+
+
+def test_a_step_without_its_file_table_is_refused_as_incomplete(saved, carry):
+    d, ck = saved
+    (d / "2" / "files.json").unlink()  # the save was interrupted after orbax finalized the step
+    before = tree_hash(d)
+    with pytest.raises(CheckpointError, match=f"step 2 in {d / '2'} is incomplete: it has no files.json"):
+        ck.restore(carry)
+    assert tree_hash(d) == before
+    assert ck.restore(carry, step=1)[1] == {"phase": "wm", "step": 1}
+
+
+def test_an_older_format_is_refused_with_the_format_message(saved, carry):
+    d, ck = saved
+    meta = d / "2" / "meta" / "metadata"
+    rec = json.loads(meta.read_text())
+    rec["format"] = 2
+    meta.write_text(json.dumps(rec))
+    with pytest.raises(CheckpointError, match="has format 2, this code reads format 3"):
+        ck.restore(carry)
+
+
+def test_truncated_restore_prints_one_line_and_no_traceback(saved, tmp_path):
+    """A fresh process restoring a truncated step: stderr holds the one-line error and nothing else
+    (orbax's abandoned reads used to print tracebacks at exit, depending on timing)."""
+    d, _ = saved
+    victim = _largest_data_file(d / "2")
+    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
+    script = tmp_path / "restore.py"
+    script.write_text(
+        "import sys\n"
+        f"sys.path.insert(0, {str(pathlib.Path(__file__).parent)!r})\n"
+        "from test_checkpoint import FP, make_carry\n"
+        "from shwm_jax.run.checkpoint import Checkpointer, CheckpointError\n"
+        "try:\n"
+        f"    Checkpointer({str(d)!r}, fingerprint=FP).restore(make_carry(0))\n"
+        "except CheckpointError as e:\n"
+        "    print(e, file=sys.stderr)\n"
+        "    sys.exit(2)\n"
+    )
+    p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.count("\n") == 1 and "corrupt or truncated" in p.stderr, p.stderr
 
 
 def test_deleting_a_refused_step_falls_back_to_the_previous_one(saved, carry):

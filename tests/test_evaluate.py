@@ -307,5 +307,14 @@ def test_pipeline_evaluates_greedy_with_the_phase_key_and_sampled_with_a_folded_
     key = jax.random.PRNGKey(9)
     cfg = AGENT_CFG.replace(eval_episodes=16)
     greedy, sampled = jax.device_get(jax.jit(lambda k: runner._eval_row(k, state, cfg))(key))
-    assert greedy == jax.device_get(jax.jit(lambda k: algorithm.phase4(k, state, cfg))(key))
-    assert sampled == jax.device_get(_eval_fn(cfg, True, 16)(jax.random.fold_in(key, 1), ap, wm))
+    # Two XLA programs may sum a diagnostic such as map_norm in another order (one ulp apart, seen
+    # under load), so floats are compared to 1e-6; one episode of 16 more or less moves the success
+    # rate by 0.0625, so another key cannot pass.
+    _assert_same_metrics(greedy, jax.device_get(jax.jit(lambda k: algorithm.phase4(k, state, cfg))(key)))
+    _assert_same_metrics(sampled, jax.device_get(_eval_fn(cfg, True, 16)(jax.random.fold_in(key, 1), ap, wm)))
+
+
+def _assert_same_metrics(got: dict, want: dict) -> None:
+    assert got.keys() == want.keys()
+    for name in got:
+        np.testing.assert_allclose(got[name], want[name], rtol=1e-6, atol=0, err_msg=name)

@@ -433,3 +433,41 @@ def test_ablation_p_values_are_holm_corrected_per_table_metric_and_test(run_dir)
     assert t3["random"]["p_welch_holm_success_rate"] == "" and t3["random"]["p_welch_success_rate"] != ""
     md = (run_dir / "table4.md").read_text()
     assert "(Holm " in md and "Holm-corrected" in md
+
+
+def _write_history(path, clip_by_seed: dict[int, list[float]]) -> None:
+    """A history.csv with a pretrain row (no clip value) and one ppo row per listed clip fraction."""
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["phase", "seed", "step", "wm_recon", "u_total_clip_frac"])
+        for seed, fracs in clip_by_seed.items():
+            w.writerow(["pretrain", seed, 1, 0.01, ""])
+            for i, f in enumerate(fracs):
+                w.writerow(["ppo", seed, i + 1, "", f])
+
+
+def test_tables_3_and_4_show_the_u_total_clip_fraction_of_each_trained_row(run_dir):
+    clip = {0: [0.0, 0.1], 1: [0.2, 0.2], 2: [0.05, 0.15], 3: [0.3, 0.5]}  # per-seed means .05 .2 .1 .4
+    _write_history(run_dir / "runs" / "shwm-nm" / "history.csv", clip)
+    _write_history(run_dir / "runs" / "no-map" / "history.csv", {s: [0.0] for s in SEEDS})
+    want = stats.summarize([0.05, 0.2, 0.1, 0.4])
+    report.write_report(run_dir)
+    for n, label in ((3, "SHWM-NM (`shwm-nm`)"), (4, "Full SHWM-NM")):
+        by = {r["row"]: r for r in read_csv(run_dir / f"table{n}.csv")}
+        assert float(by["shwm-nm"]["u_total_clip_frac_mean"]) == pytest.approx(0.1875)
+        assert float(by["shwm-nm"]["u_total_clip_frac_std"]) == pytest.approx(want["std"])
+        assert float(by["no-map"]["u_total_clip_frac_mean"]) == 0.0
+        assert by["no-ensemble"]["u_total_clip_frac_mean"] == ""  # no history.csv
+        md = (run_dir / f"table{n}.md").read_text()
+        col = _md_col(md, "U_total clipped %")
+        pct = {"mean": 100 * want["mean"], "std": 100 * want["std"], "ci95": [100 * c for c in want["ci95"]]}
+        assert _md_row(md, label)[col].startswith(stats.format_mean_ci(pct, digits=1))
+        assert "**U_total clipped %**" in md
+        if n == 3:
+            assert by["random"]["u_total_clip_frac_mean"] == "" and _md_row(md, "Random policy")[col] == "–"
+
+
+def test_clip_fractions_use_only_the_ppo_rows(tmp_path):
+    path = tmp_path / "history.csv"
+    _write_history(path, {3: [0.25, 0.75], 7: [1.0]})
+    assert report.clip_fractions(path) == {3: 0.5, 7: 1.0}

@@ -8,6 +8,7 @@ mesh size); the persistent XLA cache of ``conftest.py`` is shared with the subpr
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
@@ -45,11 +46,20 @@ def run_train(*args, env: dict | None = None, check: bool = True, timeout: float
 
 
 def shared_run(tmp_path_factory, name: str, *args, env: dict | None = None) -> Path:
-    """``train.py *args --out <session dir>/<name>``, run once per test session (stderr in ``stderr.txt``)."""
-    out = tmp_path_factory.getbasetemp() / "shared-runs" / name
-    if not (out / "metrics.json").exists() and not (out / "sweep.json").exists():
-        proc = run_train(*args, "--out", str(out), env=env)
-        (out / "stderr.txt").write_text(proc.stderr)
+    """``train.py *args --out <session dir>/<name>``, run once per test session (stderr in ``stderr.txt``).
+
+    Under pytest-xdist every worker has its own base temp directory inside the session's; the runs
+    live in the session's, and a lock file per run makes the first worker that needs it run it
+    while the others wait and reuse it."""
+    base = tmp_path_factory.getbasetemp()
+    root = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "shared-runs"
+    root.mkdir(parents=True, exist_ok=True)
+    out = root / name
+    with open(root / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (out / "metrics.json").exists() and not (out / "sweep.json").exists():
+            proc = run_train(*args, "--out", str(out), env=env)
+            (out / "stderr.txt").write_text(proc.stderr)
     return out
 
 

@@ -6,15 +6,17 @@ Input: an experiment directory of ``shwm_jax.run.experiments`` (experiment.json,
 runs/<variant>/metrics.json, runs/references.json, figures/).  Output: ``table3.md/.csv`` (+ an
 oracle row), ``table4.md/.csv`` (ablations), ``table5.md/.csv`` (+ ``table5_variants.csv``),
 ``headline.md`` and ``report.md``.  Measured columns are the greedy evaluation except "Sampled
-success %".  Statistics across seeds (one value per seed, ``analysis.stats``): mean ± std, 95%
-bootstrap CI, IQM; against ``shwm-nm`` a Welch and a permutation test on success and return,
-uncorrected and Holm-corrected across the trained ablations of the table (``holm_family``).
-The paper's values stand beside the measured ones (``PAPER_*``).  No JAX: it works on the JSON
+success %" and "U_total clipped %" (from history.csv).  Statistics across seeds (one value per
+seed, ``analysis.stats``): mean ± std, 95% bootstrap CI, IQM; against ``shwm-nm`` a Welch and a
+permutation test on success and return, uncorrected and Holm-corrected across the trained
+ablations of the table (``holm_family``).
+The paper's values stand beside the measured ones (``PAPER_*``).  No JAX: it works on the JSON and CSV
 files alone.  Details: docs/design-choices.md, "shwm_jax.analysis.report".
 """
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import os
@@ -150,24 +152,54 @@ def _read_json(path: Path) -> dict:
     return json.loads(Path(path).read_text())
 
 
+def clip_fractions(history_csv) -> dict[int, float]:
+    """Per seed, the mean over its PPO updates of ``u_total_clip_frac`` (history.csv; the fraction of
+    an update's PPO steps, after an episode's first, whose Eq. 15 sum exceeded 1 and was clipped)."""
+    out: dict[int, list[float]] = {}
+    with open(history_csv, newline="") as fh:
+        for row in csv.DictReader(fh):
+            v = row.get("u_total_clip_frac")
+            if row.get("phase") == "ppo" and v not in (None, ""):
+                out.setdefault(int(row["seed"]), []).append(float(v))
+    return {seed: float(np.mean(v)) for seed, v in out.items()}
+
+
 def load_run(run_dir) -> dict:
-    """``{"dir", "experiment", "metrics": {variant: metrics.json}, "references": {name: {...}}}``."""
+    """``{"dir", "experiment", "metrics": {variant: metrics.json}, "references": {name: {...}},
+    "clip": {variant: {seed: U_total clip fraction}}}`` (``clip``: variants with a history.csv)."""
     run_dir = Path(run_dir)
     exp_path = run_dir / "experiment.json"
     experiment = _read_json(exp_path) if exp_path.exists() else {}
-    metrics = {}
+    metrics, clip = {}, {}
     runs = run_dir / "runs"
     if runs.is_dir():
         for d in sorted(runs.iterdir()):
             if (d / "metrics.json").exists():
                 m = _read_json(d / "metrics.json")
                 metrics[m.get("variant", d.name)] = m
+                if (d / "history.csv").exists():
+                    clip[m.get("variant", d.name)] = clip_fractions(d / "history.csv")
     refs_path = runs / "references.json"
     if refs_path.exists():
         references = _read_json(refs_path)
     else:
         references = next((m["references"] for m in metrics.values() if m.get("references")), {})
-    return {"dir": run_dir, "experiment": experiment, "metrics": metrics, "references": references}
+    return {
+        "dir": run_dir,
+        "experiment": experiment,
+        "metrics": metrics,
+        "references": references,
+        "clip": clip,
+    }
+
+
+def clip_values(run: dict, row: str) -> np.ndarray | None:
+    """The row's per-seed U_total clip fractions, in its metrics' seed order; None if absent."""
+    by_seed, per_seed = run.get("clip", {}).get(row), _per_seed(run, row)
+    if not by_seed or not per_seed or row in REFERENCES:
+        return None
+    vals = [by_seed.get(p["seed"]) for p in per_seed]
+    return None if any(v is None for v in vals) else np.asarray(vals, float)
 
 
 def _per_seed(run: dict, row: str) -> list[dict] | None:
@@ -334,6 +366,8 @@ SAMPLED_MISSING = (
     "“–” there: a run written before the sampled evaluation existed, or a reference policy (random "
     "and oracle have one action rule each; their numbers are in the other columns)."
 )
+CLIP_COL = "u_total_clip_frac"  # per seed: the mean over its PPO updates (history.csv)
+CLIP_HEADER = "U_total clipped %"
 T3_METRICS = ("avg_reward", "success_rate", "trajectory_length", "latent_mse", "recon_mse")
 T4_METRICS = ("avg_reward", "success_rate", "u_total")
 
@@ -368,6 +402,10 @@ def _nav_table(run: dict, spec, metrics: Sequence[str], title_rows: Sequence[tup
                     row_md[SAMPLED_COL] = f"{_fmt(ss, 100.0, digits)}; IQM {_num(ss['iqm'], digits, 100.0)}"
                 cells = _csv_metric_cells(SAMPLED_COL, ss)
                 row_csv.update({c: v for c, v in cells.items() if c != f"{SAMPLED_COL}_paper"})
+        clip = clip_values(run, key)
+        cs = None if clip is None else stats.summarize(clip)
+        row_md[CLIP_COL] = status if status is not None else ("–" if cs is None else _fmt(cs, 100.0, 1))
+        row_csv.update({c: v for c, v in _csv_metric_cells(CLIP_COL, cs).items() if c != f"{CLIP_COL}_paper"})
         for m in TESTED_METRICS:
             pw, pp = _tests(run, key, m)
             row_csv[f"p_welch_{m}"] = pw
@@ -394,6 +432,8 @@ def _nav_table(run: dict, spec, metrics: Sequence[str], title_rows: Sequence[tup
         if m == "success_rate":
             md_cols.append(SAMPLED_COL)
             headers.append("Sampled success %")
+    md_cols.append(CLIP_COL)
+    headers.append(CLIP_HEADER)
     md_cols += ["p_success_rate", "p_avg_reward"]
     headers += ["p success vs SHWM-NM (Welch / perm.)", "p reward vs SHWM-NM (Welch / perm.)"]
     renamed = [{h: r.get(c) for c, h in zip(md_cols, headers, strict=True)} for r in md_rows]
@@ -414,7 +454,10 @@ def _legend_nav() -> str:
         "table (one family per metric and test; the reference policies are not in it). "
         "Every column is the **greedy** evaluation (argmax of π, no ε; "
         "metrics.json `eval`) except **Sampled success %**: the same agent on as many fresh episodes "
-        "with actions drawn from π (no ε; `eval_sampled`). " + SAMPLED_MISSING
+        "with actions drawn from π (no ε; `eval_sampled`), and **U_total clipped %**: per seed, the mean "
+        "over its PPO updates of the fraction of PPO steps (after an episode's first) whose Eq. 15 sum "
+        "exceeded 1 and was clipped (history.csv `u_total_clip_frac`; “–” for the reference policies "
+        "and for runs without a history.csv). " + SAMPLED_MISSING
     )
 
 

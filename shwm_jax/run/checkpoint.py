@@ -21,6 +21,7 @@ import enum
 import hashlib
 import json
 import logging
+import os
 import pathlib
 from collections.abc import Mapping
 from typing import Any
@@ -31,8 +32,9 @@ import orbax.checkpoint as ocp
 
 __all__ = ["CheckpointError", "Checkpointer", "code_version", "fingerprint", "quiet_orbax_logging"]
 
-FORMAT_VERSION = 2  # 1: a flat dict of leaves and one spec per leaf in the JSON record
+FORMAT_VERSION = 3  # 1: a flat dict of leaves and one spec per leaf in the JSON record; 2: no files.json
 _STATE, _META = "state", "meta"
+_FILES = "files.json"  # <step>/files.json: size and sha256 of every file under <step>/state
 
 
 class CheckpointError(Exception):
@@ -191,6 +193,17 @@ def _one_line(exc: BaseException, limit: int = 240) -> str:
     if len(text) > limit:
         text = text[: limit - 3] + "..."
     return f"{type(exc).__name__}: {text}"
+
+
+def _file_table(state_dir: pathlib.Path) -> dict[str, list]:
+    """``{relative path: [size, sha256]}`` of every file under ``state_dir``."""
+    table = {}
+    for f in sorted(p for p in state_dir.rglob("*") if p.is_file()):
+        table[f.relative_to(state_dir).as_posix()] = [
+            f.stat().st_size,
+            hashlib.sha256(f.read_bytes()).hexdigest(),
+        ]
+    return table
 
 
 # --------------------------------------------------------------------------- the checkpointer
@@ -352,6 +365,10 @@ class Checkpointer:
             ) from e
         if not saved:
             raise CheckpointError(f"orbax skipped saving step {step} to {self.directory}; this is a bug")
+        files = self._step_dir(step) / _FILES
+        tmp = files.with_name(files.name + ".tmp")
+        tmp.write_text(json.dumps(_file_table(self._step_dir(step) / _STATE), indent=0))
+        os.replace(tmp, files)  # atomic: a step without files.json was interrupted here
 
     def read_meta(self, step: int | None = None) -> dict:
         """The ``meta`` dict saved with ``step`` (default: the latest), after checking the fingerprint.
@@ -418,6 +435,7 @@ class Checkpointer:
             raise CheckpointError(
                 f"{problem} (checkpoint {step_dir}); build like with the saved structure, shapes and dtypes"
             )
+        self._check_files(step)
         target = jax.tree.map(_target, like)
         try:
             out = self._read_manager().restore(
@@ -501,6 +519,41 @@ class Checkpointer:
                 f"delete {self._step_dir(step)} to fall back to an older step"
             )
         return record
+
+    def _check_files(self, step: int) -> None:
+        """Refuse a step whose array files are not byte for byte those saved (before orbax reads them:
+        orbax's failed reads leave tracebacks on stderr at exit, after the one-line error)."""
+        step_dir = self._step_dir(step)
+        fix = f"delete {step_dir} to fall back to an older step"
+        try:
+            saved = json.loads((step_dir / _FILES).read_text())
+        except FileNotFoundError:
+            raise CheckpointError(
+                f"checkpoint step {step} in {step_dir} is incomplete: it has no {_FILES} (the save was "
+                f"interrupted); {fix}"
+            ) from None
+        except (OSError, ValueError) as e:
+            raise CheckpointError(
+                f"checkpoint step {step} in {step_dir} is corrupt: {_FILES} cannot be read "
+                f"({_one_line(e)}); {fix}"
+            ) from e
+        have = _file_table(step_dir / _STATE)
+        for name, (size, digest) in saved.items():
+            if name not in have:
+                raise CheckpointError(
+                    f"checkpoint step {step} in {step_dir} is corrupt or truncated: state/{name} is "
+                    f"missing; {fix}"
+                )
+            if have[name][0] != size:
+                raise CheckpointError(
+                    f"checkpoint step {step} in {step_dir} is corrupt or truncated: state/{name} has "
+                    f"{have[name][0]} bytes, {size} were saved; {fix}"
+                )
+            if have[name][1] != digest:
+                raise CheckpointError(
+                    f"checkpoint step {step} in {step_dir} is corrupt: state/{name} does not match the "
+                    f"checksum saved with it; {fix}"
+                )
 
     def _checked_json(self, step: int) -> dict:
         record = self._read_json(step)
