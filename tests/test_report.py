@@ -436,14 +436,14 @@ def test_ablation_p_values_are_holm_corrected_per_table_metric_and_test(run_dir)
 
 
 def _write_history(path, clip_by_seed: dict[int, list[float]]) -> None:
-    """A history.csv with a pretrain row (no clip value) and one ppo row per listed clip fraction."""
+    """A history.csv with a pretrain row (no clip value) and one policy row per listed clip fraction."""
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["phase", "seed", "step", "wm_recon", "u_total_clip_frac"])
         for seed, fracs in clip_by_seed.items():
             w.writerow(["pretrain", seed, 1, 0.01, ""])
             for i, f in enumerate(fracs):
-                w.writerow(["ppo", seed, i + 1, "", f])
+                w.writerow(["policy", seed, i + 1, "", f])
 
 
 def test_tables_3_and_4_show_the_u_total_clip_fraction_of_each_trained_row(run_dir):
@@ -467,7 +467,7 @@ def test_tables_3_and_4_show_the_u_total_clip_fraction_of_each_trained_row(run_d
             assert by["random"]["u_total_clip_frac_mean"] == "" and _md_row(md, "Random policy")[col] == "–"
 
 
-def test_clip_fractions_use_only_the_ppo_rows(tmp_path):
+def test_clip_fractions_use_only_the_policy_rows(tmp_path):
     path = tmp_path / "history.csv"
     _write_history(path, {3: [0.25, 0.75], 7: [1.0]})
     assert report.clip_fractions(path) == {3: 0.5, 7: 1.0}

@@ -153,13 +153,14 @@ def _read_json(path: Path) -> dict:
 
 
 def clip_fractions(history_csv) -> dict[int, float]:
-    """Per seed, the mean over its PPO updates of ``u_total_clip_frac`` (history.csv; the fraction of
-    an update's PPO steps, after an episode's first, whose Eq. 15 sum exceeded 1 and was clipped)."""
+    """Per seed, the mean over its PPO updates (history.csv rows of ``phase`` "policy") of
+    ``u_total_clip_frac``: the fraction of an update's PPO steps, after an episode's first, whose
+    Eq. 15 sum exceeded 1 and was clipped."""
     out: dict[int, list[float]] = {}
     with open(history_csv, newline="") as fh:
         for row in csv.DictReader(fh):
             v = row.get("u_total_clip_frac")
-            if row.get("phase") == "ppo" and v not in (None, ""):
+            if row.get("phase") == "policy" and v not in (None, ""):
                 out.setdefault(int(row["seed"]), []).append(float(v))
     return {seed: float(np.mean(v)) for seed, v in out.items()}
 
