@@ -357,7 +357,7 @@ def test_runs_without_the_sampled_evaluation_still_render(tmp_path):
     )
 
 
-@pytest.mark.parametrize("name", ["full-po", "full-rooms"])
+@pytest.mark.parametrize("name", ["paper", "full-rooms"])
 def test_committed_results_of_the_old_code_still_render(tmp_path, name):
     src = Path(__file__).resolve().parents[1] / "results" / name
     if not (src / "runs").is_dir():
