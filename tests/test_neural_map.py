@@ -379,23 +379,28 @@ def test_segment_replay_equals_the_step_by_step_map_and_its_gradients(mode, carr
         # the carried map matters: a fresh-map replay reads other values before the first reset
         fresh = nm.segment_replay(values, u, cells, first, q, *args, mode=mode, post_queries=post_q)
         assert float(jnp.abs(fresh.u_map[:3] - closed.u_map[:3]).max()) > 1e-3
-    for a, b in zip(dense, closed, strict=True):
+    for a, b in zip(dense, closed[:5], strict=True):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5)
+    # the segment mean of Eq. 23 (the loss's term, from the plan's pair weights) is the per-step mean
+    assert float(jnp.abs(dense[2]).max()) > 0
+    np.testing.assert_allclose(float(closed.smooth_mean), float(jnp.mean(dense[2])), rtol=1e-5)
+    no_steps = nm.segment_replay(values, u, cells, first, q, *args, **kw, per_step_smooth=False)
+    assert no_steps.smooth is None and float(no_steps.smooth_mean) == pytest.approx(float(closed.smooth_mean))
 
-    def loss_d(v, qq, pq):
-        return sum(
-            o.sum() for o in _dense_segment(v, u, cells, first, qq, *args, mode=mode, init=init, post_q=pq)
-        )
+    def loss_d(v, qq, pq, smooth_mean=False):
+        out = _dense_segment(v, u, cells, first, qq, *args, mode=mode, init=init, post_q=pq)
+        return jnp.mean(out[2]) if smooth_mean else sum(o.sum() for o in out)
 
-    def loss_c(v, qq, pq):
+    def loss_c(v, qq, pq, smooth_mean=False):
         out = nm.segment_replay(v, u, cells, first, qq, *args, **{**kw, "post_queries": pq})
-        return sum(o.sum() for o in out)
+        return out.smooth_mean if smooth_mean else sum(o.sum() for o in out[:5])
 
-    gd = jax.grad(loss_d, argnums=(0, 1, 2))(values, q, post_q)
-    gc = jax.grad(loss_c, argnums=(0, 1, 2))(values, q, post_q)
-    for a, b in zip(gd, gc, strict=True):
-        assert float(jnp.abs(a).max()) > 0
-        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-4)
+    for sm in (False, True):
+        gd = jax.grad(loss_d, argnums=(0, 1, 2))(values, q, post_q, sm)
+        gc = jax.grad(loss_c, argnums=(0, 1, 2))(values, q, post_q, sm)
+        for a, b in zip(gd[: 1 if sm else 3], gc, strict=False):
+            assert float(jnp.abs(a).max()) > 0
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-4)
 
 
 # ------------------------------------------------------------- pooled vs literal read

@@ -384,8 +384,11 @@ def test_a_segment_that_ends_every_episode_starts_the_next_like_a_reset():
     fresh = agent.fresh_maps(cfg, cfg.num_envs)
     carried = ppo.replay(s1.agent_params, s1.actor.map_state, t2, 0, cfg)
     reset = ppo.replay(s1.agent_params, fresh, t2, 0, cfg)
-    for a, b in zip(carried[:3], reset[:3], strict=True):
+    for a, b in zip(carried[:2], reset[:2], strict=True):  # logits [T, B, A] and values [T, B]
         np.testing.assert_array_equal(np.asarray(a)[:, ended], np.asarray(b)[:, ended])
+    # the closed form's Eq. 23 term: one mean per env and segment [B]
+    assert carried[2].shape == (cfg.num_envs,)
+    np.testing.assert_array_equal(np.asarray(carried[2])[ended], np.asarray(reset[2])[ended])
 
 
 @pytest.mark.parametrize("joint", [False, True])

@@ -237,7 +237,8 @@ def replay_segment(
     Same numbers as running ``map_step`` over the segment from ``init_map`` (a fresh map if
     None), for every configuration but the literal ``"total"`` write (``sequential_writes``).
     With ``post`` also the value of ``post`` observation t read from the map after write t.
-    Returns (logits [T, A], values [T], smooth [T], post values [T] or None).
+    Returns (logits [T, A], values [T], smooth [] (Eq. 23's mean over the segment: what the loss
+    needs, at a fraction of the per-step cost), post values [T] or None).
     """
     if sequential_writes(config):
         raise ValueError(
@@ -255,13 +256,14 @@ def replay_segment(
         reads = neural_map.segment_reads(
             plan, values, q, gamma, map_size, mode=config.map_read,
             post_queries=None if post is None else nets.query.apply({"params": params["query"]}, post.z),
-            post_index=None if post is None else post.index,
+            post_index=None if post is None else post.index, per_step_smooth=False,
         )  # fmt: skip
-        context, u_map, smooth = reads.context, reads.u_map, reads.smooth
+        context, u_map, smooth = reads.context, reads.u_map, reads.smooth_mean
         post_ctx, post_u_map = reads.post_context, reads.post_u_map
     else:
         context = jnp.zeros(z.shape[:-1] + (config.feature_dim,), z.dtype)
-        u_map = smooth = jnp.zeros(z.shape[:-1], z.dtype)
+        u_map = jnp.zeros(z.shape[:-1], z.dtype)
+        smooth = jnp.zeros((), z.dtype)
         if post is not None:
             post_ctx = jnp.zeros(post.z.shape[:-1] + (config.feature_dim,), z.dtype)
             post_u_map = jnp.zeros(post.z.shape[:-1], z.dtype)

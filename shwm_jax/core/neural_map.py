@@ -293,24 +293,30 @@ class SegmentReads(NamedTuple):
 
     context: jax.Array  # [T, F] c_t of the read before the write at t
     u_map: jax.Array  # [T]
-    smooth: jax.Array  # [T] Eq. 23 of the map after the write at t
+    smooth: jax.Array | None  # [T] Eq. 23 of the map after the write at t (``per_step_smooth``)
     post_context: jax.Array | None  # [T, F] read with post_queries[t] after the write at t
     post_u_map: jax.Array | None  # [T]
+    smooth_mean: jax.Array | None = None  # [] the mean of ``smooth`` over the T steps
 
 
 class SegmentPlan(NamedTuple):
     """What ``segment_replay`` needs besides the written values and the queries: it depends only on
     the cells, episode starts, write uncertainties and the initial map, none of which the agent's
     parameters change, so one plan serves every gradient step of a PPO update.  n = k + T entries
-    (the initial map's written cells, then the segment's writes)."""
+    (the initial map's written cells, then the segment's writes).  The cell features after entry e
+    are ``R = base + [0; chain @ values]``: an initial entry never depends on a later one, so the
+    initial map's (stop-gradient) share is folded into ``base`` once and the per-gradient-step
+    product is [T, T] x [T, F] instead of [n, n] x [n, F]."""
 
-    chain: jax.Array  # [n, n] alpha^(rank_e - rank_e') where e' precedes e in e's cell and episode
-    init_values: jax.Array  # [k, F] the initial map's written features (stop-gradient)
+    chain: jax.Array  # [T, T] alpha^(rank_e - rank_e') where write e' precedes e in e's cell and episode
+    base: jax.Array  # [n, F] the initial map's share of R_e (stop-gradient); [n, 0] without one
     ur: jax.Array  # [n] the cell's uncertainty after entry e (Eq. 18 unrolled)
     visible: jax.Array  # bool[T, n] entry e is the latest of its cell before the write at t
     held: jax.Array  # bool[T, n] entry e is the latest of its cell after the write at t
     adj: jax.Array  # [n, n] 1 where the entries' cells are 4-neighbours
     deg: jax.Array  # [n] the entry's cell's number of in-map neighbours
+    pair_weight: jax.Array  # [n, n] sum_t held[t, e] held[t, e'] adj[e, e'] (Eq. 23 summed over t)
+    deg_weight: jax.Array  # [n] sum_t held[t, e] deg[e]
 
 
 def segment_plan(
@@ -372,9 +378,16 @@ def segment_plan(
     i, j = cl[:, 0], cl[:, 1]
     deg = (i > 0).astype(dt) + (i < map_size - 1) + (j > 0) + (j < map_size - 1)
     adj = ((jnp.abs(i[:, None] - i[None, :]) + jnp.abs(j[:, None] - j[None, :])) == 1).astype(dt)
+    decay = jnp.where(chain, alpha**power, 0.0)
     if v0 is None:
-        v0 = jnp.zeros((0, 0), dt)  # no initial map (its feature width is unknown here)
-    return SegmentPlan(jnp.where(chain, alpha**power, 0.0), v0, ur, visible, held, adj, deg)
+        base = jnp.zeros((n, 0), dt)  # no initial map (its feature width is unknown here)
+    else:
+        base = jnp.matmul(decay[:, :k], v0, precision=_HIGHEST)
+    held_f = held.astype(dt)
+    pair_weight = jnp.matmul(held_f.T, held_f, precision=_HIGHEST) * adj
+    return SegmentPlan(
+        decay[k:, k:], base, ur, visible, held, adj, deg, pair_weight, jnp.sum(held_f, axis=0) * deg
+    )
 
 
 def segment_reads(
@@ -387,16 +400,22 @@ def segment_reads(
     mode: str = "pooled",
     post_queries=None,
     post_index=None,
+    per_step_smooth: bool = True,
 ) -> SegmentReads:
     """The reads of ``segment_replay`` from its ``plan``: differentiable in ``values`` [T, F] (the
     written ``(1-alpha)(1-u) f(z)``), ``queries`` [T, F] and ``post_queries`` ([T, F], or [P, F] with
-    ``post_index`` int[P])."""
+    ``post_index`` int[P]).  ``smooth_mean`` (Eq. 23 averaged over the segment, what the PPO loss
+    needs) is always computed; the per-step ``smooth`` only with ``per_step_smooth`` (it costs a
+    [T, n] x [n, n] product per call, the mean an [n, n] x [n, F] one)."""
     _check_mode(mode)
-    f = values.shape[-1]
+    t_len, f = values.shape
     dt = values.dtype
     n_cells = map_size * map_size
-    v0 = plan.init_values if plan.init_values.shape[0] else jnp.zeros((0, f), dt)
-    r = plan.chain @ jnp.concatenate([v0, values])  # [n, F] the cell's features after entry e
+    k = plan.base.shape[0] - t_len
+    seg = jnp.matmul(plan.chain, values, precision=_HIGHEST)  # [T, F] the writes' share of R
+    r = jnp.concatenate([jnp.zeros((k, f), dt), seg])  # [n, F] the cell's features after entry e
+    if plan.base.shape[1]:
+        r = r + plan.base
     ur = plan.ur
     scale = jnp.sqrt(jnp.asarray(f, dt))
     logit_u = -gamma / scale
@@ -411,12 +430,17 @@ def segment_reads(
     if post_queries is not None:
         held = plan.held if post_index is None else plan.held[post_index]
         post_context, post_u_map = attend(post_queries, held)
-    gram = jnp.einsum("sf,uf->su", r, r, precision=_HIGHEST)
-    held_f = plan.held.astype(dt)
-    # sum_{e,e'} held[t,e] held[t,e'] adj gram as a [T, n] product (no [T, n, n] tensor)
-    pair = jnp.sum((held_f @ (plan.adj * gram)) * held_f, axis=1)
-    smooth = (held_f @ (plan.deg * jnp.diagonal(gram)) - pair) / n_cells
-    return SegmentReads(context, u_map, smooth, post_context, post_u_map)
+    sq = jnp.sum(r * r, axis=1)  # ||R_e||^2
+    pair_sum = jnp.sum(r * jnp.matmul(plan.pair_weight, r, precision=_HIGHEST))
+    smooth_mean = (plan.deg_weight @ sq - pair_sum) / (n_cells * t_len)
+    smooth = None
+    if per_step_smooth:
+        gram = jnp.einsum("sf,uf->su", r, r, precision=_HIGHEST)
+        held_f = plan.held.astype(dt)
+        # sum_{e,e'} held[t,e] held[t,e'] adj gram as a [T, n] product (no [T, n, n] tensor)
+        pair = jnp.sum((held_f @ (plan.adj * gram)) * held_f, axis=1)
+        smooth = (held_f @ (plan.deg * sq) - pair) / n_cells
+    return SegmentReads(context, u_map, smooth, post_context, post_u_map, smooth_mean)
 
 
 def segment_replay(
@@ -435,6 +459,7 @@ def segment_replay(
     mode: str = "pooled",
     post_queries=None,
     post_index=None,
+    per_step_smooth: bool = True,
 ) -> SegmentReads:
     """All reads of one segment in closed form (Eq. 17-23), without a per-step map carry:
     ``segment_reads(segment_plan(...), ...)``.  Shapes: values [T, F], u_write [T], cells int[T, 2],
@@ -458,5 +483,5 @@ def segment_replay(
     )
     return segment_reads(
         plan, values, queries, gamma, map_size, mode=mode, post_queries=post_queries,
-        post_index=post_index,
+        post_index=post_index, per_step_smooth=per_step_smooth,
     )  # fmt: skip

@@ -249,7 +249,9 @@ def segment_plans(init_map, traj: Transition, config: Config):
 def replay(agent_params, init_map, traj: Transition, updates_done, config: Config, post=None, plans=None):
     """Re-run steps 3-6 over a segment [T, B] from the maps ``init_map`` [B] stored at its start.
 
-    Returns (logits, values, smoothness, post values or None) [T, B, ...]; ``post`` (an
+    Returns (logits, values, smoothness, post values or None) [T, B, ...] (the smoothness of Eq. 23
+    per env and segment [B] in closed form, per step [T, B] in the step-by-step replay; the loss
+    takes its mean either way); ``post`` (an
     ``agent.PostStep`` [T, B] or [P, B]) asks for the value of next observations too, ``plans``
     (``segment_plans``, [B]) saves rebuilding the replay's plan.  In closed form by default
     (``agent.replay_segment``); the literal ``"total"`` write, whose written values depend on the
@@ -268,7 +270,7 @@ def replay(agent_params, init_map, traj: Transition, updates_done, config: Confi
                 agent_params, nets, x.z, x.u_enc, x.u_dyn, x.cell, x.first, m, config, mp, k, ps, plan
             )
 
-        return jax.vmap(fn, in_axes=(1, 0, 1, 0), out_axes=1)(traj, init_map, post, plans)
+        return jax.vmap(fn, in_axes=(1, 0, 1, 0), out_axes=(1, 1, 0, 1))(traj, init_map, post, plans)
 
     def one(map_state, x, ps):
         map_state = neural_map.reset_where(map_state, x.first, m, config.feature_dim)
