@@ -1,16 +1,22 @@
 """Phase-3 throughput: environment steps per second of the full ``shwm-nm`` agent (rollout +
 PPO update) at a preset's batch and env, beside random-policy env steps/s of the same env and
-batch in the same process, and optionally the wall-clock of ``python train.py --preset paper
---num-seeds 10`` split into compile and phases.
+batch in the same process, the phase's FLOPs per env step (XLA's cost analysis) against a large
+matmul's rate in the same process, and optionally the wall-clock of ``python train.py --preset
+paper --num-seeds 10`` split into compile and phases.
 
-    python benchmarks/train_throughput.py                      # rooms preset on GridNav-Rooms-13x13
-    python benchmarks/train_throughput.py --preset full --env GridNav-Paper-8x8
+    python benchmarks/train_throughput.py                      # rooms on Rooms-13x13, full on Paper-8x8
+    python benchmarks/train_throughput.py --runs full:GridNav-PO-8x8
+    python benchmarks/train_throughput.py --num-envs 128 256 512   # the first run at other batches too
     python benchmarks/train_throughput.py --paper-run          # also time the 10-seed paper run
 
 Compile time is excluded from steps/s (one warm-up call first); the figure is the median of
-``--repeats`` runs of ``--updates`` updates each.  Target (issue 12, 2-core CPU, default devices):
->= 40,000 env steps/s for ``shwm-nm`` at the Rooms budget's batch.  Writes JSON to
-``benchmarks/results/train_throughput.json``.
+``--repeats`` runs of ``--updates`` updates each.  FLOPs per env step = one rollout step's
+(compiled with ``rollout_steps=1``, so no scan hides a trip count) / num_envs + the
+``ppo_epochs x num_minibatches`` gradient steps' (one compiled minibatch gradient) / (T x E); the
+per-update plan and bootstrap are left out.  ``bound`` = the 2048^3 matmul's FLOP/s on one
+device / FLOPs per env step: an upper bound for a one-device run, whose small matmuls run slower
+than a large one.  Target (issue 12, 2-core CPU, default devices): >= 40,000 env steps/s for
+``shwm-nm`` at the Rooms budget's batch.  Writes JSON to ``benchmarks/results/train_throughput.json``.
 """
 
 from __future__ import annotations
@@ -35,6 +41,8 @@ import envs  # noqa: E402
 from shwm_jax.core import ppo, world_model  # noqa: E402
 from shwm_jax.core.config import get_preset  # noqa: E402
 
+TARGET = 40_000  # env steps/s of shwm-nm at the Rooms budget's batch (issue 12)
+
 
 def median_time(fn, *args, repeats):
     jax.block_until_ready(fn(*args))  # compile + warm-up
@@ -46,20 +54,58 @@ def median_time(fn, *args, repeats):
     return statistics.median(times)
 
 
-def phase3_steps_per_s(preset: str, env_id: str, updates: int, repeats: int, variant: str = "shwm-nm"):
-    cfg = get_preset(preset, env_id=env_id).for_variant(variant).validate()
-    num_envs = cfg.num_envs
-    env, params = envs.make(cfg.env_id)
+def make_config(preset: str, env_id: str, num_envs: int | None, variant: str = "shwm-nm"):
+    overrides = {} if num_envs is None else {"num_envs": num_envs}
+    return get_preset(preset, env_id=env_id, **overrides).for_variant(variant).validate()
+
+
+def init_state(cfg):
+    _, params = envs.make(cfg.env_id)
     wm = world_model.init_world_model(jax.random.PRNGKey(0), cfg, params.obs_shape)
-    state = ppo.init_ppo(jax.random.PRNGKey(1), wm, cfg)
+    return wm, ppo.init_ppo(jax.random.PRNGKey(1), wm, cfg)
+
+
+def phase3_steps_per_s(cfg, updates: int, repeats: int) -> float:
+    _, state = init_state(cfg)
 
     def fn(s, c):  # return values that depend on every part of the update (no dead code)
         s, m = ppo.run_updates(s, c, updates)
         return s.agent_params, s.actor, m
 
-    fn = jax.jit(fn)
-    t = median_time(fn, state, cfg, repeats=repeats)
-    return updates * cfg.rollout_steps * num_envs / t
+    t = median_time(jax.jit(fn, static_argnums=1), state, cfg, repeats=repeats)
+    return updates * cfg.rollout_steps * cfg.num_envs / t
+
+
+def compiled_flops(fn, *args) -> float:
+    cost = jax.jit(fn).lower(*args).compile().cost_analysis()
+    return float((cost[0] if isinstance(cost, list) else cost)["flops"])
+
+
+def flops_per_env_step(cfg) -> dict:
+    """Model FLOPs of phase 3 per env step: the rollout's and the gradient steps' (see module doc)."""
+    one = cfg.replace(rollout_steps=1)
+    wm, state = init_state(one)
+    rollout = compiled_flops(lambda s: ppo.rollout(s, one)[1], state) / cfg.num_envs
+    state = ppo.init_ppo(jax.random.PRNGKey(1), wm, cfg)
+    _, traj = jax.jit(lambda s: ppo.rollout(s, cfg))(state)
+    mb = cfg.num_envs // cfg.num_minibatches
+    sub = jax.tree.map(lambda x: x[:, :mb], traj._replace(next_obs=None, obs=None))
+    sub_map = jax.tree.map(lambda x: x[:mb], state.actor.map_state)
+    plans = ppo.segment_plans(sub_map, sub, cfg)
+    adv = jnp.ones((cfg.rollout_steps, mb))
+
+    def grad(p, m, tr, adv, pl):
+        return jax.grad(ppo.ppo_loss, has_aux=True)(p, m, tr, adv, adv, 0, cfg, pl)
+
+    steps = cfg.ppo_epochs * cfg.num_minibatches
+    learn = compiled_flops(grad, state.agent_params, sub_map, sub, adv, plans) * steps
+    learn /= cfg.rollout_steps * cfg.num_envs
+    return {"rollout": rollout, "learn": learn, "total": rollout + learn}
+
+
+def matmul_flops_per_s(repeats: int, n: int = 2048) -> float:
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n))
+    return 2 * n**3 / median_time(jax.jit(lambda x: x @ x), a, repeats=repeats)
 
 
 def random_steps_per_s(env_id: str, num_envs: int, steps: int, repeats: int) -> float:
@@ -86,25 +132,13 @@ def random_steps_per_s(env_id: str, num_envs: int, steps: int, repeats: int) -> 
 
 def paper_run(num_seeds: int) -> dict:
     out = Path("/tmp") / f"shwm-bench-paper-{os.getpid()}"
-    cmd = [
-        sys.executable,
-        str(ROOT / "train.py"),
-        "--preset",
-        "paper",
-        "--num-seeds",
-        str(num_seeds),
-        "--out",
-        str(out),
-        "--quiet",
-    ]
+    cmd = [sys.executable, str(ROOT / "train.py"), "--preset", "paper"]
+    cmd += ["--num-seeds", str(num_seeds), "--out", str(out), "--quiet"]
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True, cwd=ROOT, capture_output=True)
     wall = time.perf_counter() - t0
     timing = json.loads((out / "metrics.json").read_text())["timing"]
     return {"wall_s": wall, **timing}
-
-
-TARGET = 40_000  # env steps/s of shwm-nm at the Rooms budget's batch (issue 12)
 
 
 def main():
@@ -113,7 +147,10 @@ def main():
         "--runs",
         nargs="*",
         default=["rooms:GridNav-Rooms-13x13", "full:GridNav-Paper-8x8"],
-        help="PRESET:ENV pairs to measure (the first is checked against the target)",
+        help="PRESET:ENV pairs to measure (the first, at its preset's batch, is checked against the target)",
+    )
+    ap.add_argument(
+        "--num-envs", type=int, nargs="*", default=[], help="also measure the first run at these batches"
     )
     ap.add_argument("--updates", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=5)
@@ -124,6 +161,7 @@ def main():
     a = ap.parse_args()
     if a.quick:
         a.updates, a.repeats = 1, 2
+    matmul = matmul_flops_per_s(a.repeats)
     res = {
         "machine": {
             "platform": platform.platform(),
@@ -137,31 +175,43 @@ def main():
         ).stdout.strip(),
         "updates_per_run": a.updates,
         "repeats": a.repeats,
+        "matmul_2048_gflop_per_s": matmul / 1e9,
         "runs": [],
     }
+    print(f"2048^3 matmul: {matmul / 1e9:.1f} GFLOP/s")
     print(
-        "| preset | env | envs x steps | phase-3 env steps/s | random policy | ratio |\n"
-        "|---|---|---|---|---|---|"
+        "| preset | env | envs x steps | phase-3 env steps/s | random policy | ratio "
+        "| MFLOP / env step (rollout + learn) | GFLOP/s | bound at the matmul rate |\n"
+        "|---|---|---|---|---|---|---|---|---|"
     )
-    for spec in a.runs:
+    specs = [(spec, None) for spec in a.runs]
+    if a.runs:
+        specs[1:1] = [(a.runs[0], n) for n in a.num_envs]
+    for spec, num_envs in specs:
         preset, env_id = spec.split(":")
-        cfg = get_preset(preset, env_id=env_id)
-        rate = phase3_steps_per_s(preset, env_id, a.updates, a.repeats)
+        cfg = make_config(preset, env_id, num_envs)
+        rate = phase3_steps_per_s(cfg, a.updates, a.repeats)
         rand = random_steps_per_s(env_id, cfg.num_envs, 2000, a.repeats)
+        fl = flops_per_env_step(cfg)
         res["runs"].append(
             {
                 "preset": preset,
                 "env": env_id,
                 "num_envs": cfg.num_envs,
+                "preset_batch": num_envs is None,
                 "rollout_steps": cfg.rollout_steps,
                 "phase3_steps_per_s": rate,
                 "random_policy_steps_per_s": rand,
                 "phase3_vs_random": rate / rand,
+                "flops_per_env_step": fl,
+                "achieved_gflop_per_s": rate * fl["total"] / 1e9,
+                "steps_per_s_bound_at_matmul_rate": matmul / fl["total"],
             }
         )
         print(
             f"| {preset} | {env_id} | {cfg.num_envs} x {cfg.rollout_steps} | {rate:,.0f} "
-            f"| {rand:,.0f} | {rate / rand:.4f} |"
+            f"| {rand:,.0f} | {rate / rand:.4f} | {fl['total'] / 1e6:.2f} ({fl['rollout'] / 1e6:.2f} + "
+            f"{fl['learn'] / 1e6:.2f}) | {rate * fl['total'] / 1e9:.1f} | {matmul / fl['total']:,.0f} |"
         )
     first = res["runs"][0]
     targets = {f"{first['preset']} phase3_steps_per_s >= {TARGET:,}": first["phase3_steps_per_s"] >= TARGET}
