@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from shwm_jax.analysis import report
-from shwm_jax.run import cli, experiments, results
+from shwm_jax.run import cli, experiments, results, world_model_store
 
 ROOT = Path(__file__).resolve().parents[1]
 ARGS = (
@@ -81,6 +81,8 @@ def test_writes_the_whole_directory(sweep):
     ):
         assert (out / rel).is_file() and (out / rel).stat().st_size > 0, rel
     assert not (out / "runs" / "no-bonus").exists()
+    # one pre-training (no-map shares shwm-nm's), kept for --append: its world models and record
+    assert [p.suffix for p in sorted((out / "pretrained").iterdir())] == [".json", ".npz"]
     for name in FIGURES:
         data = (out / "figures" / name).read_bytes()
         assert data.startswith(b"\x89PNG\r\n\x1a\n") and len(data) > 5000, name
@@ -230,12 +232,14 @@ def test_canonical_command_round_trips():
             "eta=0.02",
             "--out",
             "/tmp/x y",
+            "--no-keep-world-models",
         ]
     )
     cmd = args.canonical_command()
     assert shlex.split(cmd)[:3] == ["python", "-m", "shwm_jax.experiments"]
     again = cli.parse_experiments_args(shlex.split(cmd)[3:])
-    assert vars(again) == vars(args) and args.tables == [3, 4]
+    assert vars(again) == vars(args) and args.tables == [3, 4] and not again.keep_world_models
+    assert cli.parse_experiments_args([]).keep_world_models
     assert cli.parse_experiments_args([]).out == "results/paper"
     assert cli.parse_experiments_args(["--env", "GridNav-PO-8x8"]).out == "results/paper-GridNav-PO-8x8"
 
@@ -278,17 +282,20 @@ def test_append_adds_a_variant_and_keeps_the_others(sweep, tmp_path):
     proc = _run_experiments(*_with_variants("shwm-nm", "no-bonus"), "--out", str(out), "--append")
     assert proc.returncode == 0, proc.stderr
     assert "shwm-nm: already in" in proc.stderr
+    assert "no-bonus (1/1): phases 1-2 from pretrained/" in proc.stderr  # the kept world models
+    assert "no-bonus (1/1): collect" not in proc.stderr
     # the kept variant is untouched; the new one has a full run directory
     assert (out / "runs" / "shwm-nm" / "metrics.json").read_bytes() == before
     new = load(out / "runs" / "no-bonus" / "metrics.json")
     results.validate_metrics(new)
-    # no-bonus shares shwm-nm's phases 1-2 (same pretrain signature): re-derived in another process,
-    # the world-model metrics are equal, so rows of the first run and of the append are comparable
+    # no-bonus shares shwm-nm's phases 1-2 (same pretrain signature), read back from pretrained/:
+    # the world-model metrics are the same numbers, so rows of the first run and of the append compare
     old = load(out / "runs" / "shwm-nm" / "metrics.json")
     for a, b in zip(old["per_seed"], new["per_seed"], strict=True):
-        assert a["eval"]["recon_mse"] == pytest.approx(b["eval"]["recon_mse"], rel=1e-6)
-        assert a["eval"]["latent_mse"] == pytest.approx(b["eval"]["latent_mse"], rel=1e-6)
+        assert a["eval"]["recon_mse"] == b["eval"]["recon_mse"]
+        assert a["eval"]["latent_mse"] == b["eval"]["latent_mse"]
     exp = load(out / "experiment.json")
+    assert exp["timing"]["variants"]["no-bonus"]["pretrain_shared_with"].startswith("pretrained/")
     assert exp["variants"] == ["shwm-nm", "no-map", "no-bonus"]
     assert [a["variants"] for a in exp["appended"]] == [["no-bonus"]]
     assert exp["appended"][0]["finished"] and exp["finished"]
@@ -298,6 +305,23 @@ def test_append_adds_a_variant_and_keeps_the_others(sweep, tmp_path):
     assert "not run" not in row and row.split("|")[2].strip() == "4"
     rep = (out / "report.md").read_text()
     assert "--append" in rep and "trained `no-bonus`" in rep
+
+
+def test_append_pretrains_again_when_the_kept_world_models_are_corrupt(sweep, tmp_path):
+    src, _ = sweep
+    out = tmp_path / "appended"
+    shutil.copytree(src, out)
+    npz = next((out / "pretrained").glob("*.npz"))
+    npz.write_bytes(npz.read_bytes()[:-64])
+    proc = _run_experiments(*_with_variants("no-bonus"), "--out", str(out), "--append")
+    assert proc.returncode == 0, proc.stderr
+    assert "corrupt or truncated" in proc.stderr and "pre-training again" in proc.stderr
+    assert "no-bonus (1/1): collect" in proc.stderr
+    old = load(out / "runs" / "shwm-nm" / "metrics.json")
+    new = load(out / "runs" / "no-bonus" / "metrics.json")
+    for a, b in zip(old["per_seed"], new["per_seed"], strict=True):  # re-derived in another process
+        assert a["eval"]["recon_mse"] == pytest.approx(b["eval"]["recon_mse"], rel=1e-6)
+    assert world_model_store.load(npz)[0] is not None  # the fresh pre-training replaced the entry
 
 
 @pytest.mark.parametrize(

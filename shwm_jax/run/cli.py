@@ -374,6 +374,9 @@ class ExperimentsArgs:
     variants it already has are kept, not rerun); figures and report are rebuilt."""
     figures: bool = True
     """Draw the figures (--no-figures: skip them)."""
+    keep_world_models: bool = True
+    """Keep each pre-training's world models in OUT/pretrained/ (~2.6 MB per seed), so a later --append
+    of the same code reuses them instead of pre-training again (--no-keep-world-models: don't)."""
     trajectory_candidates: int = 4
     """Greedy episodes played for Figs. 4-7; the first success is drawn."""
     quiet: bool = False
@@ -400,6 +403,8 @@ class ExperimentsArgs:
             parts.append("--append")
         if not self.figures:
             parts.append("--no-figures")
+        if not self.keep_world_models:
+            parts.append("--no-keep-world-models")
         if self.trajectory_candidates != 4:
             parts += ["--trajectory-candidates", str(self.trajectory_candidates)]
         if self.quiet:

@@ -10,7 +10,9 @@ counts (``driver.reference_rows``).  ``--out`` gets ``experiment.json``, ``runs/
 (metrics.json, history.csv, config.json), ``runs/references.json``, ``artifacts/*.npz``,
 ``figures/*.png``, ``table{3,4,5}.md/.csv`` and ``report.md`` (``analysis.report``); they are
 written after every variant, so a partial sweep can be reported.  ``--append`` adds missing
-variants to a matching ``--out``.  A non-finite variant is recorded as failed and the sweep goes on.
+variants to a matching ``--out``, reusing the world models kept in ``pretrained/``
+(``world_model_store``) when the code and pre-training match.  A non-finite variant is recorded
+as failed and the sweep goes on.
 Details: docs/design-choices.md, "shwm_jax.run.experiments"; flags: docs/cli.md.
 """
 
@@ -35,7 +37,7 @@ from shwm_jax.analysis import plots, report, trajectory
 from shwm_jax.core import calibration
 from shwm_jax.core.algorithm import ppo_env_steps, pretrain_signature
 from shwm_jax.core.config import VARIANTS
-from shwm_jax.run import checkpoint, results, sweep
+from shwm_jax.run import checkpoint, results, sweep, world_model_store
 from shwm_jax.run.driver import build_config, reference_rows
 from shwm_jax.run.errors import fail
 from shwm_jax.run.runner import NO_HOOKS, NonFiniteError, SeedRunner, TestHooks
@@ -124,11 +126,13 @@ def run_variant(
     quiet: bool,
     pretrained: dict | None = None,
     hooks: TestHooks = NO_HOOKS,
+    on_pretrained=None,
 ):
     """Train ``cfg`` for every seed (one SeedRunner); returns (TrainOutput, runner.timing, wall seconds).
 
     ``pretrained``: another variant's world model for the same seeds (equal ``pretrain_signature``),
-    which phases 1-2 would reproduce exactly; they are skipped.  ``hooks``: the tests' ``TestHooks``.
+    which phases 1-2 would reproduce exactly; they are skipped.  ``on_pretrained``: called with the
+    world models when this run's phase 2 ends (``SeedRunner.run``).  ``hooks``: the tests' ``TestHooks``.
     """
     t0 = time.perf_counter()
     runner = SeedRunner(cfg, seeds, hooks=hooks)
@@ -143,7 +147,9 @@ def run_variant(
         succ = float(np.mean(np.asarray(metrics["success_rate"])[:, -1]))
         log(f"{label}: policy update {done}/{cfg.num_updates}, training return {ret:.2f}, success {succ:.2f}")
 
-    tout = runner.run(on_phase=on_phase, on_chunk=on_chunk, pretrained=pretrained)
+    tout = runner.run(
+        on_phase=on_phase, on_chunk=on_chunk, pretrained=pretrained, on_pretrained=on_pretrained
+    )
     return tout, dict(runner.timing), time.perf_counter() - t0
 
 
@@ -299,7 +305,7 @@ def prepare_out(args: Any) -> Path:
                 f"output directory {out} exists; pass --overwrite to replace it, --append to add variants "
                 "to it, or choose another --out"
             )
-        for sub in ("runs", "artifacts", "figures"):  # this module's outputs only; other files are kept
+        for sub in ("runs", "artifacts", "figures", world_model_store.DIRNAME):  # this module's outputs only
             shutil.rmtree(out / sub, ignore_errors=True)
         for name in OUTPUT_FILES:
             for p in out.glob(name):
@@ -456,10 +462,25 @@ def _train_variants(
         label = f"{v} ({k + 1}/{len(configs)})"
         sig = pretrain_signature(cfg)
         shared_from, pretrained = world_models.get(sig, (None, None))
+        store_path, covers = world_model_store.entry(out, cfg, seeds)
         if shared_from is not None:
             log(f"{label}: phases 1-2 are those of {shared_from} (same data and world-model config)")
+        else:
+            pretrained, why = world_model_store.load(store_path)
+            if pretrained is not None:
+                shared_from = str(store_path.relative_to(out))
+                world_models[sig] = (shared_from, pretrained)
+                log(f"{label}: phases 1-2 from {shared_from} (stored by an earlier run of this code)")
+            elif store_path.exists() or store_path.with_suffix(".json").exists():
+                log(f"{label}: {why}; pre-training again")
+
+        # kept as soon as phase 2 ends, so a later --append reuses them even if this run stops in phase 3
+        def keep(trained, path=store_path, covers=covers):
+            if args.keep_world_models and jax.process_index() == 0:
+                world_model_store.save(path, trained, covers)
+
         try:
-            tout, timing, wall = run_variant(cfg, seeds, label, args.quiet, pretrained, hooks)
+            tout, timing, wall = run_variant(cfg, seeds, label, args.quiet, pretrained, hooks, keep)
         except NonFiniteError as e:
             experiment["failed"][v] = str(e)
             log(f"{label}: FAILED: {e}")

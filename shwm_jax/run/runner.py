@@ -491,12 +491,15 @@ class SeedRunner:
         should_stop: Callable[[], bool] | None = None,
         on_phase_end: Callable[[str, dict], None] | None = None,
         pretrained: dict | None = None,
+        on_pretrained: Callable[[dict], None] | None = None,
     ) -> TrainOutput:
         """Algorithm 1 for every row, resuming from ``restored`` (see ``restore``) if given.
 
         ``pretrained`` (instead of ``restored``): ``{"wm_params", "wm_hist", "wm_metrics"}`` of an
-        earlier run of the same rows whose ``pretrain_signature`` equals this config's (host numpy,
-        the fields of its ``TrainOutput``); phases 1-2 are then skipped, with the same results.
+        earlier run of the same rows whose ``pretrain_signature`` equals this config's (host numpy
+        of all real rows, as ``on_pretrained`` gets them); phases 1-2 are then skipped, with the
+        same results.  ``on_pretrained(that dict)`` is called, on every process, when a phase 2 run
+        here ends (not when it was restored or passed in).
 
         ``on_phase(name)`` is called when a phase starts, ``on_phase_end(name, info)`` when it ends
         (info: seconds, env_steps, ...), ``on_chunk(updates_done, chunk_metrics, state, history)``
@@ -594,10 +597,10 @@ class SeedRunner:
                     "val_loss": float(np.mean(wm_hist_f["val_loss"][:, -1])),
                 },
             )
-            save(
-                "pretrain",
-                {"wm_params": self.gather(wm_params), "wm_hist": wm_hist_f, "wm_metrics": wm_metrics_f},
-            )
+            trained = {"wm_params": self.gather(wm_params), "wm_hist": wm_hist_f, "wm_metrics": wm_metrics_f}
+            if on_pretrained is not None:
+                on_pretrained(trained)
+            save("pretrain", trained)
         else:
             wm_hist_f, wm_metrics_f = restored.carry["wm_hist"], restored.carry["wm_metrics"]
             if at == 2:
