@@ -27,6 +27,7 @@ from flax import struct
 from shwm_jax.run.checkpoint import Checkpointer, CheckpointError, code_version, fingerprint
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[1]  # the repository, for subprocesses
 FP = fingerprint({"lr": 3e-4, "layers": [64, 64], "variant": "full"}, "test-version")
 
 
@@ -369,7 +370,7 @@ def test_truncated_restore_prints_one_line_and_no_traceback(saved, tmp_path):
     script = tmp_path / "restore.py"
     script.write_text(
         "import sys\n"
-        f"sys.path.insert(0, {str(pathlib.Path(__file__).parent)!r})\n"
+        f"sys.path[:0] = [{str(pathlib.Path(__file__).parent)!r}, {str(ROOT)!r}]\n"
         "from test_checkpoint import FP, make_carry\n"
         "from shwm_jax.run.checkpoint import Checkpointer, CheckpointError\n"
         "try:\n"
