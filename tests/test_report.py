@@ -358,7 +358,8 @@ def test_runs_without_the_sampled_evaluation_still_render(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "name, sampled", [("full-rooms", False), ("full-paper", True), ("full-po", True), ("paper", True)]
+    "name, sampled",
+    [("full-rooms", False), ("full-paper", True), ("full-po", True), ("paper", True), ("rooms", True)],
 )
 def test_committed_results_render_with_their_numbers(tmp_path, name, sampled):
     """Every committed table re-renders with the current report: the old code's (full-rooms) without
