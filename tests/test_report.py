@@ -258,6 +258,30 @@ def test_partial_sweep_is_flagged(tmp_path):
     assert "Partial sweep" not in report.build_report(write_fixture(tmp_path / "full"))
 
 
+def test_interrupted_append_is_reported_as_stopped(tmp_path):
+    root = write_fixture(tmp_path / "exp")
+    exp = json.loads((root / "experiment.json").read_text())
+    rec = {
+        "command": "python -m shwm_jax.experiments --append",
+        "code_version": "0.1.0+src.x",
+        "git_commit": "ee395ab3",
+    }
+    stopped = {**rec, "variants": ["no-bonus"], "started": "t1", "finished": None}
+    exp["appended"] = [stopped, {**rec, "variants": ["no-map"], "started": "t2", "finished": "t3"}]
+    results.write_json(root / "experiment.json", exp)
+    text = report.build_report(root)
+    assert "was to train `no-bonus`; started t1, stopped before it finished; code" in text
+    assert "trained `no-map`; started t2, finished t3; code 0.1.0+src.x (git ee395ab3)" in text
+    assert "finished never" not in text
+    # a later append that trains the same variant to the end is named
+    exp["appended"].append(
+        {**rec, "variants": ["no-bonus", "no-ensemble"], "started": "t4", "finished": "t5"}
+    )
+    results.write_json(root / "experiment.json", exp)
+    text = report.build_report(root)
+    assert "stopped before it finished (redone by a later append: `no-bonus`)" in text
+
+
 def test_findings_are_computed_from_the_numbers(run_dir):
     run = report.load_run(run_dir)
     text = "\n".join(report.findings(run))

@@ -952,7 +952,8 @@ def build_report(run_dir) -> str:
     if appended:
         sections.append(
             "Extended with `--append` (same env, preset, seeds and configuration; the variants already "
-            "present were kept):\n\n" + "\n".join(_append_line(a) for a in appended)
+            "present were kept):\n\n"
+            + "\n".join(_append_line(a, appended[i + 1 :]) for i, a in enumerate(appended))
         )
     failed = e.get("failed") or {}
     if failed:
@@ -992,12 +993,21 @@ def build_report(run_dir) -> str:
     return "\n\n".join(sections) + "\n"
 
 
-def _append_line(a: dict) -> str:
-    trained = ", ".join(f"`{v}`" for v in a.get("variants") or []) or "nothing"
+def _append_line(a: dict, later: Sequence[dict] = ()) -> str:
+    """One ``--append`` record; one that never finished says so, and whether a later append redid it."""
+    names = a.get("variants") or []
+    trained = ", ".join(f"`{v}`" for v in names) or "nothing"
+    code = f"code {a.get('code_version') or '?'} (git {(a.get('git_commit') or '?')[:12]})"
+    if a.get("finished"):
+        return (
+            f"* `{a.get('command', '?')}`: trained {trained}; started {a.get('started', '?')}, "
+            f"finished {a['finished']}; {code}"
+        )
+    redone = [v for v in names if any(v in (b.get("variants") or []) and b.get("finished") for b in later)]
+    after = f" (redone by a later append: {', '.join(f'`{v}`' for v in redone)})" if redone else ""
     return (
-        f"* `{a.get('command', '?')}`: trained {trained}; started {a.get('started', '?')}, finished "
-        f"{a.get('finished') or 'never'}; code {a.get('code_version') or '?'} "
-        f"(git {(a.get('git_commit') or '?')[:12]})"
+        f"* `{a.get('command', '?')}`: was to train {trained}; started {a.get('started', '?')}, "
+        f"stopped before it finished{after}; {code}"
     )
 
 
