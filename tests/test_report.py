@@ -381,13 +381,11 @@ def test_runs_without_the_sampled_evaluation_still_render(tmp_path):
     )
 
 
-@pytest.mark.parametrize(
-    "name, sampled",
-    [("full-rooms", False), ("full-paper", True), ("full-po", True), ("paper", True), ("rooms", True)],
-)
-def test_committed_results_render_with_their_numbers(tmp_path, name, sampled):
-    """Every committed table re-renders with the current report: the old code's (full-rooms) without
-    a sampled evaluation ("–"), the current code's with one."""
+@pytest.mark.parametrize("name", ["full-paper", "full-po", "paper", "rooms"])
+def test_committed_results_render_with_their_numbers(tmp_path, name):
+    """Every committed table re-renders with the current report, its greedy numbers unchanged and
+    its sampled-evaluation column filled (tables without one, "–", are covered by
+    test_runs_without_the_sampled_evaluation_still_render)."""
     src = Path(__file__).resolve().parents[1] / "results" / name
     if not (src / "runs").is_dir():
         pytest.skip(f"results/{name} is not in this checkout")
@@ -397,7 +395,7 @@ def test_committed_results_render_with_their_numbers(tmp_path, name, sampled):
     md = (dst / "table3.md").read_text()
     col = _md_col(md, "Sampled success %")
     cell = _md_row(md, "SHWM-NM (`shwm-nm`)")[col]
-    assert (cell != "–") if sampled else (cell == "–"), cell
+    assert cell != "–", cell
     old_csv = read_csv(src / "table3.csv")
     new_csv = {r["row"]: r for r in read_csv(dst / "table3.csv")}
     for r in old_csv:  # the greedy numbers are those of the committed tables
