@@ -4,7 +4,8 @@
     python benchmarks/rooms_tuning.py --list
 
 Phases 1-2 depend only on ``algorithm.PRETRAIN_FIELDS``, so the world models of the seeds are
-pre-trained once (``full`` preset's pre-training) and cached in ``--cache``; every setting then runs
+pre-trained once (``full`` preset's pre-training; none for the PPO baselines ``ppo-mlp`` and
+``ppo-gru``, which have no world model) and cached in ``--cache``; every setting then runs
 phase 3 (``ppo.run_updates``, vmapped over the seeds) and the greedy and sampled evaluations of
 Algorithm 1 with the seeds' own phase keys, i.e. what ``train.py --preset full --env
 GridNav-Rooms-13x13`` with the same overrides computes.  One JSON line per setting is appended to
@@ -49,6 +50,14 @@ SETTINGS = {
     "rooms-lr3e3": dict(preset="rooms", policy_lr=3e-3),
     "rooms-u600": dict(preset="rooms", num_updates=600),
     "rooms-no-map": dict(preset="rooms", variant="no-map"),  # the same budget without the neural map
+    # the PPO baselines (DESIGN §9; no pre-training) at the rooms preset's phase 3, and variations
+    "gru-rooms": dict(preset="rooms", variant="ppo-gru"),
+    "mlp-rooms": dict(preset="rooms", variant="ppo-mlp"),
+    "mlp-rooms-lr3e4-ent01": dict(preset="rooms", variant="ppo-mlp", policy_lr=3e-4, ent_coef=0.01),
+    "mlp-rooms-h256": dict(preset="rooms", variant="ppo-mlp", baseline_hidden=256),
+    "gru-rooms-lr3e4-ent01": dict(preset="rooms", variant="ppo-gru", policy_lr=3e-4, ent_coef=0.01),
+    # SHWM-NM at the rooms preset without Eq. 25's epsilon-random actions in the on-policy data
+    "rooms-eps0": dict(preset="rooms", eps_max=0.0, eps_min=0.0),
 }  # fmt: skip
 
 
@@ -140,12 +149,18 @@ def main():
     if unknown:
         ap.error(f"unknown setting(s) {unknown}; allowed: {', '.join(SETTINGS)}")
     base = get_preset("full", env_id=ENV)
-    wm, t_pre = pretrained(a.seeds, base, Path(a.cache))
-    print(f"pre-training: {t_pre:.0f} s (0 = cached)", flush=True)
+    wm = None
     for name in a.settings:
-        if algorithm.pretrain_signature(setting_config(name)) != algorithm.pretrain_signature(base):
-            ap.error(f"setting {name!r} changes pre-training; only phase-3 fields may differ")
-        res = run_setting(name, a.seeds, wm)
+        cfg = setting_config(name)
+        if not cfg.uses_world_model:  # a baseline: no world model (an empty tree per seed)
+            res = run_setting(name, a.seeds, {})
+        else:
+            if algorithm.pretrain_signature(cfg) != algorithm.pretrain_signature(base):
+                ap.error(f"setting {name!r} changes pre-training; only phase-3 fields may differ")
+            if wm is None:
+                wm, t_pre = pretrained(a.seeds, base, Path(a.cache))
+                print(f"pre-training: {t_pre:.0f} s (0 = cached)", flush=True)
+            res = run_setting(name, a.seeds, wm)
         print(
             f"{name}: greedy {np.mean(res['greedy_success']):.3f} {res['greedy_success']}, "
             f"sampled {np.mean(res['sampled_success']):.3f}, length {np.mean(res['greedy_length']):.1f} "

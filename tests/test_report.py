@@ -26,6 +26,8 @@ SUCCESS = {
     "no-ensemble": [0.55, 0.65, 0.60, 0.50],
     "no-bonus": [0.70, 0.60, 0.65, 0.68],
     "deterministic-latent": [0.40, 0.45, 0.42, 0.47],
+    "ppo-mlp": [0.45, 0.50, 0.40, 0.55],
+    "ppo-gru": [0.90, 0.95, 0.85, 0.92],
     "random": [0.47, 0.50, 0.49, 0.48],
     "oracle": [1.0, 1.0, 1.0, 1.0],
 }
@@ -37,7 +39,10 @@ SAMPLED_SUCCESS = {
     "no-ensemble": [0.66, 0.62, 0.64, 0.60],
     "no-bonus": [0.78, 0.70, 0.74, 0.72],
     "deterministic-latent": [0.50, 0.52, 0.48, 0.54],
+    "ppo-mlp": [0.70, 0.75, 0.72, 0.68],
+    "ppo-gru": [0.92, 0.96, 0.90, 0.94],
 }
+BASELINES = ("ppo-mlp", "ppo-gru")
 
 
 def _nav(succ: float) -> dict:
@@ -60,6 +65,8 @@ def fake_eval(row: str, i: int) -> dict:
     ev = _nav(SUCCESS[row][i])
     if row in report.REFERENCES:
         return ev
+    if row in BASELINES:  # no world model, no uncertainty: null, as the pipeline writes them
+        return {**ev, **{k: None for k in results.EVAL_KEYS if k not in ev}}
     ev.update({k: float(rng.uniform(0.01, 0.2)) for k in results.EVAL_KEYS if k not in ev})
     ev.update(
         {
@@ -86,13 +93,20 @@ def fake_metrics(variant: str, legacy: bool = False) -> dict:
         per_seed = [{"seed": p["seed"], "eval": _without_timeout(p["eval"])} for p in per_seed]
     summary = results.summarize_seeds(per_seed)
     timing = {k: 1.0 for k in results.TIMING_KEYS}
+    timing.update(env_steps=len(SEEDS) * 1_000_000, total_s=len(SEEDS) * 100.0)  # 1 M steps, 100 s a seed
     extra = (
         {}
         if legacy
         else {"summary_sampled": results.summarize_seeds(per_seed, results.SAMPLED_EVAL_KEYS, "eval_sampled")}
     )
     return {
-        "config": {"env_id": "GridNav-Paper-8x8", "preset": "smoke", "variant": variant, "num_updates": 4},
+        "config": {
+            "env_id": "GridNav-Paper-8x8",
+            "preset": "smoke",
+            "variant": variant,
+            "num_updates": 4,
+            "collect_episodes": 500,
+        },  # fmt: skip
         "env": "GridNav-Paper-8x8",
         "variant": variant,
         "seeds": SEEDS,
@@ -166,6 +180,8 @@ def test_table3_rows_cells_and_paper_values(run_dir):
         "no-ensemble",
         "no-map",
         "shwm-nm",
+        "ppo-mlp",
+        "ppo-gru",
         "oracle",
     ]
     by = {r["row"]: r for r in rows}
@@ -195,7 +211,8 @@ def test_table3_rows_cells_and_paper_values(run_dir):
     assert stats.format_mean_ci(pct, digits=1) in md
     for paper in ("4.61 ± 1.45", "46%", "-0.50 ± 0.15", "0%", "0.152", "30.7"):
         assert paper in md
-    assert "Oracle" in md and md.count("\n| ") == 7  # header + 6 rows
+    assert "Oracle" in md and md.count("\n| ") == 9  # header + 8 rows
+    assert "(`ppo-gru`; not in the paper)" in md and "(`ppo-mlp`; not in the paper)" in md
 
 
 def test_table4_and_table5(run_dir):
@@ -254,7 +271,7 @@ def test_partial_sweep_is_flagged(tmp_path):
     exp["finished"], exp["variants"] = None, list(VARIANTS)
     results.write_json(root / "experiment.json", exp)
     text = report.build_report(root)
-    assert "**Partial sweep.**" in text and "1 of 6 trained variants" in text
+    assert "**Partial sweep.**" in text and "1 of 8 trained variants" in text
     assert "Partial sweep" not in report.build_report(write_fixture(tmp_path / "full"))
 
 
@@ -367,7 +384,7 @@ def test_runs_without_the_sampled_evaluation_still_render(tmp_path):
         lines = md.splitlines()
         start = next(i for i, x in enumerate(lines) if x.startswith("| Method |")) + 2
         body = [x for x in lines[start:] if x.startswith("| ")]
-        assert len(body) == (6 if n == 3 else len(VARIANTS))
+        assert len(body) == (8 if n == 3 else len(VARIANTS))
         for line in body:
             assert line.strip("|").split("|")[col].strip() == "–", line
     text = (old / "report.md").read_text()
@@ -448,19 +465,53 @@ def test_ablation_p_values_are_holm_corrected_per_table_metric_and_test(run_dir)
         want = stats.holm(raw)
         got = [float(by[v][f"p_{test}_holm_success_rate"]) for v in family]
         np.testing.assert_allclose(got, want, rtol=1e-12)
-        # step-down by hand: the smallest raw p is multiplied by the family size (5)
+        # step-down by hand: the smallest raw p is multiplied by the family size (7: the five
+        # ablations and the two PPO baselines)
         i = int(np.argmin(raw))
-        assert got[i] == pytest.approx(min(1.0, 5 * raw[i]))
+        assert len(family) == 7 and got[i] == pytest.approx(min(1.0, 7 * raw[i]))
         assert all(g >= r - 1e-15 for g, r in zip(got, raw, strict=True))
     assert by["shwm-nm"]["p_welch_holm_success_rate"] == ""
-    # Table 3: the family is its three trained ablations; random and oracle stay uncorrected only
+    # Table 3: the family is its three trained ablations and the two baselines; random and oracle
+    # stay uncorrected only
     t3 = {r["row"]: r for r in read_csv(run_dir / "table3.csv")}
-    fam3 = ["deterministic-latent", "no-ensemble", "no-map"]
+    fam3 = ["deterministic-latent", "no-ensemble", "no-map", "ppo-mlp", "ppo-gru"]
     raw3 = [stats.welch_t_test(SUCCESS[v], SUCCESS["shwm-nm"]) for v in fam3]
     np.testing.assert_allclose([float(t3[v]["p_welch_holm_success_rate"]) for v in fam3], stats.holm(raw3))
     assert t3["random"]["p_welch_holm_success_rate"] == "" and t3["random"]["p_welch_success_rate"] != ""
     md = (run_dir / "table4.md").read_text()
     assert "(Holm " in md and "Holm-corrected" in md
+
+
+def test_env_steps_and_wall_time_per_seed_columns(run_dir):
+    """Env steps / seed: PPO's (1 M a seed in the fixture) + phase 1's 500 episodes x 50 steps for the
+    world-model rows, PPO's only for the baselines; wall s / seed: total_s over the seeds."""
+    report.write_tables(run_dir)
+    for n in (3, 4):
+        by = {r["row"]: r for r in read_csv(run_dir / f"table{n}.csv")}
+        assert int(by["shwm-nm"]["env_steps_per_seed"]) == 1_000_000 + 500 * 50
+        assert int(by["ppo-gru"]["env_steps_per_seed"]) == 1_000_000
+        assert float(by["ppo-mlp"]["wall_s_per_seed"]) == pytest.approx(100.0)
+        if n == 3:  # a reference policy has no training budget
+            assert by["random"]["env_steps_per_seed"] == "" and by["random"]["wall_s_per_seed"] == ""
+        md = (run_dir / f"table{n}.md").read_text()
+        assert "Env steps / seed" in md and "| 1.02 M | 100 |" in md and "| 1.00 M | 100 |" in md
+
+
+def test_findings_compare_shwm_nm_with_each_baseline(run_dir):
+    run = report.load_run(run_dir)
+    text = "\n".join(report.findings(run))
+    adj = report.holm_family(run, [k for k, _, _ in report.TABLE4_ROWS], "success_rate")
+    for k in BASELINES:
+        b, a = np.mean(SUCCESS["shwm-nm"]), np.mean(SUCCESS[k])
+        line = next(x for x in text.splitlines() if x.startswith(f"**`shwm-nm` against `{k}`**"))
+        assert f"greedy success {100 * b:.1f}% vs {100 * a:.1f}%" in line
+        assert f"Welch Holm p = {report._p(adj[k][0])}" in line
+        one = stats.welch_t_test(SUCCESS["shwm-nm"], SUCCESS[k], "less")
+        assert f"one-sided Welch p that `shwm-nm` is below it {report._p(one)}" in line
+        assert "1.02 M vs 1.00 M env steps and 100 s vs 100 s of wall time per seed" in line
+    # ppo-gru is above shwm-nm in the fixture: the one-sided p is small; ppo-mlp below: it is large
+    assert stats.welch_t_test(SUCCESS["shwm-nm"], SUCCESS["ppo-gru"], "less") < 0.01
+    assert stats.welch_t_test(SUCCESS["shwm-nm"], SUCCESS["ppo-mlp"], "less") > 0.9
 
 
 def _write_history(path, clip_by_seed: dict[int, list[float]]) -> None:

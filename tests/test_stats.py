@@ -71,11 +71,19 @@ def test_welch_t_test_hand_computed():
     assert stats.welch_t_test(a, b) == pytest.approx(p, rel=1e-10)
     assert stats.welch_t_test(b, a) == pytest.approx(p, rel=1e-10)
     assert 0.01 < p < 0.05  # sanity on the hand-computed number itself
+    # one-sided: mean(a) < mean(b) (t < 0) gets half the two-sided p, the other direction 1 - that
+    assert stats.welch_t_test(a, b, "less") == pytest.approx(p / 2, rel=1e-10)
+    assert stats.welch_t_test(a, b, "greater") == pytest.approx(1 - p / 2, rel=1e-10)
+    assert stats.welch_t_test(b, a, "greater") == pytest.approx(p / 2, rel=1e-10)
+    with pytest.raises(ValueError, match="alternative='below' is invalid; allowed: two-sided, less, greater"):
+        stats.welch_t_test(a, b, "below")
 
 
 def test_welch_t_test_constant_samples():
     assert stats.welch_t_test([1.0, 1.0, 1.0], [1.0, 1.0]) == 1.0
     assert stats.welch_t_test([1.0, 1.0, 1.0], [0.0, 0.0]) == 0.0
+    assert stats.welch_t_test([1.0, 1.0, 1.0], [0.0, 0.0], "greater") == 0.0  # certain, that way
+    assert stats.welch_t_test([1.0, 1.0, 1.0], [0.0, 0.0], "less") == 1.0  # certain, the other way
     p = stats.welch_t_test([1.0, 1.0, 1.0], [0.0, 0.5, 1.0])  # one constant: still defined
     assert 0.0 < p < 1.0
     assert math.isnan(stats.welch_t_test([1.0], [0.0, 0.5, 1.0]))

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+import envs
 from shwm_jax.analysis import stats
 
 __all__ = [
@@ -61,8 +62,12 @@ TABLE3_ROWS: tuple[tuple[str, str, dict], ...] = (
     ("shwm-nm", "SHWM-NM (`shwm-nm`)",
      {"avg_reward": (4.61, 1.45), "success_rate": 0.46, "trajectory_length": 30.7, "latent_mse": 0.122,
       "recon_mse": 0.010}),
+    # DESIGN §9: plain PPO on the observation, with and without memory, at the same env steps
+    ("ppo-mlp", "PPO, memoryless MLP on the observation (`ppo-mlp`; not in the paper)", {}),
+    ("ppo-gru", "PPO with a GRU on the observation (`ppo-gru`; not in the paper)", {}),
     ("oracle", "Oracle, BFS shortest path (not in the paper)", {}),
 )  # fmt: skip
+BASELINE_ROWS = ("ppo-mlp", "ppo-gru")
 
 TABLE4_ROWS: tuple[tuple[str, str, dict], ...] = (
     ("shwm-nm", "Full SHWM-NM", {"avg_reward": (4.61, 1.45), "success_rate": 0.46, "u_total": 0.121}),
@@ -74,6 +79,8 @@ TABLE4_ROWS: tuple[tuple[str, str, dict], ...] = (
      {"avg_reward": (3.45, 1.28), "success_rate": 0.34, "u_total": 0.122}),
     ("deterministic-latent", "Deterministic Latent",
      {"avg_reward": (1.55, 0.82), "success_rate": 0.15, "u_total": 0.130}),
+    ("ppo-mlp", "PPO, memoryless MLP (`ppo-mlp`; not in the paper)", {}),
+    ("ppo-gru", "PPO with a GRU (`ppo-gru`; not in the paper)", {}),
 )  # fmt: skip
 
 # (metric key or None, label, paper value as the paper prints it, definition)
@@ -309,9 +316,10 @@ TESTED_METRICS = ("success_rate", "avg_reward")
 
 
 def holm_family(run, rows: Sequence[str], key: str) -> dict[str, tuple[float, float]]:
-    """Holm-adjusted (Welch, permutation) p-values of the trained ablations among ``rows`` against
-    ``shwm-nm`` on ``key``: one family per table, metric and test (``stats.holm``).  The baseline
-    and the reference policies (``random``, ``oracle``) are not in the family."""
+    """Holm-adjusted (Welch, permutation) p-values of the trained rows among ``rows`` (the ablations
+    and the PPO baselines) against ``shwm-nm`` on ``key``: one family per table, metric and test
+    (``stats.holm``).  ``shwm-nm`` and the reference policies (``random``, ``oracle``) are not in the
+    family."""
     family = [r for r in rows if r != BASELINE and r not in REFERENCES]
     tests = {r: _tests(run, r, key) for r in family}
     family = [r for r in family if tests[r][0] is not None]
@@ -367,10 +375,29 @@ SAMPLED_MISSING = (
     "“–” there: a run written before the sampled evaluation existed, or a reference policy (random "
     "and oracle have one action rule each; their numbers are in the other columns)."
 )
+STEPS_COL, WALL_COL = "env_steps_per_seed", "wall_s_per_seed"
 CLIP_COL = "u_total_clip_frac"  # per seed: the mean over its PPO updates (history.csv)
 CLIP_HEADER = "U_total clipped %"
 T3_METRICS = ("avg_reward", "success_rate", "trajectory_length", "latent_mse", "recon_mse")
 T4_METRICS = ("avg_reward", "success_rate", "u_total")
+
+
+def budget_per_seed(run: dict, row: str) -> tuple[int | None, float | None]:
+    """(env steps, wall seconds) per seed of a trained row, from its metrics.json: the PPO env steps
+    plus, for a world-model row, phase 1's random episodes counted at their step limit (an upper
+    bound); the row's whole wall time (compile included, its seeds vmapped together) over its seeds.
+    (None, None) for a reference policy or a row not run."""
+    m = run["metrics"].get(row)
+    if row in REFERENCES or m is None or not m.get("per_seed"):
+        return None, None
+    n, timing, cfg = len(m["per_seed"]), m.get("timing") or {}, m.get("config") or {}
+    steps = timing.get("env_steps")
+    if steps is not None:
+        steps = int(steps) // n
+        if row not in BASELINE_ROWS and cfg.get("env_id") in envs.PRESETS:
+            steps += int(cfg.get("collect_episodes", 0)) * int(envs.PRESETS[cfg["env_id"]].max_steps)
+    wall = timing.get("total_s")
+    return steps, None if wall is None else float(wall) / n
 
 
 def _nav_table(run: dict, spec, metrics: Sequence[str], title_rows: Sequence[tuple[str, str]]):
@@ -403,6 +430,10 @@ def _nav_table(run: dict, spec, metrics: Sequence[str], title_rows: Sequence[tup
                     row_md[SAMPLED_COL] = f"{_fmt(ss, 100.0, digits)}; IQM {_num(ss['iqm'], digits, 100.0)}"
                 cells = _csv_metric_cells(SAMPLED_COL, ss)
                 row_csv.update({c: v for c, v in cells.items() if c != f"{SAMPLED_COL}_paper"})
+        steps, wall = budget_per_seed(run, key)
+        row_md[STEPS_COL] = "–" if steps is None else f"{steps / 1e6:.2f} M"
+        row_md[WALL_COL] = "–" if wall is None else f"{wall:,.0f}"
+        row_csv[STEPS_COL], row_csv[WALL_COL] = steps, wall
         clip = clip_values(run, key)
         cs = None if clip is None else stats.summarize(clip)
         row_md[CLIP_COL] = status if status is not None else ("–" if cs is None else _fmt(cs, 100.0, 1))
@@ -433,8 +464,8 @@ def _nav_table(run: dict, spec, metrics: Sequence[str], title_rows: Sequence[tup
         if m == "success_rate":
             md_cols.append(SAMPLED_COL)
             headers.append("Sampled success %")
-    md_cols.append(CLIP_COL)
-    headers.append(CLIP_HEADER)
+    md_cols += [STEPS_COL, WALL_COL, CLIP_COL]
+    headers += ["Env steps / seed", "Wall s / seed", CLIP_HEADER]
     md_cols += ["p_success_rate", "p_avg_reward"]
     headers += ["p success vs SHWM-NM (Welch / perm.)", "p reward vs SHWM-NM (Welch / perm.)"]
     renamed = [{h: r.get(c) for c, h in zip(md_cols, headers, strict=True)} for r in md_rows]
@@ -451,8 +482,11 @@ def _legend_nav() -> str:
         "Cells: mean ± std [95% bootstrap CI]; IQM, across seeds (one value per seed: the mean over its "
         "evaluation episodes; IQM = interquartile mean); success in %; paper = the value "
         "the paper reports; p = two-sided Welch t-test / permutation test of the per-seed values against "
-        "`shwm-nm`, uncorrected, then in brackets Holm-corrected across the trained ablations of the "
-        "table (one family per metric and test; the reference policies are not in it). "
+        "`shwm-nm`, uncorrected, then in brackets Holm-corrected across the table's trained rows "
+        "(ablations and PPO baselines; one family per metric and test; the reference policies are not "
+        "in it). **Env steps / seed**: PPO's env steps plus, for the world-model rows, phase 1's random "
+        "episodes at their step limit (an upper bound); **Wall s / seed**: the row's wall time (compile "
+        "included; its seeds vmapped together on the run's devices) over its seeds. "
         "Every column is the **greedy** evaluation (argmax of π, no ε; "
         "metrics.json `eval`) except **Sampled success %**: the same agent on as many fresh episodes "
         "with actions drawn from π (no ε; `eval_sampled`), and **U_total clipped %**: per seed, the mean "
@@ -714,8 +748,9 @@ def findings(run: dict) -> list[str]:
         )
     trained = [k for k, _, _ in TABLE4_ROWS if values(run, k, "success_rate") is not None]
     if len(trained) > 1:
+        with_paper = [r for r in TABLE4_ROWS if "success_rate" in r[2]]  # the baselines are not in it
         paper_order = [
-            k for k, _, _ in sorted(TABLE4_ROWS, key=lambda x: -x[2]["success_rate"]) if k in trained
+            k for k, _, _ in sorted(with_paper, key=lambda x: -x[2]["success_rate"]) if k in trained
         ]
         mean = {k: _mean(run, k, "success_rate") for k in trained}
         ours = sorted(trained, key=lambda k: -mean[k])
@@ -725,8 +760,12 @@ def findings(run: dict) -> list[str]:
                 " = " if math.isclose(mean[a], mean[b], abs_tol=1e-12) else " > "
             ) + f"`{b}` ({100 * mean[b]:.1f}%)"
         rank = {k: i for i, k in enumerate(paper_order)}
-        reversed_pairs = [(a, b) for a in trained for b in trained if rank[a] < rank[b] and mean[a] < mean[b]]
-        ties = any(math.isclose(mean[a], mean[b], abs_tol=1e-12) for a in trained for b in trained if a < b)
+        reversed_pairs = [
+            (a, b) for a in paper_order for b in paper_order if rank[a] < rank[b] and mean[a] < mean[b]
+        ]
+        ties = any(
+            math.isclose(mean[a], mean[b], abs_tol=1e-12) for a in paper_order for b in paper_order if a < b
+        )
         if not reversed_pairs:
             verdict = " (no pairwise ordering of the paper is reversed" + (
                 "; some variants tie)." if ties else ")."
@@ -755,13 +794,14 @@ def findings(run: dict) -> list[str]:
         if sig:
             out.append(
                 "Differences in success rate against `shwm-nm` with both Holm-corrected p < 0.05 "
-                f"({len(adj)} ablations, {n} seeds): " + ", ".join(sig) + "."
+                f"({len(adj)} comparisons, {n} seeds): " + ", ".join(sig) + "."
             )
         else:
             out.append(
                 f"No trained variant differs from `shwm-nm` in success rate with both Holm-corrected "
-                f"p < 0.05 ({len(adj)} ablations, {n} seeds)."
+                f"p < 0.05 ({len(adj)} comparisons, {n} seeds)."
             )
+        out += baseline_findings(run, adj)
     g, smp = _mean(run, BASELINE, "success_rate"), _mean(run, BASELINE, "success_rate", SAMPLED)
     if g is not None and smp is not None:
         g_to, s_to = _mean(run, BASELINE, "timeout_rate"), _mean(run, BASELINE, "timeout_rate", SAMPLED)
@@ -785,6 +825,40 @@ def findings(run: dict) -> list[str]:
             if rho is not None:
                 txt += f", Spearman {rho:.3f}"
             txt += " (paper: 0.0126)"
+        out.append(txt + ".")
+    return out
+
+
+def baseline_findings(run: dict, adj: dict) -> list[str]:
+    """Per PPO baseline: `shwm-nm` against it in greedy and sampled success at equal env steps, the
+    Holm-corrected two-sided p (``adj``, Table 4's family) and the one-sided Welch p of "`shwm-nm` is
+    not below it", and the wall time per seed of each."""
+    out = []
+    for k in BASELINE_ROWS:
+        b, a = values(run, BASELINE, "success_rate"), values(run, k, "success_rate")
+        if a is None or b is None:
+            continue
+        steps_b, wall_b = budget_per_seed(run, BASELINE)
+        steps_k, wall_k = budget_per_seed(run, k)
+        txt = (
+            f"**`shwm-nm` against `{k}`** (not in the paper): greedy success {100 * b.mean():.1f}% vs "
+            f"{100 * a.mean():.1f}%"
+        )
+        hw = adj.get(k, (None, None))[0]
+        if hw is not None:
+            one_sided = stats.welch_t_test(b, a, "less")
+            txt += f" (Welch Holm p = {_p(hw)}; one-sided Welch p that `shwm-nm` is below it {_p(one_sided)})"
+        sb, sa = values(run, BASELINE, "success_rate", SAMPLED), values(run, k, "success_rate", SAMPLED)
+        if sb is not None and sa is not None:
+            txt += (
+                f"; sampled {100 * sb.mean():.1f}% vs {100 * sa.mean():.1f}% "
+                f"(Welch p = {_p(stats.welch_t_test(sb, sa))}, uncorrected)"
+            )
+        if steps_b and steps_k and wall_b and wall_k:
+            txt += (
+                f"; {steps_b / 1e6:.2f} M vs {steps_k / 1e6:.2f} M env steps and {wall_b:,.0f} s vs "
+                f"{wall_k:,.0f} s of wall time per seed"
+            )
         out.append(txt + ".")
     return out
 

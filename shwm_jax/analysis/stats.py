@@ -96,22 +96,31 @@ def summarize(
     return {"mean": mean, "std": std, "ci95": ci, "iqm": iqm, "n": n}
 
 
-def welch_t_test(a, b) -> float:
-    """Two-sided p-value of Welch's t-test (``scipy.stats.ttest_ind(equal_var=False)``).
+WELCH_ALTERNATIVES = ("two-sided", "less", "greater")
+
+
+def welch_t_test(a, b, alternative: str = "two-sided") -> float:
+    """p-value of Welch's t-test (``scipy.stats.ttest_ind(equal_var=False)``): two-sided by default,
+    ``"less"`` for the alternative mean(a) < mean(b), ``"greater"`` for mean(a) > mean(b).
 
     NaN-safe where the test statistic is not defined: both samples constant and equal
-    -> 1.0; both constant and different -> 0.0 (no within-sample noise, so the
-    difference is certain).  Otherwise, if either sample has fewer than 2 values the
-    variance is undefined and the result is NaN.
+    -> 1.0; both constant and different -> 0.0 when the difference is in the alternative's
+    direction (no within-sample noise, so the difference is certain), else 1.0.  Otherwise, if
+    either sample has fewer than 2 values the variance is undefined and the result is NaN.
     """
+    if alternative not in WELCH_ALTERNATIVES:
+        raise ValueError(f"alternative={alternative!r} is invalid; allowed: {', '.join(WELCH_ALTERNATIVES)}")
     x, y = _as_1d(a, "a"), _as_1d(b, "b")
     if _is_constant(x) and _is_constant(y):
-        return 1.0 if x[0] == y[0] else 0.0
+        if x[0] == y[0]:
+            return 1.0
+        hit = {"two-sided": True, "less": x[0] < y[0], "greater": x[0] > y[0]}[alternative]
+        return 0.0 if hit else 1.0
     if x.size < 2 or y.size < 2:
         return float("nan")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        return float(scipy.stats.ttest_ind(x, y, equal_var=False).pvalue)
+        return float(scipy.stats.ttest_ind(x, y, equal_var=False, alternative=alternative).pvalue)
 
 
 def _mean_diff(x, y, axis=-1):

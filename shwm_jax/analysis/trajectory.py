@@ -72,6 +72,11 @@ def record_episodes(
     as ``agent.act_fn``); numpy arrays with a leading episode axis (module doc)."""
     if not isinstance(num_episodes, int) or num_episodes < 1:
         raise ValueError(f"num_episodes={num_episodes!r} is invalid; allowed: an integer >= 1")
+    if not config.uses_world_model:
+        raise ValueError(
+            f"record_episodes records the neural map and U; the baseline {config.variant!r} has neither "
+            "(allowed: a world-model variant)"
+        )
     out = _record_jit(key, agent_params, wm_params, config, num_episodes, sampled)
     out = jax.tree.map(np.asarray, jax.device_get(out))
     out["success"] = out["terminated"].any(axis=1)

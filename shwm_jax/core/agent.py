@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from flax import struct
 
 import envs
-from shwm_jax.core import neural_map, uncertainty, world_model
+from shwm_jax.core import baselines, neural_map, uncertainty, world_model
 from shwm_jax.core.config import Config
 
 
@@ -66,6 +66,8 @@ def make_nets(config: Config) -> AgentNets:
 
 
 def init_agent_params(key: jax.Array, config: Config) -> dict:
+    if not config.uses_world_model:
+        return baselines.init_params(key, config)
     nets = make_nets(config)
     k1, k2, k3, k4 = jax.random.split(key, 4)
     x = jnp.zeros((config.latent_dim + config.feature_dim + 1,))
@@ -347,8 +349,11 @@ def act_fn(agent_params, wm_params, config, sampled: bool = False):
     epsilon-mixture of training).
 
     The carry is (map state, previous latent, previous action); aux holds the
-    uncertainty components of each step and the map's mean feature norm.
+    uncertainty components of each step and the map's mean feature norm.  A baseline's step is
+    ``baselines.act_fn``'s.
     """
+    if not config.uses_world_model:
+        return baselines.act_fn(agent_params, wm_params, config, sampled)
 
     def act(carry, key, obs, env_state, first):
         map_state, prev_z, prev_action = carry
@@ -377,7 +382,10 @@ def act_fn(agent_params, wm_params, config, sampled: bool = False):
 def carry_init(config, slots: bool = False):
     """(empty map, previous latent, previous action) of an episode's start; ``slots`` holds the map as
     a ``neural_map.SlotMap`` (its written cells only: the same numbers, far less memory per episode),
-    else as the dense ``MapState`` that ``trajectory`` and ``policy`` show."""
+    else as the dense ``MapState`` that ``trajectory`` and ``policy`` show (a baseline's:
+    ``baselines.carry_init``)."""
+    if not config.uses_world_model:
+        return baselines.carry_init(config)
     m = map_size_for(config)
     if slots:
         empty = neural_map.init_slots(m, config.feature_dim, max_init_cells(config))

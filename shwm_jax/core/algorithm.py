@@ -9,8 +9,9 @@ Phases: 1 collect random-policy episodes (``data.collect``), 2 pre-train the wor
 with ``fold_in(eval key, 1)``, so the greedy numbers do not depend on it).  The seed's key is
 split once into one key per phase (``phase_keys``), so the chunked driver
 (``shwm_jax.run.runner.SeedRunner``) computes the same numbers as ``train``.
-``train_fn(key, config)`` takes the config as an argument: configs that differ only in numeric
-leaves share one compilation and can be vmapped together (sweeps).
+The baselines (``ppo-mlp``, ``ppo-gru``; ``baselines``) skip phases 1-2: their world-model
+outputs are empty dicts.  ``train_fn(key, config)`` takes the config as an argument: configs that
+differ only in numeric leaves share one compilation and can be vmapped together (sweeps).
 """
 
 from __future__ import annotations
@@ -101,8 +102,11 @@ def pretrain_signature(config: Config) -> tuple:
 def train_fn(key: jax.Array, config: Config) -> TrainOutput:
     """The whole of Algorithm 1 for one seed; jittable and vmappable."""
     ks = phase_keys(key)
-    dataset = phase1(ks.collect, config)
-    wm_params, wm_hist, wm_metrics = phase2(ks.pretrain, dataset, config)
+    if config.uses_world_model:
+        dataset = phase1(ks.collect, config)
+        wm_params, wm_hist, wm_metrics = phase2(ks.pretrain, dataset, config)
+    else:  # a baseline (DESIGN §9): no world model, phases 1-2 skipped
+        wm_params, wm_hist, wm_metrics = {}, {}, {}
     state = phase3_init(ks.ppo, wm_params, config)
     state, ppo_hist = ppo.run_updates(state, config, config.num_updates)
     ev = phase4(ks.eval, state, config)

@@ -30,7 +30,11 @@ VARIANTS = (
     "no-ensemble",
     "no-bonus",
     "deterministic-latent",
+    "ppo-mlp",
+    "ppo-gru",
 )
+# Not in the paper (DESIGN §9): PPO on the observation itself, no world model, map or uncertainty.
+BASELINES = ("ppo-mlp", "ppo-gru")
 REFERENCE_POLICIES = ("random", "oracle")
 MAP_WRITE_UNCERTAINTY = ("local", "total")
 MAP_READ = ("pooled", "literal")
@@ -128,14 +132,22 @@ class Config:
     eps_min: float = 0.01
     eps_decay: float = 0.995
 
+    # The baselines' width H (``baselines.BaselineNet``: embedding, MLP torso or GRU, head layers).
+    baseline_hidden: int = static(128)
+
     # ---------------------------------------------------------------- evaluation
     eval_episodes: int = static(1000)
 
     # ------------------------------------------------------------ derived switches
     @property
+    def uses_world_model(self) -> bool:
+        """False for the baselines (DESIGN §9): phases 1-2 are skipped, PPO sees the observation."""
+        return self.variant not in BASELINES
+
+    @property
     def use_map(self) -> bool:
-        """``no-map``: c = 0 and U_map = 0 (DESIGN §4)."""
-        return self.variant != "no-map"
+        """``no-map``: c = 0 and U_map = 0 (DESIGN §4); the baselines have no map either."""
+        return self.variant != "no-map" and self.uses_world_model
 
     @property
     def propagate_uncertainty(self) -> bool:
@@ -167,6 +179,8 @@ class Config:
             cfg = cfg.replace(eta=0.0)
         elif variant == "no-uncertainty-propagation":
             cfg = cfg.replace(map_gamma=0.0)
+        elif variant in BASELINES:  # plain PPO: no bonus, no epsilon-random actions (DESIGN §9)
+            cfg = cfg.replace(eta=0.0, eps_max=0.0, eps_min=0.0)
         return cfg
 
     def without_host_only(self) -> Config:
@@ -219,7 +233,7 @@ class Config:
         positive_ints = (
             "collect_episodes wm_epochs wm_batch_size det_dim sto_dim ensemble_size feature_dim "
             "num_envs rollout_steps num_updates ppo_epochs num_minibatches updates_per_chunk eval_episodes "
-            "pretrain_checkpoint_every"
+            "pretrain_checkpoint_every baseline_hidden"
         ).split()
         for name in positive_ints:
             v = getattr(self, name)
@@ -271,6 +285,12 @@ class Config:
             bad("logvar_min", f"< logvar_max={_num(self.logvar_max)!r}")
         if self.num_envs % self.num_minibatches != 0:
             bad("num_minibatches", f"a divisor of num_envs={self.num_envs}")
+        if self.variant in BASELINES and (_num(self.eta) != 0.0 or _num(self.eps_max) != 0.0):
+            raise ValueError(
+                f"Config.eta={_num(self.eta)!r} / eps_max={_num(self.eps_max)!r} do not apply to the "
+                f"baseline {self.variant!r} (plain PPO, no bonus, no epsilon); "
+                "allowed: 0 and 0 (Config.for_variant)"
+            )
         if self.variant == "no-ensemble" and self.ensemble_size != 1:
             bad("ensemble_size", "1 for variant 'no-ensemble' (use Config.for_variant)")
         if grid_size is None:

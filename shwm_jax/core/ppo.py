@@ -23,7 +23,7 @@ import optax
 from flax import struct
 
 import envs
-from shwm_jax.core import agent, neural_map, uncertainty, world_model
+from shwm_jax.core import agent, baselines, neural_map, uncertainty, world_model
 from shwm_jax.core.config import Config
 
 
@@ -59,7 +59,7 @@ class PPOState:
     agent_params: dict
     opt_state: optax.OptState
     wm_params: dict
-    actor: agent.ActorCarry  # the runner state, carried across updates
+    actor: agent.ActorCarry  # the runner state, carried across updates (baselines.BaselineCarry for those)
     key: jax.Array
     updates_done: jax.Array
     wm_opt_state: optax.OptState | None = None  # joint_training only
@@ -101,11 +101,15 @@ def init_actor(key: jax.Array, config: Config, num_envs: int) -> agent.ActorCarr
 def init_ppo(key: jax.Array, wm_params: dict, config: Config) -> PPOState:
     k_agent, k_env, k_run = jax.random.split(key, 3)
     params = agent.init_agent_params(k_agent, config)
+    if config.uses_world_model:
+        actor = init_actor(k_env, config, config.num_envs)
+    else:
+        actor = baselines.init_carry(k_env, config, config.num_envs)
     return PPOState(
         agent_params=params,
         opt_state=make_optimizer(config).init(params),
         wm_params=wm_params,
-        actor=init_actor(k_env, config, config.num_envs),
+        actor=actor,
         key=k_run,
         updates_done=jnp.int32(0),
         wm_opt_state=world_model.joint_init(wm_params, config) if config.joint_training else None,
@@ -293,21 +297,54 @@ def ppo_loss(
 ):
     logits, values, smooth, _ = replay(agent_params, init_map, traj, updates_done, config, plans=plans)
     new_logp = agent.behaviour_log_prob(logits, traj.action, traj.eps)
-    ratio = jnp.exp(new_logp - traj.behav_logp)
+    total, aux = clipped_loss(new_logp, traj.behav_logp, adv, logits, values, targets, config)
+    smooth = jnp.mean(smooth)
+    aux["smooth_loss"] = smooth
+    return total + config.map_smooth_weight * smooth, aux
+
+
+def clipped_loss(new_logp, old_logp, adv, logits, values, targets, config: Config):
+    """Eq. 26's clipped objective on minibatch-normalised advantages, + vf_coef x the value loss -
+    ent_coef x pi's entropy: (total, {pg_loss, value_loss, entropy, approx_kl})."""
+    ratio = jnp.exp(new_logp - old_logp)
     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     pg = -jnp.mean(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - config.clip_eps, 1 + config.clip_eps) * adv))
     v_loss = 0.5 * jnp.mean((values - targets) ** 2)
     entropy = jnp.mean(distrax.Categorical(logits=logits).entropy())
-    smooth = jnp.mean(smooth)
-    total = pg + config.vf_coef * v_loss - config.ent_coef * entropy + config.map_smooth_weight * smooth
+    total = pg + config.vf_coef * v_loss - config.ent_coef * entropy
     aux = {
         "pg_loss": pg,
         "value_loss": v_loss,
         "entropy": entropy,
-        "smooth_loss": smooth,
-        "approx_kl": jnp.mean(traj.behav_logp - new_logp),
+        "approx_kl": jnp.mean(old_logp - new_logp),
     }
     return total, aux
+
+
+def sgd_epochs(loss_fn, params, opt_state, time_major, env_major, key, config: Config):
+    """``ppo_epochs`` epochs of ``num_minibatches`` Adam steps of ``loss_fn(params, time_major,
+    env_major) -> (loss, aux)``; each epoch splits the envs into minibatches anew (env axis 1 of the
+    ``time_major`` pytree, axis 0 of ``env_major``).  Returns (params, opt_state, mean aux + grad_norm)."""
+    opt = make_optimizer(config)
+    mb = config.num_envs // config.num_minibatches
+
+    def minibatch(carry, idx):
+        params, opt_state = carry
+        sub_t = jax.tree.map(lambda x: jnp.take(x, idx, axis=1), time_major)
+        sub_e = jax.tree.map(lambda x: jnp.take(x, idx, axis=0), env_major)
+        grads, aux = jax.grad(loss_fn, has_aux=True)(params, sub_t, sub_e)
+        updates, opt_state = opt.update(grads, opt_state, params)
+        params = optax.apply_updates(params, updates)
+        aux["grad_norm"] = optax.tree.norm(grads)
+        return (params, opt_state), aux
+
+    def epoch(carry, k):
+        perm = jax.random.permutation(k, config.num_envs).reshape(config.num_minibatches, mb)
+        return jax.lax.scan(minibatch, carry, perm)
+
+    keys = jax.random.split(key, config.ppo_epochs)
+    (params, opt_state), aux = jax.lax.scan(epoch, (params, opt_state), keys)
+    return params, opt_state, {k: v.mean() for k, v in aux.items()}
 
 
 U_TOTAL_BINS = 10  # histogram of U_total over [0, 1) in tenths, plus one bin for clipped steps
@@ -332,6 +369,8 @@ def u_total_health(traj: Transition) -> dict:
 
 def update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
     """One PPO update: rollout, GAE, ``ppo_epochs`` x ``num_minibatches`` gradient steps."""
+    if not config.uses_world_model:
+        return baseline_update(state, config)
     init_map = state.actor.map_state  # the maps at the segment start (the loss replays from them)
     k_post, k_wm = jax.random.split(jax.random.fold_in(state.key, 1))
     state, traj = rollout(state, config)
@@ -350,33 +389,24 @@ def update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
         config.discount,
         config.gae_lambda,
     )
-    opt = make_optimizer(config)
-    mb = config.num_envs // config.num_minibatches
     loss_traj = traj._replace(next_obs=None, obs=None)  # what the loss needs
 
-    def minibatch(carry, idx):
-        params, opt_state = carry
-        take_t = lambda x: jnp.take(x, idx, axis=1)  # time-major [T, E]
-        sub_traj = jax.tree.map(take_t, loss_traj)
-        take_e = lambda x: jnp.take(x, idx, axis=0)  # env-major [E, ...]
-        sub_map, sub_plans = jax.tree.map(take_e, (init_map, plans))
-        grads, aux = jax.grad(ppo_loss, has_aux=True)(
-            params, sub_map, sub_traj, take_t(adv), take_t(targets), state.updates_done, config, sub_plans
+    def loss_fn(params, t, e):
+        (sub_traj, sub_adv, sub_targets), (sub_map, sub_plans) = t, e
+        return ppo_loss(
+            params, sub_map, sub_traj, sub_adv, sub_targets, state.updates_done, config, sub_plans
         )
-        updates, opt_state = opt.update(grads, opt_state, params)
-        params = optax.apply_updates(params, updates)
-        aux["grad_norm"] = optax.tree.norm(grads)
-        return (params, opt_state), aux
-
-    def epoch(carry, key):
-        perm = jax.random.permutation(key, config.num_envs).reshape(config.num_minibatches, mb)
-        return jax.lax.scan(minibatch, carry, perm)
 
     key, k_ep = jax.random.split(state.key)
-    (params, opt_state), aux = jax.lax.scan(
-        epoch, (state.agent_params, state.opt_state), jax.random.split(k_ep, config.ppo_epochs)
+    params, opt_state, metrics = sgd_epochs(
+        loss_fn,
+        state.agent_params,
+        state.opt_state,
+        (loss_traj, adv, targets),
+        (init_map, plans),
+        k_ep,
+        config,
     )
-    metrics = {k: v.mean() for k, v in aux.items()}
     if config.joint_training:
         state, wm_metrics = joint_world_model(state, traj, k_wm, config)
         metrics.update(wm_metrics)
@@ -396,6 +426,34 @@ def update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
     )
     state = state.replace(
         agent_params=params, opt_state=opt_state, key=key, updates_done=state.updates_done + 1
+    )
+    return state, metrics
+
+
+def baseline_update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
+    """``update`` of a baseline (``baselines``, DESIGN §9): rollout of pi, GAE on r (no bonus), the
+    clipped loss replayed from the segment's first hidden state, the same epochs and minibatches."""
+    h0 = state.actor.hidden  # the GRU states at the segment start (the loss replays from them)
+    key, k_roll, k_ep = jax.random.split(state.key, 3)
+    actor, traj = baselines.rollout(state.agent_params, state.actor, k_roll, config)
+    adv, targets = gae(
+        traj.reward, traj.value, traj.next_value, traj.next_value[-1], traj.terminated, traj.truncated,
+        config.discount, config.gae_lambda,
+    )  # fmt: skip
+
+    def loss_fn(params, t, e):
+        (tr, sub_adv, sub_targets), (sub_h0,) = t, e
+        logits, values = baselines.replay(params, config, sub_h0, tr.obs, tr.first)
+        logp = jnp.take_along_axis(jax.nn.log_softmax(logits), tr.action[..., None], axis=-1)[..., 0]
+        return clipped_loss(logp, tr.log_prob, sub_adv, logits, values, sub_targets, config)
+
+    params, opt_state, metrics = sgd_epochs(
+        loss_fn, state.agent_params, state.opt_state, (traj, adv, targets), (h0,), k_ep, config
+    )
+    metrics.update(episode_stats(traj))
+    metrics.update({"reward": traj.reward.mean(), "value": traj.value.mean()})
+    state = state.replace(
+        agent_params=params, opt_state=opt_state, actor=actor, key=key, updates_done=state.updates_done + 1
     )
     return state, metrics
 

@@ -208,9 +208,11 @@ processes.
 @dataclasses.dataclass
 class TrainArgs:
     preset: str = "full"
-    """Budget preset: full (an agent that works) | paper (Algorithm 1's own budget) | smoke (tests)."""
+    """Budget preset: full (an agent that works) | paper (Algorithm 1's own budget) | rooms (phase 3
+    tuned for GridNav-Rooms-13x13) | smoke (tests)."""
     variant: str = "shwm-nm"
-    """shwm-nm | no-map | no-uncertainty-propagation | no-ensemble | no-bonus | deterministic-latent."""
+    """shwm-nm | no-map | no-uncertainty-propagation | no-ensemble | no-bonus | deterministic-latent, or a
+    baseline not in the paper: ppo-mlp (PPO on the observation) | ppo-gru (the same with a GRU)."""
     env: str = "GridNav-Paper-8x8"
     """GridNav-Paper-8x8 | GridNav-PO-8x8 | GridNav-Rooms-13x13."""
     num_seeds: int = 5

@@ -454,8 +454,9 @@ def next_commands(run: Path, cfg) -> str:
     cmds = [(f"shwm-evaluate {q}", "re-evaluate the saved agent (table + JSON)")]
     if envs_obs_shape(other) == envs_obs_shape(cfg.env_id):
         cmds.append((f"shwm-evaluate {q} --env {other}", "evaluate it on another env preset"))
-    gif = shlex.quote(str(run / "replay.gif"))
-    cmds.append((f"shwm-evaluate {q} --replay {gif} --episodes 2", "watch two episodes"))
+    if cfg.uses_world_model:  # the replay draws the map and U_total: a baseline has neither
+        gif = shlex.quote(str(run / "replay.gif"))
+        cmds.append((f"shwm-evaluate {q} --replay {gif} --episodes 2", "watch two episodes"))
     width = max(len(c) for c, _ in cmds)
     lines = [
         f"next (the trained agent of every seed is saved in {run / 'agent'}; "
@@ -576,9 +577,10 @@ def write_results(plan: Plan, rows: list[dict], timing: dict, shards: list[dict]
             f"{SAMPLED_LEGEND}\n"
         )
         print(table)
-        wm_keys = ("latent_mse", "recon_mse", "reward_mse", "u_enc", "u_dyn", "u_map", "u_total")
-        print("\nworld model (test split) and uncertainty (along the greedy episodes):\n")
-        print(results.results_table({cfg.variant: metrics["summary"]}, wm_keys))
+        if cfg.uses_world_model:  # a baseline has no world model and no uncertainty
+            wm_keys = ("latent_mse", "recon_mse", "reward_mse", "u_enc", "u_dyn", "u_map", "u_total")
+            print("\nworld model (test split) and uncertainty (along the greedy episodes):\n")
+            print(results.results_table({cfg.variant: metrics["summary"]}, wm_keys))
         print_timing(metrics["timing"])
         if cfg.preset == "paper":
             print(f"\n{PAPER_PRESET_NOTE}")
@@ -772,6 +774,12 @@ def evaluate_run(
         fail(str(e))
 
     if replay_path is not None:
+        if not config.uses_world_model:
+            fail(
+                f"--replay draws the neural map and U_total; the baseline {config.variant!r} of "
+                f"{run.run_dir} has neither (allowed: a run of a world-model variant); "
+                "evaluate it without --replay"
+            )
         run_replay(run, config, seeds[0], episodes or 1, sampled, replay_path)
         return 0
 

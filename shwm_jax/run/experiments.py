@@ -36,15 +36,24 @@ import numpy as np
 from shwm_jax.analysis import plots, report, trajectory
 from shwm_jax.core import calibration
 from shwm_jax.core.algorithm import ppo_env_steps, pretrain_signature
-from shwm_jax.core.config import VARIANTS
+from shwm_jax.core.config import VARIANTS, Config
 from shwm_jax.run import checkpoint, results, sweep, world_model_store
 from shwm_jax.run.driver import build_config, reference_rows
 from shwm_jax.run.errors import fail
 from shwm_jax.run.runner import NO_HOOKS, NonFiniteError, SeedRunner, TestHooks
 
 TABLE_VARIANTS = {
-    3: ("deterministic-latent", "no-ensemble", "no-map", "shwm-nm"),
-    4: ("shwm-nm", "no-map", "no-uncertainty-propagation", "no-ensemble", "no-bonus", "deterministic-latent"),
+    3: ("deterministic-latent", "no-ensemble", "no-map", "shwm-nm", "ppo-mlp", "ppo-gru"),
+    4: (
+        "shwm-nm",
+        "no-map",
+        "no-uncertainty-propagation",
+        "no-ensemble",
+        "no-bonus",
+        "deterministic-latent",
+        "ppo-mlp",
+        "ppo-gru",
+    ),
     5: ("shwm-nm",),
 }
 RUN_ORDER = VARIANTS  # shwm-nm first: the variants sharing its pre-training reuse it
@@ -347,10 +356,13 @@ def prepare_append(args: Any, seeds: Sequence[int], eval_episodes: int) -> tuple
             )
     present = [v for v in VARIANTS if (out / "runs" / v / "metrics.json").is_file()]
     # A present variant's stored config must be what this code builds for it now: otherwise the rows
-    # would come from two different configurations (a changed preset or default).
+    # would come from two different configurations (a changed preset or default).  A field the stored
+    # config lacks is a field added since; at its default it reproduces the code that had none.
+    defaults = _jsonable_config(Config())
     for v, cfg in build_configs(args, present).items():
         stored = json.loads((out / "runs" / v / "config.json").read_text())["config"]
         now = _jsonable_config(cfg)
+        now = {k: x for k, x in now.items() if k in stored or x != defaults.get(k)}
         diff = sorted(k for k in set(stored) | set(now) if stored.get(k) != now.get(k))
         if diff:
             k = diff[0]
@@ -463,7 +475,9 @@ def _train_variants(
         sig = pretrain_signature(cfg)
         shared_from, pretrained = world_models.get(sig, (None, None))
         store_path, covers = world_model_store.entry(out, cfg, seeds)
-        if shared_from is not None:
+        if not cfg.uses_world_model:  # a baseline: no phases 1-2, nothing to share or keep
+            pass
+        elif shared_from is not None:
             log(f"{label}: phases 1-2 are those of {shared_from} (same data and world-model config)")
         else:
             pretrained, why = world_model_store.load(store_path)
@@ -476,7 +490,7 @@ def _train_variants(
 
         # kept as soon as phase 2 ends, so a later --append reuses them even if this run stops in phase 3
         def keep(trained, path=store_path, covers=covers):
-            if args.keep_world_models and jax.process_index() == 0:
+            if args.keep_world_models and jax.process_index() == 0 and trained["wm_params"]:
                 world_model_store.save(path, trained, covers)
 
         try:
@@ -487,7 +501,7 @@ def _train_variants(
             save_experiment()
             continue
         t_post = time.perf_counter()
-        if shared_from is None:
+        if shared_from is None and cfg.uses_world_model:
             world_models[sig] = (
                 v,
                 {"wm_params": tout.wm_params, "wm_hist": tout.wm_history, "wm_metrics": tout.wm_metrics},

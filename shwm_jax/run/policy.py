@@ -12,7 +12,8 @@ terminated | truncated)`` after every step.  The step is ``agent.act_fn``'s (DES
 order, no epsilon, ``config.policy_latent``): greedy = ``eval``, sampled = ``eval_sampled``.  It
 needs only observations: the agent's cell is the argmax of channel 0, the map's start cell the one
 at the episode's first observation.  ``PolicyState``: map, previous latent and action, start cell,
-first-observation flag, latest U_enc, U_dyn, U_map, U_total.  Works on any env with the trained
+first-observation flag, latest U_enc, U_dyn, U_map, U_total; for a baseline (``ppo-mlp``,
+``ppo-gru``) ``map`` holds the GRU state and the U's are NaN.  Works on any env with the trained
 ``Policy.obs_shape``.  Notes: docs/design-choices.md, "shwm_jax.run.policy".
 """
 
@@ -35,12 +36,13 @@ __all__ = ["Policy", "PolicyState", "agent_cell", "from_params", "load_policy"]
 class PolicyState:
     """The policy's per-episode recurrent state (a pytree; a leading axis for batches)."""
 
-    map: neural_map.MapState
-    prev_z: jax.Array  # float32[latent_dim], z of the previous step
+    map: neural_map.MapState  # a baseline's memory instead: ppo-gru's hidden state [H] (ppo-mlp: unused)
+    prev_z: jax.Array  # float32[latent_dim], z of the previous step (a baseline: unused [1])
     prev_action: jax.Array  # int32, the previous action
     start: jax.Array  # int32[2], the agent's cell at the episode's first observation
     first: jax.Array  # bool, the next observation is an episode's first
-    u_enc: jax.Array  # float32, uncertainty components of the latest step (0 before the first)
+    u_enc: jax.Array  # float32, uncertainty components of the latest step (0 before the first; NaN
+    # after it for a baseline, which has none)
     u_dyn: jax.Array
     u_map: jax.Array
     u_total: jax.Array
@@ -94,16 +96,17 @@ def _act_one(policy: Policy, key, obs, state: PolicyState):
     act = agent.act_fn(policy.agent_params, policy.wm_params, policy.config, sampled=policy.sampled)
     carry = (state.map, state.prev_z, state.prev_action)
     action, (map_after, z, _), aux = act(carry, key, obs, env_state, state.first)
+    nan = jnp.float32(jnp.nan)  # a baseline's step has no uncertainty (no aux)
     new = PolicyState(
         map=map_after,
         prev_z=z,
         prev_action=action,
         start=start,
         first=jnp.bool_(False),
-        u_enc=aux["u_enc"],
-        u_dyn=aux["u_dyn"],
-        u_map=aux["u_map"],
-        u_total=aux["u_total"],
+        u_enc=aux.get("u_enc", nan),
+        u_dyn=aux.get("u_dyn", nan),
+        u_map=aux.get("u_map", nan),
+        u_total=aux.get("u_total", nan),
     )
     return action, new
 

@@ -421,6 +421,8 @@ class SeedRunner:
 
     def carry_like(self, phase: str, updates_done: int = 0, epochs_done: int = 0) -> dict:
         """The ``like`` tree of a checkpointed carry (``jax.eval_shape``: nothing is computed)."""
+        if not self.config.uses_world_model:  # a baseline: only policy checkpoints, no world model
+            return self._policy_like({"wm_hist": {}, "wm_metrics": {}}, {}, updates_done)
         ds = self._shape("collect", _collect_row, self.keys.collect, self.cfg_rows)
         if phase == "collect":
             return {"dataset": self._rows_like(ds)}
@@ -455,6 +457,9 @@ class SeedRunner:
         pre = {"wm_hist": wm_hist(self.config.wm_epochs), "wm_metrics": self._rows_like(wm_metrics)}
         if phase == "pretrain":
             return {"wm_params": self._rows_like(wm_params), **pre}
+        return self._policy_like(pre, wm_params, updates_done)
+
+    def _policy_like(self, pre: dict, wm_params, updates_done: int) -> dict:
         state = self._shape("init_policy", _init_row, self.keys.ppo, wm_params, self.cfg_rows)
         n = min(self.config.updates_per_chunk, self.config.num_updates)
         _, metrics, _ = self._shape(f"chunk{n}", _chunk_row(n), state, self.cfg_rows, self._nan_at)
@@ -511,7 +516,11 @@ class SeedRunner:
         if pretrained is not None:
             if restored is not None:
                 raise ValueError("pass either restored or pretrained, not both")
+            if not cfg.uses_world_model:
+                raise ValueError(f"the baseline {cfg.variant!r} has no world model; pass no pretrained")
             restored = Restored(None, "pretrain", 0, dict(pretrained))
+        elif restored is None and not cfg.uses_world_model:  # a baseline: phases 1-2 are skipped
+            restored = Restored(None, "pretrain", 0, {"wm_params": {}, "wm_hist": {}, "wm_metrics": {}})
         note = on_phase or (lambda _: None)
         done_cb = on_phase_end or (lambda *_: None)
         stop = should_stop or (lambda: False)

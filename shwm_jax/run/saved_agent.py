@@ -82,7 +82,10 @@ def params_like(config: Config, num_seeds: int) -> dict:
     def init(key):
         return {
             "agent_params": agent.init_agent_params(key, config),
-            "wm_params": world_model.init_world_model(key, config, obs_shape),
+            # a baseline (DESIGN §9) has no world model
+            "wm_params": world_model.init_world_model(key, config, obs_shape)
+            if config.uses_world_model
+            else {},
         }
 
     shapes = jax.eval_shape(init, jax.random.PRNGKey(0))

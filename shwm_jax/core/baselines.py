@@ -1,0 +1,160 @@
+"""Baselines that are not in the paper (DESIGN §9): PPO on the observation itself.
+
+* ``ppo-mlp``: a memoryless actor-critic on the flattened observation [N*N*C]:
+  Dense(H) -> ReLU -> Dense(H) -> ReLU, then separate heads Dense(H) -> ReLU -> Dense(4) (pi)
+  and Dense(H) -> ReLU -> Dense(1) (V); H = ``Config.baseline_hidden``.
+* ``ppo-gru``: Dense(H) -> ReLU -> GRU(H) -> the same heads.  The hidden state is carried in the
+  runner state across rollout segments (like SHWM-NM's map) and reset to 0 where an episode
+  starts; the loss replays each segment from its stored first hidden state (truncated BPTT).
+
+No world model, no map, no uncertainty: phases 1-2 are skipped (``Config.uses_world_model``), no
+epsilon-random actions (the PPO ratio is pi's own), no bonus (r only).  Everything else is the
+agent's PPO (``ppo``): GAE (Eq. 27 with eta = 0), the clipped loss (Eq. 26, ``ppo.clipped_loss``),
+the minibatches over envs and the Adam schedule (``ppo.sgd_epochs``), the episode statistics and
+the evaluation (``act_fn``: greedy = argmax, sampled = a ~ pi).  Shapes: ``Transition`` [T, E].
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import distrax
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+import envs
+from shwm_jax.core.config import Config
+
+
+class BaselineNet(nn.Module):
+    """``(hidden [.., H], obs [.., N, N, C], first [..]) -> (hidden', logits [.., A], value [..])``."""
+
+    hidden: int = 128
+    recurrent: bool = False
+    num_actions: int = 4
+
+    @nn.compact
+    def __call__(self, h, obs, first):
+        x = obs.reshape(obs.shape[:-3] + (-1,))
+        x = nn.relu(nn.Dense(self.hidden, name="embed")(x))
+        if self.recurrent:
+            h = jnp.where(first[..., None], jnp.zeros_like(h), h)  # an episode's first step: h = 0
+            h, x = nn.GRUCell(self.hidden, name="gru")(h, x)
+        else:
+            x = nn.relu(nn.Dense(self.hidden, name="torso")(x))
+        a = nn.relu(nn.Dense(self.hidden, name="pi_hidden")(x))
+        logits = nn.Dense(self.num_actions, kernel_init=nn.initializers.orthogonal(0.01), name="pi")(a)
+        v = nn.relu(nn.Dense(self.hidden, name="v_hidden")(x))
+        value = nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0), name="v")(v)[..., 0]
+        return h, logits, value
+
+
+def make_net(config: Config) -> BaselineNet:
+    return BaselineNet(hidden=config.baseline_hidden, recurrent=config.variant == "ppo-gru")
+
+
+def init_params(key: jax.Array, config: Config) -> dict:
+    obs_shape = envs.PRESETS[config.env_id].obs_shape
+    h = jnp.zeros((config.baseline_hidden,))
+    return make_net(config).init(key, h, jnp.zeros(obs_shape), jnp.bool_(True))["params"]
+
+
+def apply(params, config: Config, h, obs, first):
+    return make_net(config).apply({"params": params}, h, obs, first)
+
+
+@struct.dataclass
+class BaselineCarry:
+    """The runner state of a baseline (leading axis = env), carried across updates."""
+
+    env_state: envs.EnvState
+    obs: jax.Array
+    hidden: jax.Array  # [E, H]: the GRU state before obs (zeros, and unused, for ppo-mlp)
+    first: jax.Array  # [E]: obs is an episode's first
+
+
+class Transition(NamedTuple):
+    obs: jax.Array
+    first: jax.Array
+    action: jax.Array
+    log_prob: jax.Array
+    value: jax.Array
+    next_value: jax.Array  # V of the pre-reset next observation (GAE's truncation/segment-end value)
+    reward: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+    episode_return: jax.Array
+    episode_length: jax.Array
+
+
+def init_carry(key: jax.Array, config: Config, num_envs: int) -> BaselineCarry:
+    env, env_params = envs.make(config.env_id)
+    obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), env_params)
+    hidden = jnp.zeros((num_envs, config.baseline_hidden))
+    return BaselineCarry(env_state, obs, hidden, jnp.ones((num_envs,), bool))
+
+
+def rollout(params, carry: BaselineCarry, key, config: Config):
+    """``rollout_steps`` x ``num_envs`` steps of pi from ``carry`` (auto-reset): (carry, [T, E] steps)."""
+    env, env_params = envs.make(config.env_id)
+
+    def one_env(c: BaselineCarry, k):
+        k_act, k_env = jax.random.split(k)
+        h, logits, value = apply(params, config, c.hidden, c.obs, c.first)
+        dist = distrax.Categorical(logits=logits)
+        action = dist.sample(seed=k_act).astype(jnp.int32)
+        obs2, state2, reward, term, trunc, info = env.step(k_env, c.env_state, action, env_params)
+        # V(s_{t+1}) of the pre-reset observation, from the hidden state after s_t
+        next_value = apply(params, config, h, info["final_obs"], jnp.bool_(False))[2]
+        tr = Transition(
+            c.obs, c.first, action, dist.log_prob(action), value, next_value, reward, term, trunc,
+            info["episode_return"], info["episode_length"],
+        )  # fmt: skip
+        return BaselineCarry(state2, obs2, h, term | trunc), tr
+
+    def step(c, k):
+        return jax.vmap(one_env)(c, jax.random.split(k, config.num_envs))
+
+    return jax.lax.scan(step, carry, jax.random.split(key, config.rollout_steps))
+
+
+def replay(params, config: Config, h0, obs, first):
+    """Logits [T, B, A] and values [T, B] of a segment, the GRU run from its stored first state ``h0``
+    [B, H] (gradients stop there: truncated BPTT); the MLP applied to every step at once."""
+    if config.variant != "ppo-gru":
+        _, logits, values = apply(params, config, jnp.zeros(obs.shape[:2] + h0.shape[-1:]), obs, first)
+        return logits, values
+
+    def step(h, x):
+        h, logits, value = apply(params, config, h, *x)
+        return h, (logits, value)
+
+    _, (logits, values) = jax.lax.scan(step, jax.lax.stop_gradient(h0), (obs, first))
+    return logits, values
+
+
+def act_fn(agent_params, wm_params, config: Config, sampled: bool = False):
+    """The evaluation's policy step (``evaluate.run_episodes``): greedy = argmax of pi, sampled = a ~ pi.
+
+    The carry is ``(hidden [H], unused [1], previous action)``: the shape of ``agent.act_fn``'s
+    ``(map, previous latent, previous action)``, so ``policy.Policy`` holds either; no aux.
+    """
+    del wm_params
+
+    def act(carry, key, obs, env_state, first):
+        del env_state
+        hidden, unused, _ = carry
+        h, logits, _ = apply(agent_params, config, hidden, obs, first)
+        if sampled:
+            action = distrax.Categorical(logits=logits).sample(seed=key).astype(jnp.int32)
+        else:
+            action = jnp.argmax(logits).astype(jnp.int32)
+        return action, (h, unused, action), {}
+
+    return act
+
+
+def carry_init(config: Config):
+    return (jnp.zeros((config.baseline_hidden,)), jnp.zeros((1,)), jnp.int32(0))
