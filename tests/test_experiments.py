@@ -8,6 +8,7 @@ other table rows must then read "not run".
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import shlex
@@ -18,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from tb_events import assert_tb_matches_history
 
 from shwm_jax.analysis import report
 from shwm_jax.run import cli, experiments, results, world_model_store
@@ -134,6 +136,18 @@ def test_no_map_reuses_the_shwm_nm_world_model(sweep):
         assert ra["eval"]["u_map"] != rb["eval"]["u_map"]  # phase 3 is the variant's own (no-map: 0)
 
 
+def test_each_variant_writes_its_history_as_tensorboard_scalars_per_seed(sweep):
+    """runs/<variant>/tb/seed_<s>/ holds history.csv's values; no-map, whose phases 1-2 are shwm-nm's,
+    gets the shared pre-training's per-epoch scalars too."""
+    pytest.importorskip("tensorboard")
+    out, _ = sweep
+    events = {v: assert_tb_matches_history(out / "runs" / v, [0, 1, 2, 3]) for v in ("shwm-nm", "no-map")}
+    for s in range(4):
+        a, b = events["shwm-nm"][s], events["no-map"][s]
+        assert a["pretrain/val_loss"] and a["pretrain/val_loss"] == b["pretrain/val_loss"]
+        assert a["policy/u_map"] != b["policy/u_map"]
+
+
 @pytest.mark.parametrize("variant", ["no-map", "no-uncertainty-propagation", "no-bonus"])
 def test_pretrain_signature_shares_exactly_what_phases_1_2_compute(variant):
     """Variants with the shwm-nm signature pre-train bit-identically; the others have their own."""
@@ -233,12 +247,14 @@ def test_canonical_command_round_trips():
             "--out",
             "/tmp/x y",
             "--no-keep-world-models",
+            "--no-tensorboard",
         ]
     )
     cmd = args.canonical_command()
     assert shlex.split(cmd)[:3] == ["python", "-m", "shwm_jax.experiments"]
     again = cli.parse_experiments_args(shlex.split(cmd)[3:])
     assert vars(again) == vars(args) and args.tables == [3, 4] and not again.keep_world_models
+    assert not again.tensorboard and cli.parse_experiments_args([]).tensorboard
     assert cli.parse_experiments_args([]).keep_world_models
     assert cli.parse_experiments_args([]).out == "results/paper"
     assert cli.parse_experiments_args(["--env", "GridNav-PO-8x8"]).out == "results/paper-GridNav-PO-8x8"
@@ -288,6 +304,8 @@ def test_append_adds_a_variant_and_keeps_the_others(sweep, tmp_path):
     assert (out / "runs" / "shwm-nm" / "metrics.json").read_bytes() == before
     new = load(out / "runs" / "no-bonus" / "metrics.json")
     results.validate_metrics(new)
+    if importlib.util.find_spec("tensorboard"):  # the stored world model's pre-training is logged too
+        assert "pretrain/val_loss" in assert_tb_matches_history(out / "runs" / "no-bonus", [0, 1, 2, 3])[0]
     # no-bonus shares shwm-nm's phases 1-2 (same pretrain signature), read back from pretrained/:
     # the world-model metrics are the same numbers, so rows of the first run and of the append compare
     old = load(out / "runs" / "shwm-nm" / "metrics.json")
@@ -313,8 +331,9 @@ def test_append_pretrains_again_when_the_kept_world_models_are_corrupt(sweep, tm
     shutil.copytree(src, out)
     npz = next((out / "pretrained").glob("*.npz"))
     npz.write_bytes(npz.read_bytes()[:-64])
-    proc = _run_experiments(*_with_variants("no-bonus"), "--out", str(out), "--append")
+    proc = _run_experiments(*_with_variants("no-bonus"), "--out", str(out), "--append", "--no-tensorboard")
     assert proc.returncode == 0, proc.stderr
+    assert not (out / "runs" / "no-bonus" / "tb").exists() and (out / "runs" / "shwm-nm" / "tb").is_dir()
     assert "corrupt or truncated" in proc.stderr and "pre-training again" in proc.stderr
     assert "no-bonus (1/1): collect" in proc.stderr
     old = load(out / "runs" / "shwm-nm" / "metrics.json")

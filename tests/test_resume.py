@@ -1,12 +1,15 @@
 """Checkpoint/resume and failures: SIGKILL, Ctrl-C and SIGTERM (also in the middle of
-pre-training) then --resume reproduce the uninterrupted metrics.json; corrupt or mismatching
+pre-training) then --resume reproduce the uninterrupted metrics.json (and TensorBoard events with
+every step once); corrupt or mismatching
 checkpoints are refused with the run directory untouched; a NaN injected into a loss stops the run
 naming the phase, update and loss terms."""
 
+import importlib.util
 import shutil
 import signal
 
 import pytest
+from tb_events import assert_tb_matches_history
 from train_runs import (
     SMOKE,
     TEST_CODE_VERSION,
@@ -50,6 +53,9 @@ def test_killed_and_interrupted_run_resumes_to_the_same_metrics(tmp_path, refere
     got, want = load(run / "metrics.json"), load(reference / "metrics.json")
     assert without_timing(got) == without_timing(want)
     assert (run / "history.csv").read_bytes() == (reference / "history.csv").read_bytes()
+    # ... the TensorBoard events of all three processes hold every update and epoch once
+    if importlib.util.find_spec("tensorboard"):
+        assert_tb_matches_history(run, [0, 1, 2, 3])
     # ... and the same saved agent (bit for bit)
     import jax
     import numpy as np

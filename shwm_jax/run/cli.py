@@ -237,6 +237,8 @@ class TrainArgs:
     """Continue the run in this directory from its latest checkpoint (its saved arguments)."""
     checkpoints: bool = True
     """Save a checkpoint after phase 1, every pre-training chunk and every phase-3 chunk."""
+    tensorboard: bool = True
+    """Write history.csv's scalars as TensorBoard events to OUT/tb/seed_<s>/ (--no-tensorboard: don't)."""
     coordinator: str | None = None
     """Multi-host: HOST:PORT of process 0 (jax.distributed.initialize)."""
     num_processes: int = 1
@@ -382,8 +384,12 @@ class ExperimentsArgs:
     quiet: bool = False
     """One log line per variant and phase only."""
     devices: int | None = None
-    """CPU devices for the seed mesh, capped at --num-seeds (default: one per core, at most
-    --num-seeds; JAX_NUM_CPU_DEVICES wins if set)."""
+    """Devices for the seed mesh, capped at --num-seeds; on CPU sets JAX_NUM_CPU_DEVICES (default: one
+    CPU device per core, at most --num-seeds, unless JAX_NUM_CPU_DEVICES is set; on accelerators all
+    devices)."""
+    tensorboard: bool = True
+    """Write each variant's history.csv scalars as TensorBoard events to OUT/runs/<variant>/tb/seed_<s>/
+    (--no-tensorboard: don't)."""
 
     def canonical_command(self) -> str:
         """The command with every option explicit (so it reproduces the run even if defaults change)."""
@@ -411,6 +417,8 @@ class ExperimentsArgs:
             parts.append("--quiet")
         if self.devices is not None:
             parts += ["--devices", str(self.devices)]
+        if not self.tensorboard:
+            parts.append("--no-tensorboard")
         return " ".join(shlex.quote(p) for p in parts)
 
 

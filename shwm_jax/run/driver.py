@@ -5,7 +5,7 @@ config validated, the run directory chosen; writes nothing, starts no JAX backen
 ``cli.setup_jax`` (devices, multi-host) and ``execute``: one ``runner.SeedRunner`` per static
 group of sweep points (phases, checkpoints, Ctrl-C / SIGTERM, non-finite stops), then the saved
 agents, the ``random`` and ``oracle`` reference rows and the run directory of DESIGN §5
-(``config.json``, ``metrics.json``, ``history.csv``, ``agent/``; a sweep adds ``points/``,
+(``config.json``, ``metrics.json``, ``history.csv``, ``agent/``, ``tb/``; a sweep adds ``points/``,
 ``sweep.json``, ``summary.md``).  A run goes down the layers: cli -> driver -> runner -> core.
 Shared with the other front ends: ``build_config`` (the one config builder), ``reference_rows``
 (the one evaluation of the reference policies) and ``evaluate_run`` (``shwm-evaluate``).
@@ -36,7 +36,7 @@ import envs
 from shwm_jax.analysis import replay
 from shwm_jax.core import algorithm, calibration, evaluate
 from shwm_jax.core.config import HOST_ONLY_FIELDS, REFERENCE_POLICIES, VARIANTS, Config, get_preset
-from shwm_jax.run import checkpoint, results, saved_agent, sharding, sweep
+from shwm_jax.run import checkpoint, results, saved_agent, sharding, sweep, tblog
 from shwm_jax.run.checkpoint import CheckpointError
 from shwm_jax.run.errors import fail
 from shwm_jax.run.runner import NO_HOOKS, Interrupted, NonFiniteError, SeedRunner, TestHooks
@@ -331,6 +331,9 @@ def execute(plan: Plan, hooks: TestHooks = NO_HOOKS) -> dict:
             out.mkdir(parents=True, exist_ok=True)
             if args.overwrite and (out / "checkpoints").exists():
                 shutil.rmtree(out / "checkpoints")
+            if args.overwrite:  # an old run's TensorBoard events would mix with this run's
+                for old in [out / tblog.TB_DIR, *out.glob(f"points/*/{tblog.TB_DIR}")]:
+                    shutil.rmtree(old, ignore_errors=True)
             write_config_json(plan, mesh)
         barrier("shwm-run-dir")
 
@@ -351,16 +354,28 @@ def execute(plan: Plan, hooks: TestHooks = NO_HOOKS) -> dict:
                     else f"{rs.phase}, {rs.updates_done} updates done"
                 )
                 prog.log(f"resuming from checkpoint step {rs.step} ({done})")
+            tb = tb_log(plan, group, runner, restored[g])
+
+            def on_phase_end(name, info, p=prog, t=tb):
+                p.phase_end(name, info)
+                t.phase_end(name, info)
+
+            def on_chunk(d, m, s, h, r=runner, p=prog, t=tb):
+                p.chunk(r, d, m)
+                t.chunk(d, m, chunk_rate(r, m))
+
             try:
                 tout = runner.run(
                     on_phase=prog.phase,
-                    on_phase_end=prog.phase_end,
-                    on_chunk=lambda d, m, s, h, r=runner, p=prog: p.chunk(r, d, m),
+                    on_phase_end=on_phase_end,
+                    on_chunk=on_chunk,
                     checkpointer=ckpts[g],
                     restored=restored[g],
                     should_stop=interrupt,
                 )
+                tb.finish(tout.wm_history)
             finally:
+                tb.close()
                 prog.close()
                 if ckpts[g] is not None:
                     ckpts[g].close()
@@ -423,10 +438,38 @@ def execute(plan: Plan, hooks: TestHooks = NO_HOOKS) -> dict:
     return write_results(plan, all_rows, timing, shards)
 
 
+def point_dir(plan: Plan, point: int) -> Path:
+    """The directory of a point's files: the run directory, or ``<run>/points/<p>`` in a sweep."""
+    return plan.out / "points" / plan.points[point].dirname if plan.is_sweep else plan.out
+
+
+def tb_log(plan: Plan, group: list[int], runner, restored=None) -> tblog.TBLog:
+    """The TensorBoard log of a group's local rows: ``<point dir>/tb/seed_<s>/`` each
+    (``shwm_jax.run.tblog``), or one that writes nothing with ``--no-tensorboard``.  On ``--resume``
+    the updates (and the pre-training, if it had ended) that the interrupted run logged are not
+    written again."""
+    if not plan.args.tensorboard:
+        return tblog.TBLog(None)
+    dirs = []
+    for r in runner.local_real:
+        p_local, seed = runner.rows[r]
+        dirs.append(tblog.seed_dir(point_dir(plan, group[p_local]), seed))
+    log = tblog.TBLog(dirs, resumed_updates=0 if restored is None else restored.updates_done)
+    if restored is not None and restored.phase in ("pretrain", "policy"):
+        log.pretrain_written = True  # the interrupted run logged it when its phase 2 ended
+    return log
+
+
+def chunk_rate(runner, metrics: dict) -> float | None:
+    """Env steps/s of the chunk that produced ``metrics`` (all this process's rows), None if not timed."""
+    if runner.last_chunk_s <= 0:
+        return None
+    return runner.env_steps(updates=next(iter(metrics.values())).shape[1]) / runner.last_chunk_s
+
+
 def agent_dir(plan: Plan, point: int) -> Path:
     """Where the saved agent of a point goes: ``<run>/agent``, or ``<run>/points/<p>/agent`` in a sweep."""
-    base = plan.out / "points" / plan.points[point].dirname if plan.is_sweep else plan.out
-    return base / saved_agent.AGENT_DIR
+    return point_dir(plan, point) / saved_agent.AGENT_DIR
 
 
 def save_agents(plan: Plan, group: list[int], runner) -> None:

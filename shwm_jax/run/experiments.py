@@ -7,9 +7,10 @@ one after another (the variant is a static field of ``Config``), each with all i
 inside one ``runner.SeedRunner``; variants with equal ``algorithm.pretrain_signature`` share the
 pre-training.  The reference policies (``random``, ``oracle``) use the same seeds and episode
 counts (``driver.reference_rows``).  ``--out`` gets ``experiment.json``, ``runs/<variant>/``
-(metrics.json, history.csv, config.json), ``runs/references.json``, ``artifacts/*.npz``,
-``figures/*.png``, ``table{3,4,5}.md/.csv`` and ``report.md`` (``analysis.report``); they are
-written after every variant, so a partial sweep can be reported.  ``--append`` adds missing
+(metrics.json, history.csv, config.json, ``tb/seed_<s>/``: TensorBoard events),
+``runs/references.json``, ``artifacts/*.npz``, ``figures/*.png``, ``table{3,4,5}.md/.csv`` and
+``report.md`` (``analysis.report``); they are written after every variant, so a partial sweep can
+be reported.  ``--append`` adds missing
 variants to a matching ``--out``, reusing the world models kept in ``pretrained/``
 (``world_model_store``) when the code and pre-training match.  A non-finite variant is recorded
 as failed and the sweep goes on.
@@ -37,8 +38,8 @@ from shwm_jax.analysis import plots, report, trajectory
 from shwm_jax.core import calibration
 from shwm_jax.core.algorithm import ppo_env_steps, pretrain_signature
 from shwm_jax.core.config import VARIANTS
-from shwm_jax.run import checkpoint, results, sweep, world_model_store
-from shwm_jax.run.driver import build_config, reference_rows
+from shwm_jax.run import checkpoint, results, sweep, tblog, world_model_store
+from shwm_jax.run.driver import build_config, chunk_rate, reference_rows
 from shwm_jax.run.errors import fail
 from shwm_jax.run.runner import NO_HOOKS, NonFiniteError, SeedRunner, TestHooks
 
@@ -127,29 +128,46 @@ def run_variant(
     pretrained: dict | None = None,
     hooks: TestHooks = NO_HOOKS,
     on_pretrained=None,
+    tb_base: Path | None = None,
 ):
     """Train ``cfg`` for every seed (one SeedRunner); returns (TrainOutput, runner.timing, wall seconds).
 
     ``pretrained``: another variant's world model for the same seeds (equal ``pretrain_signature``),
     which phases 1-2 would reproduce exactly; they are skipped.  ``on_pretrained``: called with the
     world models when this run's phase 2 ends (``SeedRunner.run``).  ``hooks``: the tests' ``TestHooks``.
+    ``tb_base``: the variant's run directory, whose ``tb/seed_<s>/`` get the TensorBoard scalars
+    (``shwm_jax.run.tblog``; the old ``tb/`` is removed first), or None for none.
     """
     t0 = time.perf_counter()
     runner = SeedRunner(cfg, seeds, hooks=hooks)
+    if tb_base is not None:
+        shutil.rmtree(Path(tb_base) / tblog.TB_DIR, ignore_errors=True)
+        tb = tblog.TBLog([tblog.seed_dir(tb_base, runner.rows[r][1]) for r in runner.local_real])
+    else:
+        tb = tblog.TBLog(None)
 
     def on_phase(name):
         log(f"{label}: {name}")
 
     def on_chunk(done, metrics, *_):
+        tb.chunk(done, metrics, chunk_rate(runner, metrics))
         if quiet:
             return
         ret = float(np.mean(np.asarray(metrics["episode_return"])[:, -1]))
         succ = float(np.mean(np.asarray(metrics["success_rate"])[:, -1]))
         log(f"{label}: policy update {done}/{cfg.num_updates}, training return {ret:.2f}, success {succ:.2f}")
 
-    tout = runner.run(
-        on_phase=on_phase, on_chunk=on_chunk, pretrained=pretrained, on_pretrained=on_pretrained
-    )
+    try:
+        tout = runner.run(
+            on_phase=on_phase,
+            on_chunk=on_chunk,
+            on_phase_end=tb.phase_end,
+            pretrained=pretrained,
+            on_pretrained=on_pretrained,
+        )
+        tb.finish(tout.wm_history)  # a shared or stored world model: its history, written here
+    finally:
+        tb.close()
     return tout, dict(runner.timing), time.perf_counter() - t0
 
 
@@ -480,7 +498,8 @@ def _train_variants(
                 world_model_store.save(path, trained, covers)
 
         try:
-            tout, timing, wall = run_variant(cfg, seeds, label, args.quiet, pretrained, hooks, keep)
+            tb_base = out / "runs" / v if args.tensorboard else None
+            tout, timing, wall = run_variant(cfg, seeds, label, args.quiet, pretrained, hooks, keep, tb_base)
         except NonFiniteError as e:
             experiment["failed"][v] = str(e)
             log(f"{label}: FAILED: {e}")

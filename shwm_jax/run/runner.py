@@ -502,7 +502,8 @@ class SeedRunner:
         here ends (not when it was restored or passed in).
 
         ``on_phase(name)`` is called when a phase starts, ``on_phase_end(name, info)`` when it ends
-        (info: seconds, env_steps, ...), ``on_chunk(updates_done, chunk_metrics, state, history)``
+        (info: seconds, env_steps, ...; for ``"pretrain"`` also ``history``, the per-epoch world-model
+        history of this process's real rows), ``on_chunk(updates_done, chunk_metrics, state, history)``
         after every phase-3 chunk (host numpy of this process's real rows).  Returns host numpy
         arrays of this process's real rows.  With several processes every process calls ``run``;
         checkpoints hold all rows and are written by process 0 (``checkpointer`` may be None elsewhere).
@@ -595,6 +596,7 @@ class SeedRunner:
                     "seconds": self.timing["pretrain_s"],
                     "epochs": cfg.wm_epochs,
                     "val_loss": float(np.mean(wm_hist_f["val_loss"][:, -1])),
+                    "history": self.local_view(wm_hist_f),
                 },
             )
             trained = {"wm_params": self.gather(wm_params), "wm_hist": wm_hist_f, "wm_metrics": wm_metrics_f}
