@@ -8,6 +8,7 @@ other table rows must then read "not run".
 
 from __future__ import annotations
 
+import csv
 import importlib.util
 import json
 import os
@@ -226,9 +227,11 @@ def test_recorded_episode_is_consistent(sweep):
 
 # ----------------------------------------------------------------------------- arguments (no training)
 def test_variants_for_tables():
-    assert experiments.variants_for([3]) == ["shwm-nm", "no-map", "no-ensemble", "deterministic-latent"]
+    assert experiments.variants_for([3]) == [
+        "shwm-nm", "no-map", "no-ensemble", "deterministic-latent", "ppo-mlp", "ppo-gru",
+    ]  # fmt: skip
     assert experiments.variants_for([5]) == ["shwm-nm"]
-    assert len(experiments.variants_for([3, 4, 5])) == 6
+    assert len(experiments.variants_for([3, 4, 5])) == 8  # six of the paper's rows + two baselines
     assert experiments.variants_for([3, 4, 5], ["no-map", "shwm-nm"]) == ["shwm-nm", "no-map"]
 
 
@@ -323,6 +326,36 @@ def test_append_adds_a_variant_and_keeps_the_others(sweep, tmp_path):
     assert "not run" not in row and row.split("|")[2].strip() == "4"
     rep = (out / "report.md").read_text()
     assert "--append" in rep and "trained `no-bonus`" in rep
+
+
+def test_append_a_baseline_to_a_table_of_an_older_config(sweep, tmp_path):
+    """A PPO baseline appended to a directory whose configs predate the ``baseline_hidden`` field
+    (removed from the stored config.json: a field added since, at its default, is accepted): no
+    phases 1-2, its Table 3-4 rows with env steps and wall time per seed, the baseline findings and
+    the sample-efficiency figure."""
+    src, _ = sweep
+    out = tmp_path / "appended"
+    shutil.copytree(src, out)
+    for v in ("shwm-nm", "no-map"):
+        path = out / "runs" / v / "config.json"
+        stored = load(path)
+        del stored["config"]["baseline_hidden"]
+        path.write_text(json.dumps(stored))
+    proc = _run_experiments(*_with_variants("ppo-mlp"), "--out", str(out), "--append")
+    assert proc.returncode == 0, proc.stderr
+    assert "ppo-mlp (1/1): collect" not in proc.stderr and "ppo-mlp (1/1): pretrain" not in proc.stderr
+    m = load(out / "runs" / "ppo-mlp" / "metrics.json")
+    results.validate_metrics(m)
+    assert m["per_seed"][0]["eval"]["recon_mse"] is None and m["timing"]["pretrain_s"] == 0
+    assert not (out / "pretrained" / "ppo-mlp").exists()
+    by = {r["row"]: r for r in csv.DictReader(open(out / "table4.csv"))}
+    assert by["ppo-mlp"]["status"] == "ok" and by["ppo-gru"]["status"] == "not run"
+    assert int(by["ppo-mlp"]["env_steps_per_seed"]) == 4 * 16 * 4  # smoke: updates x rollout x envs
+    assert int(by["shwm-nm"]["env_steps_per_seed"]) == 4 * 16 * 4 + 20 * 50  # + phase 1's episodes
+    assert float(by["ppo-mlp"]["wall_s_per_seed"]) > 0
+    assert "**`shwm-nm` against `ppo-mlp`** (not in the paper)" in (out / "report.md").read_text()
+    assert (out / "figures" / "fig10_success_vs_env_steps.png").is_file()
+    assert "fig10_success_vs_env_steps.png" not in load(out / "experiment.json").get("figure_errors", {})
 
 
 def test_append_pretrains_again_when_the_kept_world_models_are_corrupt(sweep, tmp_path):

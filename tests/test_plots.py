@@ -25,6 +25,7 @@ EXPECTED_PX = {
     "fig7": (500, 1200),
     "fig8": (600, 600),
     "fig9": (450, 800),
+    "fig10": (500, 800),
 }
 
 
@@ -121,6 +122,9 @@ def _make(name: str, out: str) -> str:
         return plots.fig8_reliability(*_calib(), out)
     if name == "fig9":
         return plots.fig9_u_total_histogram(_u_total_hist(), out)
+    if name == "fig10":
+        curves = {k: np.clip(v / 5, 0, 1) for k, v in _curves().items()}
+        return plots.fig10_success_vs_env_steps(curves, {k: (25_000, 12_800) for k in curves}, out)
     raise KeyError(name)
 
 
@@ -299,6 +303,16 @@ def _bad_cases():
             "hist key",
             lambda o: plots.fig9_u_total_histogram({"u_total_hist_0": np.ones((2, 3))}, o),
             r"lacks.*u_total_hist_clip",
+        ),
+        (
+            "fig10 steps",
+            lambda o: plots.fig10_success_vs_env_steps({"a": np.ones((2, 3))}, {"b": (0, 1)}, o),
+            r"steps has no \(offset, per_update\) for \['a'\]",
+        ),
+        (
+            "fig10 per_update",
+            lambda o: plots.fig10_success_vs_env_steps({"a": np.ones((2, 3))}, {"a": (0, 0)}, o),
+            r"per_update >= 1",
         ),
         (
             "hist shapes",

@@ -2,7 +2,7 @@
 one metrics.json per point, and sweep/override parsing rejects bad keys and values."""
 
 import pytest
-from train_runs import SMOKE, load, shared_run
+from train_runs import SMOKE, SWEEP_LR_RUN, load, shared_run
 
 from shwm_jax.core.config import get_preset
 from shwm_jax.run import results, sweep
@@ -11,18 +11,7 @@ from shwm_jax.run import results, sweep
 @pytest.fixture(scope="module")
 def sweep_run(tmp_path_factory):
     # JAX_LOG_COMPILES: JAX itself logs "Compiling jit(<fn>)" for every compilation (cache hits included).
-    return shared_run(
-        tmp_path_factory,
-        "sweep-lr",
-        *SMOKE,
-        "--num-seeds",
-        "2",
-        "--devices",
-        "1",
-        "--sweep",
-        "ppo.lr=1e-4,3e-4",
-        env={"JAX_LOG_COMPILES": "1"},
-    )
+    return shared_run(tmp_path_factory, *SWEEP_LR_RUN, env={"JAX_LOG_COMPILES": "1"})
 
 
 def test_sweep_of_two_values_and_two_seeds_compiles_once_and_gives_four_results(sweep_run):

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from tb_events import assert_tb_matches_history, read_scalars
-from train_runs import SMOKE, load, run_train, shared_run
+from train_runs import SMOKE, SWEEP_LR_RUN, load, run_train, shared_run
 
 from shwm_jax.run import tblog
 
@@ -27,18 +27,7 @@ def test_train_writes_history_csv_values_per_seed(tmp_path_factory):
 
 
 def test_sweep_writes_one_tensorboard_dir_per_point(tmp_path_factory):
-    run = shared_run(
-        tmp_path_factory,
-        "sweep-lr",
-        *SMOKE,
-        "--num-seeds",
-        "2",
-        "--devices",
-        "1",
-        "--sweep",
-        "ppo.lr=1e-4,3e-4",
-        env={"JAX_LOG_COMPILES": "1"},
-    )
+    run = shared_run(tmp_path_factory, *SWEEP_LR_RUN, env={"JAX_LOG_COMPILES": "1"})
     points = sorted((run / "points").iterdir())
     assert len(points) == 2 and not (run / tblog.TB_DIR).exists()
     for p in points:

@@ -20,6 +20,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ("--preset", "smoke", "--eval-episodes", "16", "--quiet")
+# The shared 2-point learning-rate sweep (test_sweep, test_tensorboard): name, then train.py arguments.
+SWEEP_LR_RUN = ("sweep-lr", *SMOKE, "--num-seeds", "2", "--devices", "1", "--sweep", "ppo.lr=1e-4,3e-4")
 
 
 def train_cmd(*args) -> list[str]:

@@ -42,6 +42,7 @@ __all__ = [
     "fig7_reconstructions",
     "fig8_reliability",
     "fig9_u_total_histogram",
+    "fig10_success_vs_env_steps",
 ]
 
 DPI = 100
@@ -54,6 +55,7 @@ FIGSIZES: dict[str, tuple[float, float]] = {
     "fig7": (12.0, 5.0),
     "fig8": (6.0, 6.0),
     "fig9": (8.0, 4.5),
+    "fig10": (8.0, 5.0),
 }
 
 _LINESTYLES = ("-", "--", "-.", ":", (0, (5, 1, 1, 1, 1, 1)), (0, (1, 3)))
@@ -414,6 +416,44 @@ def fig3_learning_curves(
         ax_eps.set_title("Exploration rate decay", fontsize=9)
         ax_eps.grid(alpha=0.3)
         ax.tick_params(labelbottom=False)
+    return _save(fig, path)
+
+
+def fig10_success_vs_env_steps(
+    curves: Mapping[str, np.ndarray], steps: Mapping[str, tuple[int, int]], path
+) -> str:
+    """Training success against env steps per seed (not in the paper): the sample efficiency of the
+    variants and the PPO baselines on one axis.
+
+    * ``curves``: ``{name: [seeds, updates]}`` training success rate per PPO update (as Fig. 3).
+    * ``steps``: ``{name: (offset, per_update)}``: the env steps a seed has used before its first
+      update (phase 1's random episodes for a world-model variant, 0 for a baseline) and per update
+      (num_envs x rollout_steps); x of update u = offset + u x per_update, in millions.
+
+    Mean over seeds with a 95 % Student-t band per curve.  ``FIGSIZES["fig10"]`` = 8 x 5 in.
+    """
+    if not isinstance(curves, Mapping) or len(curves) == 0:
+        raise ValueError("curves must be a non-empty dict {name: [seeds, updates] array}")
+    missing = [k for k in curves if k not in steps]
+    if missing:
+        raise ValueError(f"steps has no (offset, per_update) for {missing}; allowed: one entry per curve")
+    fig = _new_figure("fig10")
+    ax = fig.add_subplot(1, 1, 1)
+    colors = _colors(len(curves))
+    for i, (name, v) in enumerate(curves.items()):
+        a = _array(v, f"curves[{name!r}]", 2, "[seeds, updates]")
+        offset, per = (int(x) for x in steps[name])
+        if per < 1 or offset < 0:
+            raise ValueError(f"steps[{name!r}] = {steps[name]}; allowed: offset >= 0, per_update >= 1")
+        x = (offset + per * np.arange(1, a.shape[1] + 1)) / 1e6
+        style = dict(_style(i), markevery=_markevery(a.shape[1], i, len(curves)))
+        _band_plot(ax, x, a, colors[i], style, f"{name} (n={a.shape[0]})")
+    ax.set_xlabel("env steps per seed (millions; world-model rows include phase 1's random episodes)")
+    ax.set_ylabel("training success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title("Sample efficiency: mean over seeds, shaded 95% t-CI")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
     return _save(fig, path)
 
 

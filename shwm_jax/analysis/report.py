@@ -133,6 +133,10 @@ FIGURES: tuple[tuple[str, str, str], ...] = (
      "in an update's rollout segment that reach the goal; episodes span segments (the runner state "
      "carries over), so each is counted once, where it ends (`ppo.episode_stats`). Runs made before "
      "the carried runner state started every segment with fresh episodes."),
+    ("fig10_success_vs_env_steps.png", "Sample efficiency (not in the paper)",
+     "Training success rate against env steps per seed for `shwm-nm`, `no-map` and the PPO baselines "
+     "`ppo-gru` and `ppo-mlp` (those trained): mean over seeds, 95% t-band; the world-model rows start "
+     "after phase 1's random episodes (counted at their step limit)."),
     ("fig9_u_total_histogram.png", "U_total histogram (not in the paper)",
      "U_total of `shwm-nm` before its clip over the PPO steps that are not an episode's first, over the "
      "last 10 updates (mean of seeds, std as error bars); the hatched bar is the clipped fraction."),

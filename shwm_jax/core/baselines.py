@@ -28,6 +28,38 @@ import envs
 from shwm_jax.core.config import Config
 
 
+def orthogonal(scale: float = 1.0):
+    """A (semi-)orthogonal initializer without LAPACK: the orthogonal polar factor of a Gaussian
+    matrix, by Newton-Schulz iterations X <- 1.5 X - 0.5 X X^T X from X / ||X||_F (matmuls only).
+    For an [m, n] Gaussian matrix the polar factor has the distribution of flax's QR-based
+    ``orthogonal`` (Haar on the Stiefel manifold); times ``scale``.
+
+    Why not flax's: under XLA:CPU (jax 0.10) the vmapped initialisation of the GRU's three QR-based
+    recurrent kernels deadlocked in 3 of 4 tries (every thread waiting on a futex in
+    ``block_until_ready``; issue 23 saw the same hang in PureJaxRL's ppo_rnn.py), while the same
+    program without LAPACK calls never did."""
+
+    def init(key, shape, dtype=jnp.float32):
+        if len(shape) != 2:
+            raise ValueError(f"orthogonal: shape {shape} is invalid; allowed: a 2-D [fan_in, fan_out] shape")
+        m, n = shape
+        a = jax.random.normal(key, (max(m, n), min(m, n)), jnp.float32)
+        x = a / jnp.linalg.norm(a)  # every singular value <= 1 < sqrt(3): the iteration converges
+
+        def step(_, x):
+            return 1.5 * x - 0.5 * x @ (x.T @ x)
+
+        # the smallest singular value grows x1.5 per step until ~1, then converges quadratically
+        x = jax.lax.fori_loop(0, ORTHOGONAL_STEPS, step, x)
+        x = x if m >= n else x.T
+        return (scale * x).astype(dtype)
+
+    return init
+
+
+ORTHOGONAL_STEPS = 80  # enough for a smallest singular value of ||A||_F * 1e-12 (1.5^68 > 1e12)
+
+
 class BaselineNet(nn.Module):
     """``(hidden [.., H], obs [.., N, N, C], first [..]) -> (hidden', logits [.., A], value [..])``."""
 
@@ -41,13 +73,13 @@ class BaselineNet(nn.Module):
         x = nn.relu(nn.Dense(self.hidden, name="embed")(x))
         if self.recurrent:
             h = jnp.where(first[..., None], jnp.zeros_like(h), h)  # an episode's first step: h = 0
-            h, x = nn.GRUCell(self.hidden, name="gru")(h, x)
+            h, x = nn.GRUCell(self.hidden, recurrent_kernel_init=orthogonal(), name="gru")(h, x)
         else:
             x = nn.relu(nn.Dense(self.hidden, name="torso")(x))
         a = nn.relu(nn.Dense(self.hidden, name="pi_hidden")(x))
-        logits = nn.Dense(self.num_actions, kernel_init=nn.initializers.orthogonal(0.01), name="pi")(a)
+        logits = nn.Dense(self.num_actions, kernel_init=orthogonal(0.01), name="pi")(a)
         v = nn.relu(nn.Dense(self.hidden, name="v_hidden")(x))
-        value = nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0), name="v")(v)[..., 0]
+        value = nn.Dense(1, kernel_init=orthogonal(1.0), name="v")(v)[..., 0]
         return h, logits, value
 
 

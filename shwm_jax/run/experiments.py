@@ -37,7 +37,7 @@ import numpy as np
 from shwm_jax.analysis import plots, report, trajectory
 from shwm_jax.core import calibration
 from shwm_jax.core.algorithm import ppo_env_steps, pretrain_signature
-from shwm_jax.core.config import VARIANTS, Config
+from shwm_jax.core.config import BASELINES, VARIANTS, Config
 from shwm_jax.run import checkpoint, results, sweep, tblog, world_model_store
 from shwm_jax.run.driver import build_config, chunk_rate, reference_rows
 from shwm_jax.run.errors import fail
@@ -45,16 +45,7 @@ from shwm_jax.run.runner import NO_HOOKS, NonFiniteError, SeedRunner, TestHooks
 
 TABLE_VARIANTS = {
     3: ("deterministic-latent", "no-ensemble", "no-map", "shwm-nm", "ppo-mlp", "ppo-gru"),
-    4: (
-        "shwm-nm",
-        "no-map",
-        "no-uncertainty-propagation",
-        "no-ensemble",
-        "no-bonus",
-        "deterministic-latent",
-        "ppo-mlp",
-        "ppo-gru",
-    ),
+    4: VARIANTS,  # every ablation and the PPO baselines
     5: ("shwm-nm",),
 }
 RUN_ORDER = VARIANTS  # shwm-nm first: the variants sharing its pre-training reuse it
@@ -247,6 +238,25 @@ def save_episode_artifacts(art: Path, tout, cfg, seed: int, candidates: int, var
 
 
 # ----------------------------------------------------------------------------- figures
+SAMPLE_EFFICIENCY_ROWS = ("shwm-nm", "no-map", "ppo-gru", "ppo-mlp")  # Fig. 10's curves (issue 23)
+
+
+def _env_steps_axis(run_dir: Path) -> tuple[int, int] | None:
+    """(env steps before the first PPO update, env steps per update) of a variant's run directory
+    (its config.json), per seed: phase 1's episodes at their step limit for a world-model variant."""
+    import envs
+
+    try:
+        cfg = json.loads((run_dir / "config.json").read_text())["config"]
+        per = int(cfg["num_envs"]) * int(cfg["rollout_steps"])
+        offset = 0
+        if cfg["variant"] not in BASELINES:
+            offset = int(cfg["collect_episodes"]) * int(envs.PRESETS[cfg["env_id"]].max_steps)
+        return offset, per
+    except (OSError, ValueError, KeyError):
+        return None
+
+
 def make_figures(out_dir, variants: Sequence[str], main_variant: str = "shwm-nm") -> dict[str, str]:
     """Draw Figs. 2-8 from ``artifacts/`` into ``figures/``; returns {file: error} for figures that failed."""
     out_dir = Path(out_dir)
@@ -283,6 +293,13 @@ def make_figures(out_dir, variants: Sequence[str], main_variant: str = "shwm-nm"
         attempt(
             "fig3_success.png", lambda p: plots.fig3_learning_curves(succ, eps, p, "training success rate")
         )
+        steps = {v: _env_steps_axis(out_dir / "runs" / v) for v in succ}
+        shown = {v: succ[v] for v in SAMPLE_EFFICIENCY_ROWS if v in succ and steps[v] is not None}
+        if shown:
+            attempt(
+                "fig10_success_vs_env_steps.png",
+                lambda p: plots.fig10_success_vs_env_steps(shown, {v: steps[v] for v in shown}, p),
+            )
     if (art / "episode.npz").exists():
         ep = dict(np.load(art / "episode.npz"))
         ms = ep["map_uncertainty"].shape[-1]
@@ -437,7 +454,7 @@ def run(args: Any, hooks: TestHooks = NO_HOOKS) -> Path:
         f"{refs['oracle']['summary']['success_rate']['mean']:.3f} "
         f"({experiment['timing']['references_s']:.1f} s)"
     )
-    main_variant = "shwm-nm" if "shwm-nm" in configs else variants[0]
+    main_variant = _main_variant(variants)
     _train_variants(args, out, experiment, configs, seeds, refs, main_variant, save_experiment, hooks)
     return _finish(args, out, experiment, variants, main_variant, save_experiment)
 
@@ -475,7 +492,7 @@ def _run_append(args, t_start, configs, seeds, first, hooks: TestHooks = NO_HOOK
 
     save_experiment()
     log(f"{args.env}, preset {args.preset}: appending {', '.join(todo) or 'nothing'} to {out}")
-    main_variant = "shwm-nm" if "shwm-nm" in experiment["variants"] else experiment["variants"][0]
+    main_variant = _main_variant(experiment["variants"])
     _train_variants(args, out, experiment, todo, seeds, refs, main_variant, save_experiment, hooks)
     record["finished"] = _now()
     if not todo:
@@ -540,7 +557,7 @@ def _train_variants(
         rows, cols = results.history_rows(seeds, _per_step(tout.wm_history), _per_step(tout.ppo_history))
         results.write_history(d / "history.csv", rows, cols)
         save_history(out / "artifacts" / f"history-{v}.npz", tout)
-        if v == main_variant and args.figures:
+        if v == main_variant and args.figures and cfg.uses_world_model:
             experiment["trajectory"] = save_episode_artifacts(
                 out / "artifacts",
                 tout,
@@ -565,6 +582,14 @@ def _train_variants(
             f"{ss['success_rate']['std']:.3f}"
         )
         save_experiment()
+
+
+def _main_variant(variants: Sequence[str]) -> str:
+    """The variant of the single-agent figures (Figs. 2, 4-9): ``shwm-nm``, else the first with a
+    world model (a baseline has no map or uncertainty to draw), else the first."""
+    if "shwm-nm" in variants:
+        return "shwm-nm"
+    return next((v for v in variants if v not in BASELINES), variants[0])
 
 
 def _finish(args, out, experiment, variants, main_variant, save_experiment) -> Path:
