@@ -112,11 +112,14 @@ def test_train_is_deterministic_and_the_driver_computes_the_same(variant):
 
 @pytest.mark.parametrize("variant", BASELINES)
 def test_a_baseline_learns_on_a_tiny_env(tiny_env, variant):
-    """The learning test's env and budget (tests/test_learning.py): 30 updates of 32 envs x 6 steps.
-    Measured (2-core CPU, seed 0): greedy success 1.00 for both; random 0.34."""
+    """The learning test's env (tests/test_learning.py) with 60 updates of 32 envs x 6 steps at lr
+    1e-3 (the rooms preset's).  Measured (2-core CPU, seeds 0-3 each alone): greedy success 1.00 for
+    every seed of both (sampled 0.99-1.00); random 0.34.  The learning test's own 30 updates at lr
+    3e-3 are not stable for the GRU: seed 0 collapsed to 0.23 greedy there (seeds 1-3: 0.93-1.00),
+    and at lr 1e-3 30 updates leave seed 1 at 0.795."""
     cfg = get_preset(
-        "smoke", env_id=tiny_env, num_envs=32, rollout_steps=6, num_updates=30, num_minibatches=2,
-        policy_lr=3e-3, eval_episodes=200,
+        "smoke", env_id=tiny_env, num_envs=32, rollout_steps=6, num_updates=60, num_minibatches=2,
+        policy_lr=1e-3, eval_episodes=200,
     ).for_variant(variant).validate()  # fmt: skip
     out = jax.jit(algorithm.make_train(cfg))(jax.random.PRNGKey(0))
     random = evaluate.evaluate_reference(jax.random.PRNGKey(0), tiny_env, "random", 2000)["success_rate"]
@@ -125,6 +128,41 @@ def test_a_baseline_learns_on_a_tiny_env(tiny_env, variant):
     assert sampled >= 0.80, sampled
     train_success = np.asarray(out.ppo_history["success_rate"])
     assert train_success[-5:].mean() > train_success[:5].mean() + 0.2, train_success
+
+
+@pytest.mark.parametrize("shape", [(128, 128), (128, 4), (4, 128), (676, 128)])
+def test_orthogonal_initializer_is_orthogonal_and_calls_no_lapack(shape):
+    w = np.asarray(baselines.orthogonal(0.5)(jax.random.PRNGKey(3), shape), np.float64)
+    gram = w.T @ w if shape[0] >= shape[1] else w @ w.T
+    np.testing.assert_allclose(gram, 0.25 * np.eye(min(shape)), atol=1e-5)
+    other = np.asarray(baselines.orthogonal(0.5)(jax.random.PRNGKey(4), shape))
+    assert not np.allclose(w, other)  # a random draw, not a fixed matrix
+    hlo = jax.jit(lambda k: baselines.orthogonal()(k, shape)).lower(jax.random.PRNGKey(0)).as_text()
+    assert "lapack" not in hlo.lower() and "custom_call" not in hlo  # flax's QR-based one has both
+    with pytest.raises(ValueError, match=r"shape \(2, 3, 4\) is invalid; allowed: a 2-D"):
+        baselines.orthogonal()(jax.random.PRNGKey(0), (2, 3, 4))
+
+
+def test_vmapped_gru_init_of_ten_seeds_does_not_deadlock():
+    """With flax's QR-based orthogonal recurrent kernels this program deadlocked XLA:CPU in 3 of 4
+    tries (``baselines.orthogonal``'s docstring); three executions in a time-limited subprocess."""
+    script = textwrap.dedent(
+        """
+        import jax
+        from shwm_jax.core import baselines
+        from shwm_jax.core.config import get_preset
+        cfg = get_preset("rooms", env_id="GridNav-Rooms-13x13").for_variant("ppo-gru")
+        init = jax.jit(jax.vmap(lambda k: baselines.init_params(k, cfg)))
+        for i in range(3):
+            jax.block_until_ready(init(jax.random.split(jax.random.PRNGKey(i), 10)))
+        print("initialised 3 x 10")
+        """
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "initialised 3 x 10" in proc.stdout
 
 
 def test_gru_runs_many_updates_per_compiled_chunk():
