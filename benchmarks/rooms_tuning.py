@@ -58,6 +58,9 @@ SETTINGS = {
     "gru-rooms-lr3e4-ent01": dict(preset="rooms", variant="ppo-gru", policy_lr=3e-4, ent_coef=0.01),
     # SHWM-NM at the rooms preset without Eq. 25's epsilon-random actions in the on-policy data
     "rooms-eps0": dict(preset="rooms", eps_max=0.0, eps_min=0.0),
+    # the heads also see a trainable embedding of the observation (Config.obs_embed_dim; not in the paper)
+    "rooms-obs64": dict(preset="rooms", obs_embed_dim=64),
+    "rooms-obs64-eps0": dict(preset="rooms", obs_embed_dim=64, eps_max=0.0, eps_min=0.0),
 }  # fmt: skip
 
 

@@ -451,3 +451,54 @@ def test_lr_schedule_runs_over_the_phase(schedule):
     assert float(lr(steps)) == pytest.approx(0.0, abs=1e-9)
     with pytest.raises(ValueError, match="lr_schedule"):
         CFG.replace(lr_schedule="step").validate()
+
+
+def test_obs_embed_gives_the_heads_a_trainable_view_that_replays_like_the_rollout():
+    """``obs_embed_dim`` > 0: the heads see ReLU(Dense(obs)) beside [z; c; U]; the paper's
+    parameters are drawn exactly as without it, the rollout's logits/values are replayed (dense
+    bootstrap included), PPO's gradient reaches the embedding, and a baseline refuses the field."""
+    cfg = CFG.replace(obs_embed_dim=16).validate()
+    base = agent.init_agent_params(jax.random.PRNGKey(0), CFG)
+    params = agent.init_agent_params(jax.random.PRNGKey(0), cfg)
+    assert "obs_embed" not in base and params["obs_embed"]["Dense_0"]["kernel"].shape == (8 * 8 * 3, 16)
+    for name in base:  # the paper's parameters: the same draws (the heads' first layers are wider)
+        if name not in ("policy", "value"):
+            jax.tree.map(np.testing.assert_array_equal, params[name], base[name])
+    wm = world_model.init_world_model(jax.random.PRNGKey(3), cfg, (8, 8, 3))
+    state = ppo.init_ppo(jax.random.PRNGKey(4), wm, cfg)
+    # env 0 is 47 steps old: it times out at step 2 unless it succeeds first (a mid-segment bootstrap)
+    env_state = state.actor.env_state.replace(time=jnp.array([47, 0], jnp.int32))
+    state = state.replace(actor=state.actor.replace(env_state=env_state, first=jnp.zeros((2,), bool)))
+    init_map = state.actor.map_state
+    _, traj = jax.jit(ppo.rollout, static_argnums=1)(state, cfg)
+    assert traj.obs.shape == (6, 2, 8, 8, 3)
+
+    @jax.jit
+    def check(params, traj):
+        logits, values, _, _ = ppo.replay(params, init_map, traj, state.updates_done, cfg)
+        blp = agent.behaviour_log_prob(logits, traj.action, traj.eps)
+        sparse = ppo.bootstrap_values(params, wm, init_map, traj, jax.random.PRNGKey(9), 0, cfg)
+        post = ppo.post_step(wm, traj, jax.random.PRNGKey(9), cfg)
+        full = ppo.replay(params, init_map, traj, state.updates_done, cfg, post)[3]
+        grads, _ = jax.grad(ppo.ppo_loss, has_aux=True)(
+            params, init_map, traj, jnp.ones_like(traj.reward), traj.value + 1.0, state.updates_done, cfg
+        )
+        return blp, values, sparse, full, optax.tree.norm(grads["obs_embed"])
+
+    blp, values, sparse, full, grad_norm = check(state.agent_params, traj)
+    np.testing.assert_allclose(np.asarray(blp), np.asarray(traj.behav_logp), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(values), np.asarray(traj.value), rtol=1e-4, atol=1e-5)
+    assert np.asarray(traj.truncated)[:-1].any()
+    keep = ~np.asarray(traj.terminated)
+    np.testing.assert_allclose(np.asarray(sparse)[keep], np.asarray(full)[keep], rtol=1e-4, atol=1e-5)
+    assert float(grad_norm) > 0  # PPO's gradient reaches the embedding
+    # the observation changes pi with z, c and U fixed (the heads do see it)
+    z, c, u = traj.z[0, 0], jnp.zeros((cfg.feature_dim,)), jnp.float32(0.5)
+    nets = agent.make_nets(cfg)
+    la = agent._heads(params, nets, z, c, u, cfg, traj.obs[0, 0])[0]
+    lb = agent._heads(params, nets, z, c, u, cfg, jnp.zeros_like(traj.obs[0, 0]))[0]
+    assert float(jnp.abs(la - lb).max()) > 0
+    with pytest.raises(ValueError, match="obs_embed_dim"):
+        CFG.for_variant("ppo-mlp").replace(obs_embed_dim=8).validate()
+    with pytest.raises(ValueError, match="obs_embed_dim"):
+        CFG.replace(obs_embed_dim=-1).validate()

@@ -49,11 +49,23 @@ class ValueNet(nn.Module):
         return nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0))(x)[..., 0]
 
 
+class ObsEmbed(nn.Module):
+    """ReLU(Dense(width)) of the flattened observation: the heads' trainable view of it beside
+    [z; c; U_total] when ``Config.obs_embed_dim`` > 0 (not in the paper)."""
+
+    width: int
+
+    @nn.compact
+    def __call__(self, obs):
+        return nn.relu(nn.Dense(self.width)(obs.reshape(*obs.shape[:-3], -1)))
+
+
 class AgentNets(NamedTuple):
     policy: PolicyNet
     value: ValueNet
     proj: nn.Module
     query: nn.Module
+    obs_embed: nn.Module | None = None
 
 
 def make_nets(config: Config) -> AgentNets:
@@ -62,6 +74,7 @@ def make_nets(config: Config) -> AgentNets:
         ValueNet(),
         neural_map.MapProjection(config.feature_dim),
         neural_map.QueryMLP(feature_dim=config.feature_dim),
+        ObsEmbed(config.obs_embed_dim) if config.obs_embed_dim > 0 else None,
     )
 
 
@@ -70,14 +83,18 @@ def init_agent_params(key: jax.Array, config: Config) -> dict:
         return baselines.init_params(key, config)
     nets = make_nets(config)
     k1, k2, k3, k4 = jax.random.split(key, 4)
-    x = jnp.zeros((config.latent_dim + config.feature_dim + 1,))
+    x = jnp.zeros((config.latent_dim + config.feature_dim + 1 + config.obs_embed_dim,))
     z = jnp.zeros((config.latent_dim,))
-    return {
+    params = {
         "policy": nets.policy.init(k1, x)["params"],
         "value": nets.value.init(k2, x)["params"],
         "proj": nets.proj.init(k3, z)["params"],
         "query": nets.query.init(k4, z)["params"],
     }
+    if nets.obs_embed is not None:  # its own key: the paper's parameters are drawn as without it
+        obs = jnp.zeros(envs.PRESETS[config.env_id].obs_shape)
+        params["obs_embed"] = nets.obs_embed.init(jax.random.fold_in(key, 5), obs)["params"]
+    return params
 
 
 class MapStepOut(NamedTuple):
@@ -121,7 +138,7 @@ def map_value(params, nets, map_state, post, config: Config):
     """V of the observation ``post`` (a ``PostStep`` of one agent) read from ``map_state``, no write."""
     context, u_map = _read(params, nets, map_state, post.z, config)
     u_tot = uncertainty.u_total(post.u_enc, post.u_dyn, u_map, config)
-    return _heads(params, nets, post.z, context, u_tot, config)[1]
+    return _heads(params, nets, post.z, context, u_tot, config, post.obs)[1]
 
 
 def map_step(
@@ -134,8 +151,10 @@ def map_step(
     u_dyn: jax.Array,
     updates_done: jax.Array,
     config: Config,
+    obs: jax.Array | None = None,
 ) -> tuple[neural_map.MapState, MapStepOut]:
-    """Steps 3-6 for one agent: read, U_total, write, policy/value heads."""
+    """Steps 3-6 for one agent: read, U_total, write, policy/value heads (``obs``: the step's
+    observation, which the heads see only when ``config.obs_embed_dim`` > 0)."""
     context, u_map = _read(params, nets, map_state, z, config)
     u_raw = uncertainty.u_total_raw(u_enc, u_dyn, u_map, config)
     u_tot = jnp.clip(u_raw, 0.0, 1.0)
@@ -145,7 +164,7 @@ def map_step(
         map_state = neural_map.write(
             map_state, cell, value_feature, u_write, config.map_alpha, config.map_beta
         )
-    logits, value = _heads(params, nets, z, context, u_tot, config)
+    logits, value = _heads(params, nets, z, context, u_tot, config, obs)
     eps = epsilon(u_tot, updates_done, config)
     map_norm = neural_map.mean_feature_norm(map_state)
     return map_state, MapStepOut(logits, value, u_map, u_tot, eps, map_norm, u_raw)
@@ -190,9 +209,16 @@ def sequential_writes(config: Config) -> bool:
     return config.use_map and config.propagate_uncertainty and config.map_write_uncertainty == "total"
 
 
-def _heads(params, nets, z, context, u_tot, config: Config):
+def _heads(params, nets, z, context, u_tot, config: Config, obs=None):
+    """pi and V on [z; c; U_total] (Eq. 24), and the observation's embedding when
+    ``config.obs_embed_dim`` > 0 (``obs`` [..., H, W, C] is then required)."""
     u_in = u_tot if config.propagate_uncertainty else jnp.zeros_like(u_tot)
-    x = jnp.concatenate([z, context, u_in[..., None]], axis=-1)
+    parts = [z, context, u_in[..., None]]
+    if nets.obs_embed is not None:
+        if obs is None:
+            raise ValueError("Config.obs_embed_dim > 0: the policy heads need the observation")
+        parts.append(nets.obs_embed.apply({"params": params["obs_embed"]}, obs))
+    x = jnp.concatenate(parts, axis=-1)
     logits = nets.policy.apply({"params": params["policy"]}, x)
     return logits, nets.value.apply({"params": params["value"]}, x)
 
@@ -216,6 +242,7 @@ class PostStep(NamedTuple):
     u_enc: jax.Array
     u_dyn: jax.Array
     index: jax.Array | None = None
+    obs: jax.Array | None = None  # the next observations themselves (``Config.obs_embed_dim`` > 0)
 
 
 def replay_segment(
@@ -232,9 +259,11 @@ def replay_segment(
     max_init_cells: int | None = None,
     post: PostStep | None = None,
     plan: neural_map.SegmentPlan | None = None,
+    obs: jax.Array | None = None,
 ):
     """Steps 3-6 for a whole segment [T] of one agent at once (``neural_map.segment_replay``;
-    ``plan`` = ``segment_plan(...)`` of the same arguments, built here if None).
+    ``plan`` = ``segment_plan(...)`` of the same arguments, built here if None; ``obs`` [T, ...]
+    the segment's observations, used only when ``config.obs_embed_dim`` > 0).
 
     Same numbers as running ``map_step`` over the segment from ``init_map`` (a fresh map if
     None), for every configuration but the literal ``"total"`` write (``sequential_writes``).
@@ -270,11 +299,11 @@ def replay_segment(
             post_ctx = jnp.zeros(post.z.shape[:-1] + (config.feature_dim,), z.dtype)
             post_u_map = jnp.zeros(post.z.shape[:-1], z.dtype)
     u_tot = uncertainty.u_total(u_enc, u_dyn, u_map, config)
-    logits, values_out = _heads(params, nets, z, context, u_tot, config)
+    logits, values_out = _heads(params, nets, z, context, u_tot, config, obs)
     post_values = None
     if post is not None:
         post_tot = uncertainty.u_total(post.u_enc, post.u_dyn, post_u_map, config)
-        post_values = _heads(params, nets, post.z, post_ctx, post_tot, config)[1]
+        post_values = _heads(params, nets, post.z, post_ctx, post_tot, config, post.obs)[1]
     return logits, values_out, smooth, post_values
 
 
@@ -334,7 +363,9 @@ def forward(
     m = map_size_for(config)
     map_state = neural_map.reset_where(c.map_state, c.first, m, config.feature_dim)
     cell = neural_map.cell_index(c.env_state.agent_pos, c.env_state.start_pos, m)
-    map_state, out = map_step(agent_params, nets, map_state, cell, z, u_enc, u_dyn, updates_done, config)
+    map_state, out = map_step(
+        agent_params, nets, map_state, cell, z, u_enc, u_dyn, updates_done, config, c.obs
+    )
     return z, u_enc, u_dyn, cell, map_state, out
 
 

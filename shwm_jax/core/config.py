@@ -111,6 +111,11 @@ class Config:
     # world-model losses of Eq. 28 (recon + kl_weight*KL + dyn + reward, ``world_model.joint_update``)
     # keep training on the rollout transitions.
     joint_training: bool = static(False)
+    # Not in the paper: the width of a trainable embedding of the observation (ReLU(Dense(flat obs)),
+    # ``agent.ObsEmbed``) that the policy and value heads see beside [z; c; U_total] (Eq. 24), so
+    # that PPO can shape a view of the observation while the encoder stays frozen.  0 (default) =
+    # the paper's input [z; c; U_total] only (docs/design-choices.md, "The policy's view of the obs").
+    obs_embed_dim: int = static(0)
     num_envs: int = static(1)
     rollout_steps: int = static(50)  # steps per env per update (one episode at the paper's budget)
     num_updates: int = static(100)  # Alg. 1: 100 episodes, one update each
@@ -266,6 +271,9 @@ class Config:
                 bad(name, "a finite number >= 0")
         if not isinstance(self.joint_training, bool):
             bad("joint_training", "True or False")
+        d = self.obs_embed_dim
+        if isinstance(d, bool) or not isinstance(d, int) or d < 0:
+            bad("obs_embed_dim", "an int >= 0 (0 = the paper's policy input)")
         if not (0.0 <= _num(self.reward_encoder_grad) <= 1.0):
             bad("reward_encoder_grad", "[0, 1]")
         if not _num(self.max_grad_norm) > 0:
@@ -291,6 +299,8 @@ class Config:
                 f"baseline {self.variant!r} (plain PPO, no bonus, no epsilon); "
                 "allowed: 0 and 0 (Config.for_variant)"
             )
+        if self.variant in BASELINES and self.obs_embed_dim != 0:
+            bad("obs_embed_dim", f"0 for the baseline {self.variant!r} (its network sees the obs already)")
         if self.variant == "no-ensemble" and self.ensemble_size != 1:
             bad("ensemble_size", "1 for variant 'no-ensemble' (use Config.for_variant)")
         if grid_size is None:

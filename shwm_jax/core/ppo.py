@@ -51,7 +51,7 @@ class Transition(NamedTuple):
     optimal_steps: jax.Array
     next_obs: jax.Array  # the pre-reset observation after the step
     u_dyn_next: jax.Array  # U_dyn of next_obs, from the ensemble's prediction given (z_t, a_t)
-    obs: jax.Array | None  # the step's observation (stored for joint_training only)
+    obs: jax.Array | None  # the step's observation (stored for joint_training / obs_embed_dim only)
 
 
 @struct.dataclass
@@ -137,7 +137,7 @@ def rollout(state: PPOState, config: Config) -> tuple[PPOState, Transition]:
             z, u_enc, u_dyn, cell, c.first, action, blp, out.eps, out.value, reward, term, trunc,
             out.u_map, out.u_total, out.u_total_raw, out.map_norm, info["episode_return"],
             info["episode_length"], info["optimal_steps"], info["final_obs"], u_dyn_next,
-            c.obs if config.joint_training else None,
+            c.obs if stores_obs(config) else None,
         )  # fmt: skip
         return new_c, tr
 
@@ -148,6 +148,12 @@ def rollout(state: PPOState, config: Config) -> tuple[PPOState, Transition]:
     key, k_roll = jax.random.split(state.key)
     actor, traj = jax.lax.scan(step, state.actor, jax.random.split(k_roll, config.rollout_steps))
     return state.replace(actor=actor, key=key), traj
+
+
+def stores_obs(config: Config) -> bool:
+    """Whether a ``Transition`` keeps the step's observation: joint training trains on it, and the
+    heads' observation embedding (``obs_embed_dim`` > 0) is replayed from it."""
+    return config.joint_training or config.obs_embed_dim > 0
 
 
 def bootstrap_slots(config: Config) -> int:
@@ -181,7 +187,8 @@ def post_step(wm_params, traj: Transition, key, config: Config, index=None) -> a
         z, u_enc = jax.vmap(lambda o: enc(o, None))(flat)
     else:
         z, u_enc = jax.vmap(enc)(flat, keys.reshape((rows * e, *keys.shape[2:])))
-    return agent.PostStep(z.reshape(rows, e, -1), u_enc.reshape(rows, e), u_dyn, index)
+    post_obs = obs if config.obs_embed_dim > 0 else None
+    return agent.PostStep(z.reshape(rows, e, -1), u_enc.reshape(rows, e), u_dyn, index, post_obs)
 
 
 def bootstrap_values(
@@ -271,15 +278,16 @@ def replay(agent_params, init_map, traj: Transition, updates_done, config: Confi
 
         def fn(x, mp, ps, plan):
             return agent.replay_segment(
-                agent_params, nets, x.z, x.u_enc, x.u_dyn, x.cell, x.first, m, config, mp, k, ps, plan
-            )
+                agent_params, nets, x.z, x.u_enc, x.u_dyn, x.cell, x.first, m, config, mp, k, ps, plan,
+                x.obs,
+            )  # fmt: skip
 
         return jax.vmap(fn, in_axes=(1, 0, 1, 0), out_axes=(1, 1, 0, 1))(traj, init_map, post, plans)
 
     def one(map_state, x, ps):
         map_state = neural_map.reset_where(map_state, x.first, m, config.feature_dim)
         map_state, out = agent.map_step(
-            agent_params, nets, map_state, x.cell, x.z, x.u_enc, x.u_dyn, updates_done, config
+            agent_params, nets, map_state, x.cell, x.z, x.u_enc, x.u_dyn, updates_done, config, x.obs
         )
         pv = None if ps is None else agent.map_value(agent_params, nets, map_state, ps, config)
         return map_state, (out.logits, out.value, neural_map.smoothness_loss(map_state), pv)
@@ -389,7 +397,8 @@ def update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
         config.discount,
         config.gae_lambda,
     )
-    loss_traj = traj._replace(next_obs=None, obs=None)  # what the loss needs
+    # what the loss needs (the observations only for the heads' embedding)
+    loss_traj = traj._replace(next_obs=None, obs=traj.obs if config.obs_embed_dim > 0 else None)
 
     def loss_fn(params, t, e):
         (sub_traj, sub_adv, sub_targets), (sub_map, sub_plans) = t, e
