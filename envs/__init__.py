@@ -1,6 +1,11 @@
-"""Pure-JAX GridNav environments (DESIGN §2) and their gymnasium adapter.
+"""Pure-JAX GridNav environments (DESIGN §2), MiniGrid tasks of xminigrid, and their gymnasium adapter.
 
     env, params = envs.make("GridNav-Paper-8x8")
+    env, params = envs.make("MiniGrid-DoorKey-8x8")     # envs.minigrid: xminigrid behind the same API
+
+Every preset's params tell the core what it needs: ``size`` (the map is (2 size + 1)^2),
+``max_steps``, ``obs_shape``, ``num_actions``, ``action_names`` and ``obs_high``; every env has
+``reset``, ``step``, ``step_env``, ``optimal_steps``, ``render`` and ``is_success``.
 
 Importing ``envs`` also registers the gymnasium ids ``shwm/<preset>-v0`` (string entry
 points, so it costs only gymnasium's ~0.1 s import; see docs/design-choices.md, envs.gym_adapter).
@@ -10,10 +15,12 @@ from __future__ import annotations
 
 import dataclasses
 
+from envs import minigrid
 from envs.grid_nav import NUM_ACTIONS, EnvParams, EnvState, GridNav
+from envs.minigrid import MiniGrid, MiniGridParams, MiniGridState
 from envs.policies import REFERENCE_POLICIES, oracle_policy, random_policy
 
-PRESETS: dict[str, EnvParams] = {
+PRESETS: dict[str, EnvParams | MiniGridParams] = {
     # The paper's environment (§3.3.1): 8x8 with a wall border, full view, no slip.
     "GridNav-Paper-8x8": EnvParams(size=8, max_steps=50, view_radius=None, layout="empty"),
     # Partial observability: the goal is visible only inside a 3x3 window; 10% slip.
@@ -22,23 +29,45 @@ PRESETS: dict[str, EnvParams] = {
     "GridNav-Rooms-13x13": EnvParams(
         size=13, max_steps=100, view_radius=2, layout="four_rooms", slip_prob=0.05
     ),
-}
+    # xminigrid's MiniGrid tasks (envs.minigrid), with xminigrid's sizes, views and step limits.
+    # = xminigrid "MiniGrid-FourRooms": 19x19, 7x7 view, 100 steps.
+    "MiniGrid-FourRooms": MiniGridParams(
+        task="FourRooms", height=19, width=19, view_size=7, max_steps=100,
+        tiles=(minigrid.FLOOR, minigrid.WALL, minigrid.GOAL),
+    ),
+    # = xminigrid "MiniGrid-DoorKey-8x8": 8x8, 7x7 view, 10 * 8 * 8 = 640 steps.
+    "MiniGrid-DoorKey-8x8": MiniGridParams(
+        task="DoorKey", height=8, width=8, view_size=7, max_steps=640,
+        tiles=(minigrid.FLOOR, minigrid.WALL, minigrid.GOAL, minigrid.KEY, minigrid.DOOR_LOCKED,
+               minigrid.DOOR_CLOSED, minigrid.DOOR_OPEN),
+    ),
+    # MiniGrid's MemoryS13: xminigrid's Memory class at its defaults (7x13, 3x3 view, 5 * 13^2 = 845
+    # steps); xminigrid registers MemoryS8/16/32/64/128 but not S13.
+    "MiniGrid-Memory-S13": MiniGridParams(
+        task="Memory", height=7, width=13, view_size=3, max_steps=845,
+        tiles=(minigrid.FLOOR, minigrid.WALL, minigrid.BALL, minigrid.KEY),
+    ),
+}  # fmt: skip
+# The xminigrid environment each MiniGrid preset equals (None: the class at its default params).
+XMINIGRID_IDS = {"MiniGrid-FourRooms": "MiniGrid-FourRooms", "MiniGrid-DoorKey-8x8": "MiniGrid-DoorKey-8x8",
+                 "MiniGrid-Memory-S13": None}  # fmt: skip
 
 
-def make(name: str, **overrides) -> tuple[GridNav, EnvParams]:
+def make(name: str, **overrides) -> tuple[GridNav | MiniGrid, EnvParams | MiniGridParams]:
     """Return ``(env, params)`` for a preset; keyword overrides replace fields of its params."""
     if name not in PRESETS:
         raise ValueError(f"unknown environment {name!r}; allowed presets: {', '.join(PRESETS)}")
     params = PRESETS[name]
     if overrides:
-        unknown = set(overrides) - {f.name for f in dataclasses.fields(EnvParams)}
+        fields = [f.name for f in dataclasses.fields(type(params))]
+        unknown = set(overrides) - set(fields)
         if unknown:
             raise ValueError(
-                f"unknown EnvParams field(s) {sorted(unknown)}; allowed: "
-                f"{', '.join(f.name for f in dataclasses.fields(EnvParams))}"
+                f"unknown {type(params).__name__} field(s) {sorted(unknown)} for {name!r}; allowed: "
+                f"{', '.join(fields)}"
             )
         params = params.replace(**overrides)
-    return GridNav(), params
+    return (MiniGrid() if isinstance(params, MiniGridParams) else GridNav()), params
 
 
 def register_gymnasium() -> list[str]:
@@ -59,6 +88,10 @@ __all__ = [
     "EnvParams",
     "EnvState",
     "GridNav",
+    "MiniGrid",
+    "MiniGridParams",
+    "MiniGridState",
+    "XMINIGRID_IDS",
     "make",
     "oracle_policy",
     "random_policy",

@@ -30,6 +30,7 @@ from envs import layouts
 NUM_ACTIONS = 4
 # 0 up (row-1), 1 down (row+1), 2 left (col-1), 3 right (col+1)
 ACTION_DELTAS = np.array([[-1, 0], [1, 0], [0, -1], [0, 1]], dtype=np.int32)
+ACTION_NAMES = ("up", "down", "left", "right")
 
 
 @struct.dataclass
@@ -98,6 +99,19 @@ class EnvParams:
     @property
     def obs_shape(self) -> tuple[int, int, int]:
         return (self.size, self.size, self.num_channels)
+
+    @property
+    def num_actions(self) -> int:
+        return NUM_ACTIONS
+
+    @property
+    def action_names(self) -> tuple[str, ...]:
+        return ACTION_NAMES
+
+    @property
+    def obs_high(self) -> float:
+        """Upper bound of every observation entry (the gymnasium Box): the noise lies in [0, noise_scale)."""
+        return max(1.0, float(self.noise_scale))
 
 
 def _one_hot_cell(pos: jax.Array, size: int) -> jax.Array:
@@ -249,6 +263,12 @@ class GridNav:
         truncated = (time >= params.max_steps) & ~terminated
         new_state = state.replace(agent_pos=pos, time=time, episode_return=state.episode_return + reward)
         return new_state, reward, terminated, truncated
+
+    @staticmethod
+    def is_success(terminated: jax.Array, reward: jax.Array) -> jax.Array:
+        """Whether an episode-ending step succeeded: GridNav terminates only at the goal."""
+        del reward
+        return terminated
 
     @staticmethod
     def _info(state: EnvState) -> dict[str, jax.Array]:

@@ -1,4 +1,5 @@
-"""Gymnasium adapters for GridNav (DESIGN §2): a single ``gymnasium.Env`` and a JAX ``VectorEnv``.
+"""Gymnasium adapters for every preset of ``envs.PRESETS`` (DESIGN §2; GridNav and the MiniGrid tasks): a
+single ``gymnasium.Env`` and a JAX ``VectorEnv``.
 
     import gymnasium as gym
     import envs                                   # registers shwm/<preset>-v0 (cheap)
@@ -8,8 +9,10 @@
 ``GridNavEnv``: no auto-reset (``GridNav.step_env``); ``reset(seed=s)`` is reproducible.
 ``GridNavVectorEnv``: ``jit(vmap(GridNav.step))``, ``AutoresetMode.SAME_STEP`` with
 ``SyncVectorEnv``'s ``final_obs`` / ``final_info`` conventions, rewards, info keys and dtypes.
-Observation space ``Box(0, max(1, noise_scale), (N, N, C), float32)``; an action outside the
-action space raises ``ValueError``; info always has ``optimal_steps``, ``episode_return`` and
+The env of a preset is ``envs.make``'s (``GridNav`` or ``envs.minigrid.MiniGrid``; the class names
+stay).  Observation space ``Box(0, params.obs_high, params.obs_shape, float32)`` (GridNav:
+``max(1, noise_scale)``); action space ``Discrete(params.num_actions)``; an action outside it raises
+``ValueError``; info always has ``optimal_steps``, ``episode_return`` and
 ``episode_length``.  ``register_all()`` registers every ``envs.PRESETS`` entry as
 ``shwm/<preset>-v0`` (no ``TimeLimit``).  Every choice in full: docs/design-choices.md,
 "envs.gym_adapter".
@@ -17,6 +20,7 @@ action space raises ``ValueError``; info always has ``optimal_steps``, ``episode
 
 from __future__ import annotations
 
+import functools
 import numbers
 from typing import Any
 
@@ -29,7 +33,7 @@ from gymnasium.envs.registration import EnvSpec
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-from envs.grid_nav import NUM_ACTIONS, EnvParams, EnvState, GridNav
+from envs.grid_nav import EnvParams, EnvState
 
 NAMESPACE = "shwm"
 VERSION = 0
@@ -37,10 +41,9 @@ ENTRY_POINT = "envs.gym_adapter:GridNavEnv"
 VECTOR_ENTRY_POINT = "envs.gym_adapter:GridNavVectorEnv"
 RENDER_FPS = 10
 
-# GridNav holds no state, so one instance serves every adapter; module-level jitted
-# functions are then compiled once per static EnvParams configuration (static fields
-# are part of the params' treedef, traceable ones are arguments).
-_ENV = GridNav()
+# The envs hold no state and compare equal by type, so the module-level jitted functions take the env
+# as a static argument and compile once per env class and static params configuration (static
+# fields are part of the params' treedef, traceable ones are arguments).
 
 
 def env_id(preset: str) -> str:
@@ -48,16 +51,14 @@ def env_id(preset: str) -> str:
     return f"{NAMESPACE}/{preset}-v{VERSION}"
 
 
-def _make_params(preset: str, overrides: dict[str, Any]) -> EnvParams:
+def _make(preset: str, overrides: dict[str, Any]):
     from envs import make  # late import: envs/__init__ imports this module
 
-    _, params = make(preset, **overrides)
-    return params
+    return make(preset, **overrides)
 
 
-def _observation_space(params: EnvParams) -> spaces.Box:
-    high = max(1.0, float(params.noise_scale))
-    return spaces.Box(low=0.0, high=high, shape=params.obs_shape, dtype=np.float32)
+def _observation_space(params) -> spaces.Box:
+    return spaces.Box(low=0.0, high=params.obs_high, shape=params.obs_shape, dtype=np.float32)
 
 
 def _info(state: EnvState) -> dict[str, Any]:
@@ -70,43 +71,45 @@ def _info(state: EnvState) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------- jitted kernels
-@jax.jit
-def _reset(key: jax.Array, params: EnvParams):
+@functools.partial(jax.jit, static_argnums=0)
+def _reset(env, key: jax.Array, params: EnvParams):
     key, sub = jax.random.split(key)
-    obs, state = _ENV.reset(sub, params)
+    obs, state = env.reset(sub, params)
     return key, obs, state
 
 
-@jax.jit
-def _step_env(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams):
+@functools.partial(jax.jit, static_argnums=0)
+def _step_env(env, key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams):
     key, sub = jax.random.split(key)
-    obs, state, reward, terminated, truncated, _ = _ENV.step_env(sub, state, action, params)
+    obs, state, reward, terminated, truncated, _ = env.step_env(sub, state, action, params)
     return key, obs, state, reward, terminated, truncated
 
 
-@jax.jit
-def _render(state: EnvState, params: EnvParams):
-    return _ENV.render(state, params)
+@functools.partial(jax.jit, static_argnums=0)
+def _render(env, state: EnvState, params: EnvParams):
+    return env.render(state, params)
 
 
-def _reset_batch(key: jax.Array, params: EnvParams, num_envs: int):
+@functools.partial(jax.jit, static_argnums=(0, 3))
+def _reset_batch_jit(env, key: jax.Array, params: EnvParams, num_envs: int):
     key, sub = jax.random.split(key)
-    obs, state = jax.vmap(_ENV.reset, in_axes=(0, None))(jax.random.split(sub, num_envs), params)
+    obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(sub, num_envs), params)
     return key, obs, state
 
 
-def _step_batch(key: jax.Array, state: EnvState, actions: jax.Array, params: EnvParams):
+@functools.partial(jax.jit, static_argnums=0)
+def _step_batch_jit(env, key: jax.Array, state: EnvState, actions: jax.Array, params: EnvParams):
     key, sub = jax.random.split(key)
     keys = jax.random.split(sub, actions.shape[0])
-    obs, new_state, reward, terminated, truncated, info = jax.vmap(_ENV.step, in_axes=(0, 0, 0, None))(
+    obs, new_state, reward, terminated, truncated, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
         keys, state, actions, params
     )
     return key, obs, new_state, reward, terminated, truncated, info
 
 
-_reset_batch_jit = jax.jit(_reset_batch, static_argnums=2)
-_step_batch_jit = jax.jit(_step_batch)
-_render_batch_jit = jax.jit(jax.vmap(_ENV.render, in_axes=(0, None)))
+@functools.partial(jax.jit, static_argnums=0)
+def _render_batch_jit(env, state: EnvState, params: EnvParams):
+    return jax.vmap(env.render, in_axes=(0, None))(state, params)
 
 
 def _seed_key(rng: np.random.Generator) -> jax.Array:
@@ -114,28 +117,28 @@ def _seed_key(rng: np.random.Generator) -> jax.Array:
     return jax.random.key(int(rng.integers(0, 2**32, dtype=np.uint64)))
 
 
-def _as_action(action: Any) -> int:
-    """Validate one action; return it as an int in 0..3 or raise ``ValueError``."""
+def _as_action(action: Any, num_actions: int) -> int:
+    """Validate one action; return it as an int in 0..num_actions-1 or raise ``ValueError``."""
     if isinstance(action, jax.Array):
         action = np.asarray(action)
     if isinstance(action, np.ndarray):
         if action.shape != () or action.dtype.kind not in "iu":
             raise ValueError(
                 f"invalid action {action!r} (shape {action.shape}, dtype {action.dtype}); allowed: an "
-                f"integer scalar in 0..{NUM_ACTIONS - 1}"
+                f"integer scalar in 0..{num_actions - 1}"
             )
         action = action.item()
     if isinstance(action, bool | np.bool_) or not isinstance(action, numbers.Integral):
         raise ValueError(
             f"invalid action {action!r} of type {type(action).__name__}; allowed: an integer in "
-            f"0..{NUM_ACTIONS - 1}"
+            f"0..{num_actions - 1}"
         )
-    if not 0 <= int(action) < NUM_ACTIONS:
-        raise ValueError(f"action {action!r} is out of range; allowed: an integer in 0..{NUM_ACTIONS - 1}")
+    if not 0 <= int(action) < num_actions:
+        raise ValueError(f"action {action!r} is out of range; allowed: an integer in 0..{num_actions - 1}")
     return int(action)
 
 
-def _as_actions(actions: Any, num_envs: int) -> np.ndarray:
+def _as_actions(actions: Any, num_envs: int, num_actions: int) -> np.ndarray:
     """Validate a batch of actions; return int32[num_envs] or raise ``ValueError``."""
     if isinstance(actions, jax.Array):
         actions = np.asarray(actions)
@@ -143,18 +146,18 @@ def _as_actions(actions: Any, num_envs: int) -> np.ndarray:
     if arr.shape != (num_envs,):
         raise ValueError(
             f"actions have shape {arr.shape}; allowed: shape ({num_envs},) of integers in "
-            f"0..{NUM_ACTIONS - 1}"
+            f"0..{num_actions - 1}"
         )
     if arr.dtype.kind not in "iu":
         raise ValueError(
-            f"actions have dtype {arr.dtype}; allowed: integers in 0..{NUM_ACTIONS - 1}, shape ({num_envs},)"
+            f"actions have dtype {arr.dtype}; allowed: integers in 0..{num_actions - 1}, shape ({num_envs},)"
         )
-    bad = (arr < 0) | (arr >= NUM_ACTIONS)
+    bad = (arr < 0) | (arr >= num_actions)
     if np.any(bad):
         idx = np.flatnonzero(bad)
         raise ValueError(
             f"actions {arr[idx[:8]].tolist()} at indices {idx[:8].tolist()} are out of range; allowed: "
-            f"integers in 0..{NUM_ACTIONS - 1}"
+            f"integers in 0..{num_actions - 1}"
         )
     return arr.astype(np.int32)
 
@@ -166,11 +169,11 @@ def _check_render_mode(render_mode: str | None, allowed: list[str]) -> None:
 
 # --------------------------------------------------------------------- single env
 class GridNavEnv(gymnasium.Env):
-    """One GridNav episode behind the gymnasium API (no auto-reset).
+    """One episode of a preset (GridNav or MiniGrid) behind the gymnasium API (no auto-reset).
 
     Args:
         preset: a name of ``envs.PRESETS``.
-        render_mode: ``None`` or ``"rgb_array"`` (``render()`` returns uint8 ``(N*16, N*16, 3)``).
+        render_mode: ``None`` or ``"rgb_array"`` (``render()`` returns uint8 ``(H*16, W*16, 3)``).
         **param_overrides: replace fields of the preset's ``EnvParams``.
     """
 
@@ -179,11 +182,10 @@ class GridNavEnv(gymnasium.Env):
     def __init__(self, preset: str = "GridNav-Paper-8x8", render_mode: str | None = None, **param_overrides):
         _check_render_mode(render_mode, self.metadata["render_modes"])
         self.preset = preset
-        self.params = _make_params(preset, param_overrides)
-        self.env = _ENV
+        self.env, self.params = _make(preset, param_overrides)
         self.render_mode = render_mode
         self.observation_space = _observation_space(self.params)
-        self.action_space = spaces.Discrete(NUM_ACTIONS)
+        self.action_space = spaces.Discrete(self.params.num_actions)
         self._key: jax.Array | None = None
         self._state: EnvState | None = None
         self.spec = EnvSpec(
@@ -200,17 +202,17 @@ class GridNavEnv(gymnasium.Env):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        key, obs, state = _reset(_seed_key(self.np_random), self.params)
+        key, obs, state = _reset(self.env, _seed_key(self.np_random), self.params)
         self._key, self._state = key, state
         obs, state = jax.device_get((obs, state))
         return np.array(obs, dtype=np.float32), _info(state)
 
     def step(self, action):
-        a = _as_action(action)
+        a = _as_action(action, self.params.num_actions)
         if self._state is None:
             raise RuntimeError("GridNavEnv.step called before reset(); call reset() first")
         key, obs, state, reward, terminated, truncated = _step_env(
-            self._key, self._state, np.int32(a), self.params
+            self.env, self._key, self._state, np.int32(a), self.params
         )
         self._key, self._state = key, state
         obs, state, reward, term, trunc = jax.device_get((obs, state, reward, terminated, truncated))
@@ -221,12 +223,12 @@ class GridNavEnv(gymnasium.Env):
             return None
         if self._state is None:
             raise RuntimeError("GridNavEnv.render called before reset(); call reset() first")
-        return np.array(_render(self._state, self.params))
+        return np.array(_render(self.env, self._state, self.params))
 
 
 # --------------------------------------------------------------------- vector env
 class GridNavVectorEnv(gymnasium.vector.VectorEnv):
-    """``num_envs`` GridNav episodes stepped by one ``jit(vmap(GridNav.step))`` call (same-step autoreset).
+    """``num_envs`` episodes of a preset stepped by one ``jit(vmap(env.step))`` call (same-step autoreset).
 
     Args:
         num_envs: number of parallel episodes (>= 1).
@@ -253,11 +255,10 @@ class GridNavVectorEnv(gymnasium.vector.VectorEnv):
         _check_render_mode(render_mode, self.metadata["render_modes"])
         self.num_envs = int(num_envs)
         self.preset = preset
-        self.params = _make_params(preset, param_overrides)
-        self.env = _ENV
+        self.env, self.params = _make(preset, param_overrides)
         self.render_mode = render_mode
         self.single_observation_space = _observation_space(self.params)
-        self.single_action_space = spaces.Discrete(NUM_ACTIONS)
+        self.single_action_space = spaces.Discrete(self.params.num_actions)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._key: jax.Array | None = None
@@ -284,17 +285,17 @@ class GridNavVectorEnv(gymnasium.vector.VectorEnv):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed, options=options)
-        key, obs, state = _reset_batch_jit(_seed_key(self.np_random), self.params, self.num_envs)
+        key, obs, state = _reset_batch_jit(self.env, _seed_key(self.np_random), self.params, self.num_envs)
         self._key, self._state = key, state
         obs, state = jax.device_get((obs, state))
         return np.array(obs, dtype=np.float32), self._batch_info(state)
 
     def step(self, actions):
-        acts = _as_actions(actions, self.num_envs)
+        acts = _as_actions(actions, self.num_envs, self.params.num_actions)
         if self._state is None:
             raise RuntimeError("GridNavVectorEnv.step called before reset(); call reset() first")
         key, obs, state, reward, terminated, truncated, info = _step_batch_jit(
-            self._key, self._state, jnp.asarray(acts), self.params
+            self.env, self._key, self._state, jnp.asarray(acts), self.params
         )
         self._key, self._state = key, state
         obs, host_state, reward, terminated, truncated, info = jax.device_get(
@@ -334,7 +335,7 @@ class GridNavVectorEnv(gymnasium.vector.VectorEnv):
             return None
         if self._state is None:
             raise RuntimeError("GridNavVectorEnv.render called before reset(); call reset() first")
-        frames = np.asarray(_render_batch_jit(self._state, self.params))
+        frames = np.asarray(_render_batch_jit(self.env, self._state, self.params))
         return tuple(frames[i] for i in range(self.num_envs))
 
 

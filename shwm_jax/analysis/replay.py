@@ -43,7 +43,7 @@ __all__ = [
 REPLAY_FIGSIZE = (9.6, 5.4)  # inches; at plots.DPI = 100: 960 x 540 px
 REPLAY_FPS = 4
 HOLD_FRAMES = 4  # the final frame of every episode is shown for HOLD_FRAMES / REPLAY_FPS s
-ACTION_NAMES = ("up", "down", "left", "right")
+ACTION_NAMES = ("up", "down", "left", "right")  # GridNav's; an episode's "action_names" replace them
 STRIPS = (  # key, label, line style, marker
     ("u_enc", r"$U_\mathrm{enc}$", "-.", "^"),
     ("u_dyn", r"$U_\mathrm{dyn}$", ":", "s"),
@@ -62,11 +62,14 @@ def frame_pixel_size() -> tuple[int, int]:
 def record_replay(
     key, agent_params, wm_params, config, num_episodes: int = 1, sampled: bool = False
 ) -> list[dict]:
-    """Play ``num_episodes`` episodes of one seed's agent on ``config.env_id``; each cut to its length."""
+    """Play ``num_episodes`` episodes of one seed's agent on ``config.env_id``; each cut to its length,
+    with the env's ``action_names`` (the frames' titles name the actions)."""
+    import envs
     from shwm_jax.analysis import trajectory
 
     rec = trajectory.record_episodes(key, agent_params, wm_params, config, num_episodes, sampled=sampled)
-    return [trajectory.select_episode(rec, i) for i in range(num_episodes)]
+    names = tuple(envs.PRESETS[config.env_id].action_names)
+    return [{**trajectory.select_episode(rec, i), "action_names": names} for i in range(num_episodes)]
 
 
 def _check(episodes) -> list[dict]:
@@ -236,7 +239,9 @@ class _Frame:
             self.status.set_text("final cell; U strips: the whole episode")
         else:
             a = int(ep["action"][t])
-            self.title.set_text(f"{head} · step {t + 1}/{T} · action {ACTION_NAMES[a] if 0 <= a < 4 else a}")
+            names = ep.get("action_names", ACTION_NAMES)
+            name = names[a] if 0 <= a < len(names) else a
+            self.title.set_text(f"{head} · step {t + 1}/{T} · action {name}")
             self.status.set_text(
                 f"agent at (row {path[-1, 0]}, col {path[-1, 1]}); map after the write of step {t + 1}; "
                 f"U_total {float(ep['u_total'][t]):.3f}"

@@ -35,19 +35,20 @@ def _record(key, agent_params, wm_params, config, num_episodes: int, sampled: bo
         k_reset, k_run = jax.random.split(key)
         obs, state = env.reset(k_reset, params)
 
-        def observe(acc, s: evaluate.Step):
+        def observe(success, s: evaluate.Step):
             map_after = s.new_carry[0]
+            success = success | (env.is_success(s.terminated, s.reward) & s.alive)
             rec = {
                 "pos": s.state.agent_pos, "obs": s.obs, "action": s.action,
                 "reward": jnp.where(s.alive, s.reward, 0.0), "terminated": s.terminated & s.alive,
                 "alive": s.alive, "map_features": map_after.features,
                 "map_uncertainty": map_after.uncertainty, **s.aux,
             }  # fmt: skip
-            return acc, rec
+            return success, rec
 
         keys = jax.random.split(k_run, params.max_steps)
-        final, _, recs = evaluate.scan_episodes(
-            act, env.step_env, params, obs, state, carry0, keys, jax.random.split, observe, ()
+        final, success, recs = evaluate.scan_episodes(
+            act, env.step_env, params, obs, state, carry0, keys, jax.random.split, observe, jnp.bool_(False)
         )
         recs["pos"] = jnp.concatenate([recs["pos"], final.agent_pos[None]], axis=0)
         episode = {
@@ -56,6 +57,7 @@ def _record(key, agent_params, wm_params, config, num_episodes: int, sampled: bo
             "walls": state.walls,
             "length": final.time,
             "optimal_length": final.episode_optimal_steps,
+            "success": success,  # env.is_success on the ending step
         }
         return {**recs, **episode}
 
@@ -78,9 +80,7 @@ def record_episodes(
             "(allowed: a world-model variant)"
         )
     out = _record_jit(key, agent_params, wm_params, config, num_episodes, sampled)
-    out = jax.tree.map(np.asarray, jax.device_get(out))
-    out["success"] = out["terminated"].any(axis=1)
-    return out
+    return jax.tree.map(np.asarray, jax.device_get(out))
 
 
 def select_episode(rec: dict[str, np.ndarray], i: int) -> dict:

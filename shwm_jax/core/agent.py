@@ -28,7 +28,8 @@ from shwm_jax.core.config import Config
 
 
 class PolicyNet(nn.Module):
-    """MLP(97 -> 128 -> 128 -> 4) with LayerNorm + ReLU (Eq. 24, §3.3.2)."""
+    """MLP(97 -> 128 -> 128 -> A) with LayerNorm + ReLU (Eq. 24, §3.3.2); A = the env's actions (4 on
+    GridNav)."""
 
     num_actions: int = 4
 
@@ -58,7 +59,7 @@ class AgentNets(NamedTuple):
 
 def make_nets(config: Config) -> AgentNets:
     return AgentNets(
-        PolicyNet(),
+        PolicyNet(num_actions=envs.PRESETS[config.env_id].num_actions),
         ValueNet(),
         neural_map.MapProjection(config.feature_dim),
         neural_map.QueryMLP(feature_dim=config.feature_dim),

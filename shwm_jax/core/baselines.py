@@ -1,8 +1,9 @@
 """Baselines that are not in the paper (DESIGN §9): PPO on the observation itself.
 
 * ``ppo-mlp``: a memoryless actor-critic on the flattened observation [N*N*C]:
-  Dense(H) -> ReLU -> Dense(H) -> ReLU, then separate heads Dense(H) -> ReLU -> Dense(4) (pi)
-  and Dense(H) -> ReLU -> Dense(1) (V); H = ``Config.baseline_hidden``.
+  Dense(H) -> ReLU -> Dense(H) -> ReLU, then separate heads Dense(H) -> ReLU -> Dense(A) (pi)
+  and Dense(H) -> ReLU -> Dense(1) (V); H = ``Config.baseline_hidden``, A = the env's actions (4 on
+  GridNav, 6 on MiniGrid).
 * ``ppo-gru``: Dense(H) -> ReLU -> GRU(H) -> the same heads.  The hidden state is carried in the
   runner state across rollout segments (like SHWM-NM's map) and reset to 0 where an episode
   starts; the loss replays each segment from its stored first hidden state (truncated BPTT).
@@ -84,7 +85,11 @@ class BaselineNet(nn.Module):
 
 
 def make_net(config: Config) -> BaselineNet:
-    return BaselineNet(hidden=config.baseline_hidden, recurrent=config.variant == "ppo-gru")
+    return BaselineNet(
+        hidden=config.baseline_hidden,
+        recurrent=config.variant == "ppo-gru",
+        num_actions=envs.PRESETS[config.env_id].num_actions,
+    )
 
 
 def init_params(key: jax.Array, config: Config) -> dict:

@@ -74,7 +74,7 @@ def _episode(key, env, params):
     t_max = params.max_steps
     k_reset, k_act, k_steps = jax.random.split(key, 3)
     obs0, state0 = env.reset(k_reset, params)
-    actions = jax.random.randint(k_act, (t_max,), 0, envs.NUM_ACTIONS, dtype=jnp.int32)
+    actions = jax.random.randint(k_act, (t_max,), 0, params.num_actions, dtype=jnp.int32)
 
     def step(carry, xs):
         obs, state, alive = carry

@@ -7,7 +7,8 @@ and carry are frozen); a pure function of its key.  A policy is a per-episode st
 episodes; ``aux``: float scalars averaged over the alive steps), started from ``carry_init``.
 Conventions: undiscounted return; ``length`` = the step limit for failures; ``optimal_length``
 = the shortest path start -> goal; ``path_efficiency`` = optimal / length for successes, else
-0; on GridNav ``success_rate + timeout_rate == 1``.  ``evaluate_agent`` runs the agent
+0; success = ``env.is_success`` on the ending step; on GridNav ``success_rate + timeout_rate == 1``
+(MiniGrid's Memory also ends, unsuccessfully, at the wrong object).  ``evaluate_agent`` runs the agent
 (``agent.act_fn``) greedily (argmax of pi, no epsilon: ``eval``) or sampled from pi
 (``eval_sampled``); ``evaluate_reference`` the random and oracle policies.
 """
@@ -24,6 +25,7 @@ import numpy as np
 
 import envs
 from envs.grid_nav import EnvParams, EnvState, GridNav
+from envs.minigrid import MiniGrid, MiniGridParams
 from shwm_jax.core import agent
 
 ActFn = Callable[
@@ -35,7 +37,7 @@ class EpisodeMetrics(NamedTuple):
     """Per-episode results; every field has shape ``[num_episodes]``."""
 
     episode_return: jax.Array  # float32, undiscounted
-    success: jax.Array  # bool, reached the goal within the step limit
+    success: jax.Array  # bool, reached the goal within the step limit (``env.is_success``)
     length: jax.Array  # int32, steps taken (the step limit for failures)
     optimal_length: jax.Array  # int32, BFS shortest-path length from the start
     path_efficiency: jax.Array  # float32, optimal/length for successes, 0 for failures
@@ -96,8 +98,8 @@ def scan_episodes(policy, step, env_params, obs, state, carry, keys, split_key, 
 
 def run_episodes(
     key: jax.Array,
-    env: GridNav,
-    env_params: EnvParams,
+    env: GridNav | MiniGrid,
+    env_params: EnvParams | MiniGridParams,
     act_fn: ActFn,
     carry_init: Any,
     num_episodes: int,
@@ -133,7 +135,7 @@ def run_episodes(
         ret, success, timed_out, aux_sum = acc
         alive_f = s.alive.astype(jnp.float32)
         ret = ret + s.reward * alive_f
-        success = success | (s.terminated & s.alive)
+        success = success | (env.is_success(s.terminated, s.reward) & s.alive)
         timed_out = timed_out | (s.truncated & s.alive)
         aux_sum = jax.tree.map(lambda t, a: t + a.astype(jnp.float32) * alive_f, aux_sum, s.aux)
         return (ret, success, timed_out, aux_sum), None
@@ -187,13 +189,12 @@ def summarize(metrics: EpisodeMetrics, aux: dict[str, jax.Array] | None = None) 
 
 
 @functools.lru_cache(maxsize=16)
-def _reference_runner(policy: str, num_episodes: int):
-    """A jitted ``(key, params) -> EpisodeMetrics`` for a reference policy.
+def _reference_runner(policy: str, num_episodes: int, env: GridNav | MiniGrid):
+    """A jitted ``(key, params) -> EpisodeMetrics`` for a reference policy on ``env``.
 
     The params are a traced argument, so one compile serves every value of the traceable
     fields (slip, rewards, density) of one static configuration.
     """
-    env = GridNav()
     policy_fn = envs.REFERENCE_POLICIES[policy]
 
     def run(key, params):
@@ -218,10 +219,10 @@ def evaluate_reference(
         raise ValueError(f"unknown policy {policy!r}; allowed: {', '.join(envs.REFERENCE_POLICIES)}")
     if not isinstance(num_episodes, int) or num_episodes < 1:
         raise ValueError(f"num_episodes={num_episodes!r} is invalid; allowed: an integer >= 1")
-    _, params = envs.make(env_id, **param_overrides)
+    env, params = envs.make(env_id, **param_overrides)
     if isinstance(key, int | np.integer):
         key = jax.random.key(int(key))
-    return summarize(_reference_runner(policy, num_episodes)(key, params))
+    return summarize(_reference_runner(policy, num_episodes, env)(key, params))
 
 
 __all__ = [

@@ -410,7 +410,7 @@ def update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
     if config.joint_training:
         state, wm_metrics = joint_world_model(state, traj, k_wm, config)
         metrics.update(wm_metrics)
-    metrics.update(episode_stats(traj))
+    metrics.update(episode_stats(traj, _success(traj, config)))
     metrics.update(u_total_health(traj))
     metrics.update(
         {
@@ -450,7 +450,7 @@ def baseline_update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
     params, opt_state, metrics = sgd_epochs(
         loss_fn, state.agent_params, state.opt_state, (traj, adv, targets), (h0,), k_ep, config
     )
-    metrics.update(episode_stats(traj))
+    metrics.update(episode_stats(traj, _success(traj, config)))
     metrics.update({"reward": traj.reward.mean(), "value": traj.value.mean()})
     state = state.replace(
         agent_params=params, opt_state=opt_state, actor=actor, key=key, updates_done=state.updates_done + 1
@@ -486,7 +486,13 @@ def joint_world_model(state: PPOState, traj: Transition, key, config: Config):
     return state.replace(wm_params=wm_params, wm_opt_state=wm_opt), {k: v.mean() for k, v in m.items()}
 
 
-def episode_stats(traj: Transition) -> dict:
+def _success(traj, config: Config) -> jax.Array:
+    """[T, E]: the steps of ``traj`` that ended an episode with success (``env.is_success``)."""
+    env, _ = env_and_params(config)
+    return env.is_success(traj.terminated, traj.reward)
+
+
+def episode_stats(traj: Transition, success: jax.Array | None = None) -> dict:
     """Training-episode statistics of one segment ([T, num_envs] arrays of ``traj``).
 
     Episodes span segments (the runner state carries over), so each episode is counted once, in
@@ -494,13 +500,15 @@ def episode_stats(traj: Transition) -> dict:
     ``success_rate`` = goal reached / episodes ended in the segment (0 when none ended, see
     ``episodes``), ``episode_return``, ``episode_length`` their means; ``episodes``: how many
     ended; ``episodes_cut``: how many were still running at the segment end (they go on).
+    ``success`` [T, E]: the steps that ended an episode with success (``env.is_success``; default
+    ``traj.terminated``, GridNav's).
     """
     done = traj.terminated | traj.truncated
     n_done = jnp.maximum(done.sum(), 1)
     return {
         "episodes": done.sum(),
         "episodes_cut": (~done[-1]).sum(),
-        "success_rate": traj.terminated.sum() / n_done,
+        "success_rate": (traj.terminated if success is None else success).sum() / n_done,
         "episode_return": jnp.where(done, traj.episode_return, 0).sum() / n_done,
         "episode_length": jnp.where(done, traj.episode_length, 0).sum() / n_done,
     }

@@ -50,6 +50,11 @@ def _encoder(config) -> networks.Encoder:
     return networks.Encoder(det_dim=config.det_dim, sto_dim=config.sto_dim)
 
 
+def num_actions(config) -> int:
+    """The action count of ``config.env_id`` (the width of the ensemble's one-hot action input)."""
+    return envs.PRESETS[config.env_id].num_actions
+
+
 def _ensemble(config) -> networks.TransitionEnsemble:
     return networks.TransitionEnsemble(num_members=config.ensemble_size, latent_dim=config.latent_dim)
 
@@ -65,7 +70,7 @@ def init_world_model(key: jax.Array, config, obs_shape) -> WMParams:
     return {
         "encoder": _encoder(config).init(ke, jnp.zeros((1,) + obs_shape, jnp.float32))["params"],
         "decoder": networks.Decoder(obs_shape).init(kd, z)["params"],
-        "ensemble": _ensemble(config).init(kt, z, jnp.zeros((1, envs.NUM_ACTIONS)))["params"],
+        "ensemble": _ensemble(config).init(kt, z, jnp.zeros((1, num_actions(config))))["params"],
         "reward": _REWARD.init(kr, z)["params"],
     }
 
@@ -120,13 +125,13 @@ def latent_u_enc(latent: Latent, config) -> jax.Array:
 
 def predict_next(params: WMParams, z: jax.Array, action: jax.Array, config) -> jax.Array:
     """Eq. 12: every member's z_{t+1} from (z_t [..., 32], a_t int [...]) -> [..., M, 32]."""
-    onehot = jax.nn.one_hot(action, envs.NUM_ACTIONS, dtype=jnp.float32)
+    onehot = jax.nn.one_hot(action, num_actions(config), dtype=jnp.float32)
     return _ensemble(config).apply({"params": params["ensemble"]}, z, onehot)
 
 
 def predict_next_per_member(params: WMParams, z: jax.Array, action: jax.Array, config) -> jax.Array:
     """Member m on its own input: z [M, ..., 32], action int [M, ...] -> [M, ..., 32]."""
-    onehot = jax.nn.one_hot(action, envs.NUM_ACTIONS, dtype=jnp.float32)
+    onehot = jax.nn.one_hot(action, num_actions(config), dtype=jnp.float32)
     return _ensemble(config).apply({"params": params["ensemble"]}, z, onehot, per_member=True)
 
 
