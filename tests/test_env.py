@@ -21,6 +21,7 @@ from envs.grid_nav import ACTION_DELTAS, EnvParams, EnvState, GridNav
 
 ENV = GridNav()
 PAPER = envs.PRESETS["GridNav-Paper-8x8"]
+GRIDNAV = [name for name, p in envs.PRESETS.items() if isinstance(p, EnvParams)]  # MiniGrid: test_minigrid
 UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
 
 transition_j = jax.jit(ENV.transition)
@@ -441,7 +442,7 @@ def test_vmap_matches_loop_and_key_determinism():
 
 # ---------------------------------------------------------------- layouts / BFS
 SOLVABLE_CASES = [
-    *[(name, {}) for name in envs.PRESETS],
+    *[(name, {}) for name in GRIDNAV],
     ("GridNav-Paper-8x8", {"layout": "obstacles", "obstacle_density": 0.2}),
     ("GridNav-Paper-8x8", {"layout": "obstacles", "obstacle_density": 0.3}),
     ("GridNav-Paper-8x8", {"layout": "obstacles", "obstacle_density": 0.4}),
@@ -518,7 +519,7 @@ def _oracle_episode(key, params):
 _oracle_batch = jax.jit(jax.vmap(_oracle_episode, in_axes=(0, None)))
 
 
-@pytest.mark.parametrize("name", list(envs.PRESETS))
+@pytest.mark.parametrize("name", GRIDNAV)
 def test_oracle_path_length_equals_optimal_steps(name):
     _, params = envs.make(name, slip_prob=0.0)
     length, success, opt = (np.asarray(x) for x in _oracle_batch(keys(1000, 7), params))

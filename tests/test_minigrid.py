@@ -1,0 +1,406 @@
+"""The xminigrid adapter (envs/minigrid.py): its transitions against xminigrid's own step, its
+grid-frame observation against xminigrid's egocentric one, optimal_steps against a brute-force
+search over the true dynamics, the registration, and one end-to-end ``train.py`` run.
+
+Compilation dominates: every jitted function is built once per task (module-level caches) and one
+program per task (``_sample``) yields all the states and steps the tests compare.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import xminigrid
+from xminigrid.core.observation import transparent_field_of_view
+from xminigrid.types import TimeStep
+
+import envs
+from envs import minigrid
+from envs.minigrid import MiniGrid, MiniGridParams
+
+ROOT = Path(__file__).resolve().parents[1]
+TASKS = ("MiniGrid-FourRooms", "MiniGrid-DoorKey-8x8", "MiniGrid-Memory-S13")
+ENV = MiniGrid()
+N_STATES = 96  # random states per task
+WALK = 48  # at most this many steps from the reset to a sampled state
+
+
+def _generic_step(xm, xm_action, params: MiniGridParams):
+    """xminigrid's own ``step`` (FourRooms / DoorKey: the generic one with its rule and goal dispatch)."""
+    v = params.view_size
+    timestep = TimeStep(
+        state=xm, step_type=jnp.uint8(1), reward=jnp.float32(0), discount=jnp.float32(1),
+        observation=jnp.zeros((v, v, 2), jnp.uint8),
+    )  # fmt: skip
+    return minigrid.xm_env(params.task).step(params.xm_params(), timestep, xm_action)
+
+
+def _doorkey_progress(state, stage):
+    """DoorKey: stage 1 = the key picked up (its cell floor, the key in the pocket), 2 = also the door
+    open, as xminigrid's pick_up and toggle leave them (a random walk rarely gets there)."""
+    grid = state.xm.grid
+    tile = grid[..., 0:1]
+    floor = jnp.array([minigrid.FLOOR, 7], jnp.uint8)  # black floor, as pick_up leaves it
+    grid = jnp.where((tile == minigrid.KEY) & (stage >= 1), floor, grid)
+    door_open = jnp.array([minigrid.DOOR_OPEN, 5], jnp.uint8)  # yellow
+    grid = jnp.where((tile == minigrid.DOOR_LOCKED) & (stage >= 2), door_open, grid)
+    pocket = jnp.where(stage >= 1, jnp.array([minigrid.KEY, 5], jnp.uint8), state.xm.agent.pocket)
+    return state.replace(xm=state.xm.replace(grid=grid, agent=state.xm.agent.replace(pocket=pocket)))
+
+
+def _facing(state, tile_id):
+    """``state`` with the agent on a floor cell beside the (first) ``tile_id`` cell, facing it."""
+    tile = state.xm.grid[..., 0]
+    w = tile.shape[1]
+    flat = jnp.argmax((tile == tile_id).reshape(-1))
+    target = jnp.stack([flat // w, flat % w])
+    stand = target[None, :] - jnp.asarray(minigrid.DIRECTIONS)  # from there heading d reaches the target
+    free = tile[stand[:, 0], stand[:, 1]] == minigrid.FLOOR
+    d = jnp.argmax(free)
+    agent = state.xm.agent.replace(position=stand[d].astype(jnp.int32), direction=d.astype(jnp.int32))
+    return state.replace(xm=state.xm.replace(agent=agent))
+
+
+def _sample_one(key, params: MiniGridParams):
+    """A mid-episode state (a reset, then up to WALK random actions that do not end the episode; on
+    DoorKey a third each with the key carried and with the door open too; every third state one step
+    before the limit), one random action and the step of both the adapter and xminigrid from it."""
+    k_reset, k_len, k_stage, k_act, k_walk, k_late, k_face = jax.random.split(key, 7)
+    state = ENV.reset_env(k_reset, params)
+    stage = jax.random.randint(k_stage, (), 0, 3)
+    if params.task == "DoorKey":
+        state = _doorkey_progress(state, stage)
+    length = jax.random.randint(k_len, (), 0, WALK)
+
+    def body(s, xs):
+        t, k = xs
+        a = jax.random.randint(k, (), 0, minigrid.NUM_ACTIONS)
+        _, s2, _, term, trunc, _ = ENV.step_env(k, s, a, params)
+        go = (t < length) & ~term & ~trunc
+        return jax.tree.map(lambda x, y: jnp.where(go, x, y), s2, s), None
+
+    state, _ = jax.lax.scan(body, state, (jnp.arange(WALK), jax.random.split(k_walk, WALK)))
+    late = jax.random.uniform(k_late) < 1 / 3
+    state = state.replace(
+        xm=state.xm.replace(step_num=jnp.where(late, params.max_steps - 1, state.xm.step_num))
+    )
+    action = jax.random.randint(k_act, (), -1, minigrid.NUM_ACTIONS + 1)  # includes two invalid ones
+    if params.task == "DoorKey":  # a third of the states face the key (then pick it up) or the door (toggle)
+        face = jax.random.uniform(k_face) < 1 / 3
+        key_side = stage == 0
+        faced = jax.tree.map(
+            lambda a, b: jnp.where(key_side, a, b),
+            _facing(state, minigrid.KEY),
+            _facing(state, minigrid.DOOR_LOCKED),
+        )
+        state = jax.tree.map(lambda a, b: jnp.where(face, a, b), faced, state)
+        action = jnp.where(face, jnp.where(key_side, 3, 5), action)
+    obs, new, reward, term, trunc, _ = ENV.step_env(key, state, action, params)
+    theirs = _generic_step(state.xm, jnp.asarray(minigrid.XM_ACTION)[jnp.clip(action, 0, 5)], params)
+    v = params.view_size
+    return {
+        "state": state, "action": action, "obs_before": ENV.get_obs(state, params),
+        "ego": transparent_field_of_view(state.xm.grid, state.xm.agent, v, v),
+        "new": new, "reward": reward, "terminated": term, "truncated": trunc, "obs": obs,
+        "theirs": theirs, "optimal": ENV.optimal_steps(state, params),
+    }  # fmt: skip
+
+
+@functools.cache
+def sample(name: str) -> dict:
+    """``N_STATES`` samples of ``_sample_one`` for one task (numpy), computed once per session."""
+    params = envs.PRESETS[name]
+    keys = jax.random.split(jax.random.key(TASKS.index(name)), N_STATES)
+    out = jax.jit(jax.vmap(_sample_one, in_axes=(0, None)), static_argnums=1)(keys, params)
+    return jax.tree.map(np.asarray, jax.device_get(out))
+
+
+# --------------------------------------------------------------------- registration
+def test_presets_registered_with_xminigrids_parameters():
+    for name in TASKS:
+        env, params = envs.make(name)
+        assert isinstance(env, MiniGrid) and isinstance(params, MiniGridParams)
+        xm_id = envs.XMINIGRID_IDS[name]
+        if xm_id is None:  # MemoryS13: xminigrid's Memory class at its defaults (it registers S8, S16, ...)
+            xm_params = minigrid.xm_env(params.task).default_params()
+        else:
+            assert xm_id in xminigrid.registered_environments()
+            xm_params = xminigrid.make(xm_id)[1]
+        got = (params.height, params.width, params.view_size, params.max_steps)
+        assert got == (xm_params.height, xm_params.width, xm_params.view_size, xm_params.max_steps)
+        assert params.num_actions == 6
+        assert params.obs_shape == (params.height, params.width, 6 + len(params.tiles))
+        assert f"shwm/{name}-v0" in envs.register_gymnasium()
+    assert envs.PRESETS["MiniGrid-Memory-S13"].obs_shape == (7, 13, 10)
+    assert envs.make("MiniGrid-FourRooms", max_steps=50)[1].max_steps == 50
+
+
+def test_actions_are_minigrids():
+    from minigrid.core.actions import Actions  # Farama MiniGrid (the test extra)
+
+    assert minigrid.ACTION_NAMES == tuple(Actions(i).name for i in range(6))
+    s = sample("MiniGrid-FourRooms")
+    a, d0, d1 = s["action"], s["state"].xm.agent.direction, s["new"].xm.agent.direction
+    assert np.all(d1[a == 0] == (d0[a == 0] - 1) % 4) and np.all(d1[a == 1] == (d0[a == 1] + 1) % 4)
+    moved = np.any(s["new"].xm.agent.position != s["state"].xm.agent.position, axis=-1)
+    assert moved.any() and np.all(a[moved] == 2)  # only "forward" moves
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"task": "Maze"}, "task"),
+        ({"view_size": 4}, "view_size"),
+        ({"max_steps": 0}, "max_steps"),
+        ({"task": "Memory", "height": 9, "width": 13}, "height"),
+        ({"task": "DoorKey", "height": 8, "width": 9}, "width"),
+        ({"tiles": (minigrid.WALL, minigrid.WALL)}, "tiles"),
+        ({"tiles": (0,)}, "tiles"),
+    ],
+)
+def test_invalid_params_raise_naming_the_field(kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        MiniGridParams(**kwargs)
+
+
+def test_make_rejects_unknown_override():
+    with pytest.raises(ValueError, match=r"slip_prob.*allowed: task, height"):
+        envs.make("MiniGrid-DoorKey-8x8", slip_prob=0.1)
+
+
+# ------------------------------------------------------------------------ dynamics
+@pytest.mark.parametrize("name", TASKS)
+def test_transitions_agree_with_xminigrids_step(name):
+    s = sample(name)
+    ours, theirs, valid = s["new"].xm, s["theirs"], (s["action"] >= 0) & (s["action"] < 6)
+    assert valid.sum() > N_STATES // 2 and (~valid).sum() > 0
+    v = valid
+    np.testing.assert_array_equal(ours.agent.position[v], theirs.state.agent.position[v])
+    np.testing.assert_array_equal(ours.agent.direction[v], theirs.state.agent.direction[v])
+    np.testing.assert_array_equal(ours.agent.pocket[v], theirs.state.agent.pocket[v])
+    np.testing.assert_array_equal(ours.grid[v], theirs.state.grid[v])
+    np.testing.assert_array_equal(s["reward"][v], theirs.reward[v])
+    xm_term = theirs.discount == 0
+    xm_done = theirs.step_type == 2
+    np.testing.assert_array_equal(s["terminated"][v], xm_term[v])
+    np.testing.assert_array_equal((s["terminated"] | s["truncated"])[v], xm_done[v])
+    assert not np.any(s["terminated"] & s["truncated"])
+    # the time limit fired (every third state starts one step before it), and the steps did something
+    assert s["truncated"].sum() >= N_STATES // 6
+    assert np.any(ours.agent.position != s["state"].xm.agent.position, -1).sum() >= 3
+    # an action outside 0..5 is a no-op that takes a step
+    bad = ~valid
+    np.testing.assert_array_equal(ours.grid[bad], s["state"].xm.grid[bad])
+    np.testing.assert_array_equal(ours.agent.position[bad], s["state"].xm.agent.position[bad])
+    np.testing.assert_array_equal(ours.step_num[bad], s["state"].xm.step_num[bad] + 1)
+    assert np.all(s["reward"][bad] == 0) and not s["terminated"][bad].any()
+
+
+def test_doorkey_samples_cover_key_and_door_and_goal():
+    s = sample("MiniGrid-DoorKey-8x8")
+    tiles = s["state"].xm.grid[..., 0]
+    carried = s["state"].xm.agent.pocket[:, 0] == minigrid.KEY
+    door_open = np.any(tiles == minigrid.DOOR_OPEN, axis=(1, 2))
+    assert carried.sum() >= 10 and door_open.sum() >= 10
+    # the sampled steps include a pickup and an opened door (xminigrid's own step agrees on them)
+    new_tiles, new_pocket = s["new"].xm.grid[..., 0], s["new"].xm.agent.pocket[:, 0]
+    assert np.any((new_pocket == minigrid.KEY) & ~carried)
+    assert np.any(np.any(new_tiles == minigrid.DOOR_OPEN, axis=(1, 2)) & ~door_open)
+
+
+def test_memory_wrong_object_terminates_without_success():
+    name = "MiniGrid-Memory-S13"
+    params = envs.PRESETS[name]
+    state = jax.tree.map(lambda x: x[0], sample(name)["state"])
+    ok, bad = state.xm.carry.success_pos, state.xm.carry.failure_pos
+    rows = []
+    for cell in (ok, bad):  # stand between the two objects, face one cell, step forward
+        heading = 0 if cell[0] < 3 else 2  # up to row 2, down to row 4
+        agent = state.xm.agent.replace(position=np.array([3, cell[1]], np.int32), direction=np.int32(heading))
+        rows.append(state.replace(xm=state.xm.replace(agent=agent, step_num=np.int32(0))))
+    rows += [rows[0]] * (_PER * 6 - 2)  # the brute-force search's batch: no extra compile
+    batch = jax.tree.map(lambda *x: np.stack(x), *rows)
+    new, reward, term, trunc = jax.device_get(
+        _batched_transition(name)(batch, np.full(_PER * 6, 2, np.int32), params)
+    )
+    success = np.asarray(ENV.is_success(term, reward))
+    np.testing.assert_array_equal(new.xm.agent.position[:2], np.stack([ok, bad]))
+    assert term[0] and not trunc[0] and reward[0] > 0 and success[0]
+    assert term[1] and not trunc[1] and reward[1] == 0 and not success[1]
+
+
+# --------------------------------------------------------------------- observation
+def _global_cell(pos, d, i, j, v):
+    """The grid cell of egocentric cell (i, j): the agent sits at (v - 1, v // 2) facing up."""
+    ahead, lateral = v - 1 - i, j - v // 2
+    fwd, right = minigrid.DIRECTIONS[d], minigrid.DIRECTIONS[(d + 1) % 4]
+    return pos + ahead * fwd + lateral * right
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_observation_places_every_visible_tile_at_its_cell(name):
+    params = envs.PRESETS[name]
+    s = sample(name)
+    v, h, w, k = params.view_size, params.height, params.width, len(params.tiles)
+    xm = s["state"].xm
+    for b in range(N_STATES):
+        obs, ego, grid = s["obs_before"][b], s["ego"][b], xm.grid[b]
+        pos, d = xm.agent.position[b], int(xm.agent.direction[b])
+        expected = np.zeros((h, w, k), np.float32)
+        for i in range(v):
+            for j in range(v):
+                r, c = _global_cell(pos, d, i, j, v)
+                if not (0 <= r < h and 0 <= c < w):
+                    assert ego[i, j, 0] == minigrid.EMPTY  # xminigrid pads off the grid with EMPTY
+                    continue
+                np.testing.assert_array_equal(ego[i, j], grid[r, c])  # the geometry is xminigrid's
+                expected[r, c, params.tiles.index(int(ego[i, j, 0]))] = 1.0
+        np.testing.assert_array_equal(obs[..., 6:], expected)
+        agent = np.zeros((h, w), np.float32)
+        agent[pos[0], pos[1]] = 1.0
+        np.testing.assert_array_equal(obs[..., 0], agent)
+        np.testing.assert_array_equal(obs[..., 1:5], agent[..., None] * (np.arange(4) == d))
+        np.testing.assert_array_equal(obs[..., 5], agent * (xm.agent.pocket[b, 0] != minigrid.EMPTY))
+    assert s["obs_before"].dtype == np.float32 and s["obs_before"].shape[1:] == params.obs_shape
+    # after the step: the step's observation is that of its new state
+    assert s["obs"][..., 0].sum() == N_STATES
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_tiles_cover_the_task_and_colour_follows_the_tile(name):
+    """The observation drops colour and keeps the preset's tiles: lossless when every tile the task
+    shows is listed and each tile type has one colour."""
+    params = envs.PRESETS[name]
+    s = sample(name)
+    grids = np.concatenate([s["state"].xm.grid, s["new"].xm.grid])
+    assert set(np.unique(grids[..., 0]).tolist()) <= set(params.tiles)
+    for t in np.unique(grids[..., 0]):
+        assert len(np.unique(grids[..., 1][grids[..., 0] == t])) == 1, (name, t)
+
+
+# ------------------------------------------------------------------- optimal steps
+def _brute_force_steps(name: str, start, max_depth: int = 60) -> int:
+    """Fewest actions from ``start`` to a successful step, by breadth-first search over the states the
+    adapter's own transition reaches (the clock held at 0, so only the dynamics count)."""
+    params = envs.PRESETS[name]
+    per = _PER
+    step = _batched_transition(name)
+
+    def ident(s):
+        return (s.xm.agent.position.tobytes(), int(s.xm.agent.direction), s.xm.agent.pocket.tobytes(),
+                s.xm.grid.tobytes())  # fmt: skip
+
+    frontier, seen = [start], {ident(start)}
+    for depth in range(1, max_depth + 1):
+        nxt = []
+        for lo in range(0, len(frontier), per):
+            chunk = frontier[lo : lo + per]
+            pad = chunk + [chunk[0]] * (per - len(chunk))
+            # row 6 i + a: state i of the chunk, action a
+            stacked = jax.tree.map(lambda *x: np.repeat(np.stack(x), 6, axis=0), *pad)
+            actions = np.tile(np.arange(6, dtype=np.int32), per)
+            new, reward, term, _ = jax.device_get(step(stacked, actions, params))
+            for q in range(len(chunk) * 6):
+                if term[q] and reward[q] > 0:
+                    return depth
+                if term[q]:
+                    continue
+                s = jax.tree.map(lambda x, q=q: x[q], new)
+                s = s.replace(xm=s.xm.replace(step_num=np.int32(0)))
+                if ident(s) not in seen:
+                    seen.add(ident(s))
+                    nxt.append(s)
+        frontier = nxt
+    raise AssertionError(f"no success within {max_depth} actions")
+
+
+_PER = 10  # states per call of the search, each with all 6 actions (a fixed batch: one compile)
+
+
+@functools.cache
+def _batched_transition(name: str):
+    del name  # one jitted function per task (its params are static)
+    return jax.jit(
+        lambda s, a, p: jax.vmap(ENV.transition, in_axes=(None, 0, 0, None))(jax.random.key(0), s, a, p),
+        static_argnums=2,
+    )
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_optimal_steps_equal_a_brute_force_search(name):
+    s = sample(name)
+    state = s["state"]
+    picks = [0, 1, 2]
+    if name == "MiniGrid-DoorKey-8x8":  # one state per stage: key on the floor, carried, door open
+        carried = state.xm.agent.pocket[:, 0] == minigrid.KEY
+        opened = np.any(state.xm.grid[..., 0] == minigrid.DOOR_OPEN, axis=(1, 2))
+        picks = [int(np.flatnonzero(m)[0]) for m in (~carried, carried & ~opened, opened)]
+    for b in picks:
+        one = jax.tree.map(lambda x, b=b: x[b], state)
+        one = one.replace(xm=one.xm.replace(step_num=np.int32(0)))
+        assert int(s["optimal"][b]) == _brute_force_steps(name, one), (name, b)
+
+
+def test_oracle_follows_optimal_steps():
+    from shwm_jax.core import evaluate
+
+    res = evaluate.evaluate_reference(0, "MiniGrid-DoorKey-8x8", "oracle", num_episodes=8)
+    assert res["success_rate"] == 1.0 and res["path_efficiency"] == 1.0 and res["timeout_rate"] == 0.0
+    assert res["trajectory_length"] == res["optimal_length"] > 5
+
+
+# ------------------------------------------------------------------------ end to end
+def test_train_smoke_runs_end_to_end_on_doorkey(tmp_path):
+    out = tmp_path / "run"
+    env = {**os.environ, "SHWM_CODE_VERSION": "tests"}
+    args = ["--preset", "smoke", "--env", "MiniGrid-DoorKey-8x8", "--num-seeds", "1", "--eval-episodes", "8"]
+    # 4 training episodes of 640 steps are plenty for a smoke run (compilation is most of its time)
+    args += ["--set", "collect_episodes=6", "wm_epochs=1"]
+    args += ["--quiet", "--no-checkpoints", "--no-tensorboard", "--out", str(out)]
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "train.py"), *args], cwd=ROOT, env=env, capture_output=True, text=True,
+        timeout=900,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    from shwm_jax.run import results
+
+    metrics = json.loads((out / "metrics.json").read_text())
+    results.validate_metrics(metrics)
+    assert metrics["env"] == "MiniGrid-DoorKey-8x8" and metrics["variant"] == "shwm-nm"
+    assert metrics["references"]["oracle"]["summary"]["success_rate"]["mean"] == 1.0
+    ev = metrics["per_seed"][0]["eval"]
+    assert np.isfinite(ev["recon_mse"]) and 0.0 <= ev["success_rate"] <= 1.0
+    assert ev["trajectory_length"] <= 640 and ev["optimal_length"] > 0
+    # the saved agent acts on MiniGrid's 6 actions: the policy head and the ensemble's action input
+    from shwm_jax.run import saved_agent
+
+    agent_params, wm_params = saved_agent.load_run(out).params(0)
+    assert agent_params["policy"]["Dense_2"]["kernel"].shape[-1] == 6
+    assert wm_params["ensemble"]["members"]["fc0"]["kernel"].shape[-2] == 32 + 6
+
+
+def test_baselines_and_agent_size_their_heads_to_the_env():
+    from shwm_jax.core import agent, baselines, config, world_model
+
+    for name, n in (("MiniGrid-Memory-S13", 6), ("GridNav-Paper-8x8", 4)):
+        cfg = config.get_preset("smoke", env_id=name)
+        obs = jnp.zeros(envs.PRESETS[name].obs_shape)
+        for variant in ("ppo-mlp", "ppo-gru"):
+            c = cfg.for_variant(variant)
+            params = baselines.init_params(jax.random.key(0), c)
+            _, logits, _ = baselines.apply(params, c, jnp.zeros((c.baseline_hidden,)), obs, jnp.bool_(True))
+            assert logits.shape == (n,)
+        assert agent.init_agent_params(jax.random.key(0), cfg)["policy"]["Dense_2"]["kernel"].shape[-1] == n
+        wm = world_model.init_world_model(jax.random.key(0), cfg, obs.shape)
+        members = world_model.predict_next(wm, jnp.zeros((cfg.latent_dim,)), jnp.int32(n - 1), cfg)
+        assert members.shape == (cfg.ensemble_size, cfg.latent_dim)
+        assert wm["ensemble"]["members"]["fc0"]["kernel"].shape[-2] == cfg.latent_dim + n
