@@ -363,8 +363,8 @@ def test_train_smoke_runs_end_to_end_on_doorkey(tmp_path):
     out = tmp_path / "run"
     env = {**os.environ, "SHWM_CODE_VERSION": "tests"}
     args = ["--preset", "smoke", "--env", "MiniGrid-DoorKey-8x8", "--num-seeds", "1", "--eval-episodes", "8"]
-    # 4 training episodes of 640 steps are plenty for a smoke run (compilation is most of its time)
-    args += ["--set", "collect_episodes=6", "wm_epochs=1"]
+    # 7 training episodes of 640 steps are plenty for a smoke run (compilation is most of its time)
+    args += ["--set", "collect_episodes=10", "wm_epochs=1"]
     args += ["--quiet", "--no-checkpoints", "--no-tensorboard", "--out", str(out)]
     proc = subprocess.run(
         [sys.executable, str(ROOT / "train.py"), *args], cwd=ROOT, env=env, capture_output=True, text=True,
@@ -391,16 +391,20 @@ def test_train_smoke_runs_end_to_end_on_doorkey(tmp_path):
 def test_baselines_and_agent_size_their_heads_to_the_env():
     from shwm_jax.core import agent, baselines, config, world_model
 
-    for name, n in (("MiniGrid-Memory-S13", 6), ("GridNav-Paper-8x8", 4)):
+    key = jax.random.key(0)
+    for name, n in (("MiniGrid-Memory-S13", 6), ("GridNav-Paper-8x8", 4)):  # shapes only: eval_shape
         cfg = config.get_preset("smoke", env_id=name)
         obs = jnp.zeros(envs.PRESETS[name].obs_shape)
         for variant in ("ppo-mlp", "ppo-gru"):
             c = cfg.for_variant(variant)
-            params = baselines.init_params(jax.random.key(0), c)
-            _, logits, _ = baselines.apply(params, c, jnp.zeros((c.baseline_hidden,)), obs, jnp.bool_(True))
+            params = jax.eval_shape(baselines.init_params, key, c)
+            h = jnp.zeros((c.baseline_hidden,))
+            _, logits, _ = jax.eval_shape(baselines.apply, params, c, h, obs, jnp.bool_(True))
             assert logits.shape == (n,)
-        assert agent.init_agent_params(jax.random.key(0), cfg)["policy"]["Dense_2"]["kernel"].shape[-1] == n
-        wm = world_model.init_world_model(jax.random.key(0), cfg, obs.shape)
-        members = world_model.predict_next(wm, jnp.zeros((cfg.latent_dim,)), jnp.int32(n - 1), cfg)
-        assert members.shape == (cfg.ensemble_size, cfg.latent_dim)
+        policy = jax.eval_shape(agent.init_agent_params, key, cfg)["policy"]
+        assert policy["Dense_2"]["kernel"].shape[-1] == n
+        wm = jax.eval_shape(functools.partial(world_model.init_world_model, obs_shape=obs.shape), key, cfg)
         assert wm["ensemble"]["members"]["fc0"]["kernel"].shape[-2] == cfg.latent_dim + n
+        z = jnp.zeros((cfg.latent_dim,))
+        members = jax.eval_shape(world_model.predict_next, wm, z, jnp.int32(n - 1), cfg)
+        assert members.shape == (cfg.ensemble_size, cfg.latent_dim)
