@@ -486,7 +486,8 @@ BAD_FIELDS = [
     ("max_grad_norm", 0.0), ("map_alpha", 1.5), ("map_beta", -0.1), ("discount", 1.01), ("gae_lambda", -0.1),
     ("eps_max", 1.5), ("eps_min", -0.1), ("eps_decay", 1.1), ("clip_eps", 0.0), ("clip_eps", 1.0),
     ("eps_min", 0.5), ("logvar_min", 5.0), ("num_minibatches", 3), ("collect_episodes", 1),
-    ("wm_batch_size", 20_000),
+    ("collect_episodes", 6),  # 4 train, 0 validation, 2 test episodes: nothing to validate on
+    ("wm_batch_size", 20_000), ("obs_embed_dim", -1), ("obs_embed_dim", 1.5),
 ]  # fmt: skip
 
 

@@ -316,6 +316,13 @@ class Config:
         n_train = int(self.collect_episodes * self.train_frac)
         if n_train < 1:
             bad("collect_episodes", f"large enough that train_frac={self.train_frac} of it is >= 1 episode")
+        n_val = int(self.collect_episodes * self.val_frac)
+        if self.uses_world_model and (n_val < 1 or self.collect_episodes - n_train - n_val < 1):
+            bad(
+                "collect_episodes",
+                f"large enough that the validation (val_frac={self.val_frac}) and test splits hold >= 1 "
+                f"episode each (they get {n_val} and {self.collect_episodes - n_train - n_val})",
+            )
         max_len = envs.PRESETS[self.env_id].max_steps
         if self.wm_batch_size > n_train * max_len:
             bad("wm_batch_size", f"<= the training split's capacity ({n_train * max_len} transitions)")
