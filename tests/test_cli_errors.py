@@ -7,7 +7,7 @@ from train_runs import run_train
 from shwm_jax.run import cli, driver
 
 CASES = [
-    (["--preset", "nope"], ["--preset", "'nope'", "allowed: paper, full, rooms, smoke"]),
+    (["--preset", "nope"], ["--preset", "'nope'", "allowed: paper, full, rooms, rooms-obs, smoke"]),
     (["--variant", "nope"], ["variant", "'nope'", "allowed"]),
     (["--variant", "oracle"], ["variant", "reference policy"]),
     (["--env", "GridNav-Nope"], ["env_id", "GridNav-Nope", "allowed"]),

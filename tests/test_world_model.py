@@ -503,7 +503,7 @@ def test_validate_rejects_no_ensemble_with_five_members():
         get_preset("paper").replace(variant="no-ensemble").validate()
 
 
-@pytest.mark.parametrize("preset", ["paper", "full", "rooms", "smoke"])
+@pytest.mark.parametrize("preset", ["paper", "full", "rooms", "rooms-obs", "smoke"])
 def test_presets_and_variants_validate(preset):
     from shwm_jax.core.config import VARIANTS
 

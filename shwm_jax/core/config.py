@@ -40,7 +40,7 @@ MAP_WRITE_UNCERTAINTY = ("local", "total")
 MAP_READ = ("pooled", "literal")
 POLICY_LATENT = ("mean", "sample")
 LR_SCHEDULES = ("constant", "linear", "cosine")
-PRESETS = ("paper", "full", "rooms", "smoke")
+PRESETS = ("paper", "full", "rooms", "rooms-obs", "smoke")
 # Static fields only the host-side driver reads (``runner.SeedRunner``'s checkpoint cadence): the
 # programs see them at their defaults (``Config.without_host_only``) and the resume fingerprint
 # (``train.run_fingerprint``) leaves them out.
@@ -185,7 +185,8 @@ class Config:
         elif variant == "no-uncertainty-propagation":
             cfg = cfg.replace(map_gamma=0.0)
         elif variant in BASELINES:  # plain PPO: no bonus, no epsilon-random actions (DESIGN §9)
-            cfg = cfg.replace(eta=0.0, eps_max=0.0, eps_min=0.0)
+            # (and no extra observation embedding: the baseline's network sees the observation)
+            cfg = cfg.replace(eta=0.0, eps_max=0.0, eps_min=0.0, obs_embed_dim=0)
         return cfg
 
     def without_host_only(self) -> Config:
@@ -337,7 +338,8 @@ def _num(v) -> float:
 
 
 def get_preset(name: str, **overrides) -> Config:
-    """``paper`` (Algorithm 1 as written), ``full``, ``rooms`` or ``smoke``, with field overrides."""
+    """``paper`` (Algorithm 1 as written), ``full``, ``rooms``, ``rooms-obs`` (``rooms`` with
+    ``obs_embed_dim=64``, not in the paper) or ``smoke``, with field overrides."""
     if name == "paper":
         cfg = Config(preset="paper")
     elif name == "full":
@@ -365,6 +367,8 @@ def get_preset(name: str, **overrides) -> Config:
             lr_schedule="linear",
             ent_coef=0.003,
         )
+    elif name == "rooms-obs":  # rooms + the heads' observation embedding (not in the paper; rooms-tuning.md)
+        cfg = get_preset("rooms").replace(preset="rooms-obs", obs_embed_dim=64)
     elif name == "smoke":
         cfg = Config(
             preset="smoke",

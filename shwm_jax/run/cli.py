@@ -209,7 +209,8 @@ processes.
 class TrainArgs:
     preset: str = "full"
     """Budget preset: full (an agent that works) | paper (Algorithm 1's own budget) | rooms (phase 3
-    tuned for GridNav-Rooms-13x13) | smoke (tests)."""
+    tuned for GridNav-Rooms-13x13) | rooms-obs (rooms + the heads' observation embedding, not in the paper)
+    | smoke (tests)."""
     variant: str = "shwm-nm"
     """shwm-nm | no-map | no-uncertainty-propagation | no-ensemble | no-bonus | deterministic-latent, or a
     baseline not in the paper: ppo-mlp (PPO on the observation) | ppo-gru (the same with a GRU)."""
@@ -356,7 +357,7 @@ class ExperimentsArgs:
     tables: tuple[int, ...] = (3, 4, 5)
     """Which of the paper's tables to reproduce (3 4 5)."""
     preset: str = "paper"
-    """Budget preset: paper | full | rooms | smoke."""
+    """Budget preset: paper | full | rooms | rooms-obs | smoke."""
     env: str = "GridNav-Paper-8x8"
     """GridNav-Paper-8x8 | GridNav-PO-8x8 | GridNav-Rooms-13x13."""
     num_seeds: int = 10
