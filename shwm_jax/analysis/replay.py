@@ -27,6 +27,7 @@ from matplotlib import animation
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from envs.grid_nav import ACTION_NAMES  # GridNav's; an episode's "action_names" replace them
 from shwm_jax.analysis import plots
 
 __all__ = [
@@ -43,7 +44,6 @@ __all__ = [
 REPLAY_FIGSIZE = (9.6, 5.4)  # inches; at plots.DPI = 100: 960 x 540 px
 REPLAY_FPS = 4
 HOLD_FRAMES = 4  # the final frame of every episode is shown for HOLD_FRAMES / REPLAY_FPS s
-ACTION_NAMES = ("up", "down", "left", "right")  # GridNav's; an episode's "action_names" replace them
 STRIPS = (  # key, label, line style, marker
     ("u_enc", r"$U_\mathrm{enc}$", "-.", "^"),
     ("u_dyn", r"$U_\mathrm{dyn}$", ":", "s"),
