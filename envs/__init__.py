@@ -41,6 +41,12 @@ PRESETS: dict[str, EnvParams | MiniGridParams] = {
         tiles=(minigrid.FLOOR, minigrid.WALL, minigrid.GOAL, minigrid.KEY, minigrid.DOOR_LOCKED,
                minigrid.DOOR_CLOSED, minigrid.DOOR_OPEN),
     ),
+    # = xminigrid "MiniGrid-MemoryS8": the same task with a 2-cell corridor (7x8, 3x3 view, 5 * 8^2 = 320
+    # steps); the agent starts at one of 5 cells (S13: 10), with the cue in view from the first only.
+    "MiniGrid-Memory-S8": MiniGridParams(
+        task="Memory", height=7, width=8, view_size=3, max_steps=320,
+        tiles=(minigrid.FLOOR, minigrid.WALL, minigrid.BALL, minigrid.KEY),
+    ),
     # MiniGrid's MemoryS13: xminigrid's Memory class at its defaults (7x13, 3x3 view, 5 * 13^2 = 845
     # steps); xminigrid registers MemoryS8/16/32/64/128 but not S13.
     "MiniGrid-Memory-S13": MiniGridParams(
@@ -50,7 +56,7 @@ PRESETS: dict[str, EnvParams | MiniGridParams] = {
 }  # fmt: skip
 # The xminigrid environment each MiniGrid preset equals (None: the class at its default params).
 XMINIGRID_IDS = {"MiniGrid-FourRooms": "MiniGrid-FourRooms", "MiniGrid-DoorKey-8x8": "MiniGrid-DoorKey-8x8",
-                 "MiniGrid-Memory-S13": None}  # fmt: skip
+                 "MiniGrid-Memory-S8": "MiniGrid-MemoryS8", "MiniGrid-Memory-S13": None}  # fmt: skip
 
 
 def make(name: str, **overrides) -> tuple[GridNav | MiniGrid, EnvParams | MiniGridParams]:
