@@ -28,7 +28,7 @@ from envs import minigrid
 from envs.minigrid import MiniGrid, MiniGridParams
 
 ROOT = Path(__file__).resolve().parents[1]
-TASKS = ("MiniGrid-FourRooms", "MiniGrid-DoorKey-8x8", "MiniGrid-Memory-S13")
+TASKS = ("MiniGrid-FourRooms", "MiniGrid-DoorKey-8x8", "MiniGrid-Memory-S8", "MiniGrid-Memory-S13")
 ENV = MiniGrid()
 N_STATES = 96  # random states per task
 WALK = 48  # at most this many steps from the reset to a sampled state

@@ -216,7 +216,8 @@ class TrainArgs:
     baseline not in the paper: ppo-mlp (PPO on the observation) | ppo-gru (the same with a GRU)."""
     env: str = "GridNav-Paper-8x8"
     """GridNav-Paper-8x8 | GridNav-PO-8x8 | GridNav-Rooms-13x13, or a MiniGrid task of xminigrid:
-    MiniGrid-FourRooms | MiniGrid-DoorKey-8x8 | MiniGrid-Memory-S13 (envs.PRESETS)."""
+    MiniGrid-FourRooms | MiniGrid-DoorKey-8x8 | MiniGrid-Memory-S8 |
+    MiniGrid-Memory-S13 (envs.PRESETS)."""
     num_seeds: int = 5
     """Number of seeds, run vmapped (and sharded over --devices)."""
     seed: int = 0
@@ -361,7 +362,8 @@ class ExperimentsArgs:
     """Budget preset: paper | full | rooms | rooms-obs | smoke."""
     env: str = "GridNav-Paper-8x8"
     """GridNav-Paper-8x8 | GridNav-PO-8x8 | GridNav-Rooms-13x13, or a MiniGrid task of xminigrid:
-    MiniGrid-FourRooms | MiniGrid-DoorKey-8x8 | MiniGrid-Memory-S13 (envs.PRESETS)."""
+    MiniGrid-FourRooms | MiniGrid-DoorKey-8x8 | MiniGrid-Memory-S8 |
+    MiniGrid-Memory-S13 (envs.PRESETS)."""
     num_seeds: int = 10
     """Seeds per row, vmapped."""
     seed: int = 0
