@@ -1,6 +1,6 @@
 """MiniGrid tasks of XLand-MiniGrid (``xminigrid``) behind the project's env API (DESIGN §2).
 
-    env, params = envs.make("MiniGrid-FourRooms")      # also "MiniGrid-DoorKey-8x8", "MiniGrid-Memory-S8"/"-S13"
+    env, params = envs.make("MiniGrid-FourRooms")  # also "MiniGrid-DoorKey-8x8", "MiniGrid-Memory-S8"/"-S13"
     obs, state = env.reset(key, params)
     obs, state, reward, terminated, truncated, info = env.step(key, state, action, params)
 
