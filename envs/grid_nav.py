@@ -101,6 +101,11 @@ class EnvParams:
         return (self.size, self.size, self.num_channels)
 
     @property
+    def channel_names(self) -> tuple[str, ...]:
+        """The observation's channels in order (Fig. 7's legend): agent, goal, noise[, walls]."""
+        return ("agent", "goal", "noise", "walls")[: self.num_channels]
+
+    @property
     def num_actions(self) -> int:
         return NUM_ACTIONS
 

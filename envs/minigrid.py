@@ -145,6 +145,13 @@ class MiniGridParams:
         return (self.height, self.width, self.num_channels)
 
     @property
+    def channel_names(self) -> tuple[str, ...]:
+        """The observation's channels in order: agent, its heading (4), carrying, then one per tile of
+        ``tiles`` (``TILE_NAMES``; the wall plane is named ``walls``, as GridNav's, for Fig. 7)."""
+        fixed = ("agent", "heading_up", "heading_right", "heading_down", "heading_left", "carrying")
+        return fixed + tuple("walls" if t == WALL else TILE_NAMES[t] for t in self.tiles)
+
+    @property
     def obs_high(self) -> float:
         """Upper bound of every observation entry (the gymnasium Box)."""
         return 1.0

@@ -408,3 +408,23 @@ def test_baselines_and_agent_size_their_heads_to_the_env():
         z = jnp.zeros((cfg.latent_dim,))
         members = jax.eval_shape(world_model.predict_next, wm, z, jnp.int32(n - 1), cfg)
         assert members.shape == (cfg.ensemble_size, cfg.latent_dim)
+
+
+def test_fig7_draws_a_minigrid_observation_with_its_own_channel_names(tmp_path):
+    from shwm_jax.analysis import plots
+    from shwm_jax.run import experiments
+
+    for params in envs.PRESETS.values():
+        assert len(params.channel_names) == params.num_channels
+    name = "MiniGrid-Memory-S8"
+    (tmp_path / "experiment.json").write_text(json.dumps({"env": name}))
+    names = experiments._channel_names(tmp_path)  # what make_figures passes to Fig. 7
+    assert names == envs.PRESETS[name].channel_names and len(names) == 10 and "walls" in names
+    assert experiments._channel_names(tmp_path / "absent") == ("agent", "goal", "noise", "walls")
+    env, params = envs.make(name)
+    obs, _ = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.key(0), 2), params)
+    obs = np.asarray(obs)
+    out = plots.fig7_reconstructions(obs, obs, tmp_path / "fig7.png", channel_names=names)
+    assert Path(out).stat().st_size > 0
+    with pytest.raises(ValueError, match="C = 10"):  # GridNav's four names (make_figures before the fix)
+        plots.fig7_reconstructions(obs, obs, tmp_path / "bad.png")

@@ -34,6 +34,7 @@ from typing import Any
 import jax
 import numpy as np
 
+import envs
 from shwm_jax.analysis import plots, report, trajectory
 from shwm_jax.core import calibration
 from shwm_jax.core.algorithm import ppo_env_steps, pretrain_signature
@@ -257,6 +258,16 @@ def _env_steps_axis(run_dir: Path) -> tuple[int, int] | None:
         return None
 
 
+def _channel_names(out_dir: Path) -> tuple[str, ...]:
+    """The observation channels of the env recorded in ``out_dir/experiment.json`` (GridNav's four
+    when it names none: an older or hand-made directory)."""
+    try:
+        env_id = json.loads((out_dir / "experiment.json").read_text())["env"]
+        return envs.PRESETS[env_id].channel_names
+    except (OSError, ValueError, KeyError):
+        return ("agent", "goal", "noise", "walls")
+
+
 def make_figures(out_dir, variants: Sequence[str], main_variant: str = "shwm-nm") -> dict[str, str]:
     """Draw Figs. 2-8 from ``artifacts/`` into ``figures/``; returns {file: error} for figures that failed."""
     out_dir = Path(out_dir)
@@ -328,7 +339,11 @@ def make_figures(out_dir, variants: Sequence[str], main_variant: str = "shwm-nm"
             "fig6_map_features.png",
             lambda p: plots.fig6_map_features(ep["final_features"], ep["map_uncertainty"][-1], p),
         )
-        attempt("fig7_reconstructions.png", lambda p: plots.fig7_reconstructions(ep["obs"], ep["recon"], p))
+        names = _channel_names(out_dir)
+        attempt(
+            "fig7_reconstructions.png",
+            lambda p: plots.fig7_reconstructions(ep["obs"], ep["recon"], p, channel_names=names),
+        )
     if (art / "calibration.npz").exists():
         c = dict(np.load(art / "calibration.npz"))
         attempt("fig8_reliability.png", lambda p: plots.fig8_reliability(c["var"], c["err"], p))
