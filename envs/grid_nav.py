@@ -31,6 +31,7 @@ NUM_ACTIONS = 4
 # 0 up (row-1), 1 down (row+1), 2 left (col-1), 3 right (col+1)
 ACTION_DELTAS = np.array([[-1, 0], [1, 0], [0, -1], [0, 1]], dtype=np.int32)
 ACTION_NAMES = ("up", "down", "left", "right")
+CHANNEL_NAMES = ("agent", "goal", "noise", "walls")  # obs channels; walls only with inner walls
 
 
 @struct.dataclass
@@ -103,7 +104,7 @@ class EnvParams:
     @property
     def channel_names(self) -> tuple[str, ...]:
         """The observation's channels in order (Fig. 7's legend): agent, goal, noise[, walls]."""
-        return ("agent", "goal", "noise", "walls")[: self.num_channels]
+        return CHANNEL_NAMES[: self.num_channels]
 
     @property
     def num_actions(self) -> int:

@@ -35,6 +35,7 @@ import jax
 import numpy as np
 
 import envs
+from envs import grid_nav
 from shwm_jax.analysis import plots, report, trajectory
 from shwm_jax.core import calibration
 from shwm_jax.core.algorithm import ppo_env_steps, pretrain_signature
@@ -245,8 +246,6 @@ SAMPLE_EFFICIENCY_ROWS = ("shwm-nm", "no-map", "ppo-gru", "ppo-mlp")  # Fig. 10'
 def _env_steps_axis(run_dir: Path) -> tuple[int, int] | None:
     """(env steps before the first PPO update, env steps per update) of a variant's run directory
     (its config.json), per seed: phase 1's episodes at their step limit for a world-model variant."""
-    import envs
-
     try:
         cfg = json.loads((run_dir / "config.json").read_text())["config"]
         per = int(cfg["num_envs"]) * int(cfg["rollout_steps"])
@@ -259,13 +258,13 @@ def _env_steps_axis(run_dir: Path) -> tuple[int, int] | None:
 
 
 def _channel_names(out_dir: Path) -> tuple[str, ...]:
-    """The observation channels of the env recorded in ``out_dir/experiment.json`` (GridNav's four
-    when it names none: an older or hand-made directory)."""
+    """The observation channels of the env recorded in ``out_dir/experiment.json`` (GridNav's
+    ``CHANNEL_NAMES`` when it names none: an older or hand-made directory)."""
     try:
         env_id = json.loads((out_dir / "experiment.json").read_text())["env"]
         return envs.PRESETS[env_id].channel_names
     except (OSError, ValueError, KeyError):
-        return ("agent", "goal", "noise", "walls")
+        return grid_nav.CHANNEL_NAMES
 
 
 def make_figures(out_dir, variants: Sequence[str], main_variant: str = "shwm-nm") -> dict[str, str]:
