@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import importlib.util
 import json
 import math
 import shutil
@@ -401,7 +402,7 @@ def test_runs_without_the_sampled_evaluation_still_render(tmp_path):
     )
 
 
-@pytest.mark.parametrize("name", ["full-paper", "full-po", "paper", "rooms"])
+@pytest.mark.parametrize("name", ["full-paper", "full-po", "paper", "rooms", "minigrid-memory-s8"])
 def test_committed_results_render_with_their_numbers(tmp_path, name):
     """Every committed table re-renders with the current report, its greedy numbers unchanged and
     its sampled-evaluation column filled (tables without one, "–", are covered by
@@ -553,3 +554,60 @@ def test_clip_fractions_use_only_the_policy_rows(tmp_path):
     path = tmp_path / "history.csv"
     _write_history(path, {3: [0.25, 0.75], 7: [1.0]})
     assert report.clip_fractions(path) == {3: 0.5, 7: 1.0}
+
+
+@pytest.mark.parametrize(
+    ("variants", "agent"),
+    [
+        (VARIANTS, "shwm-nm"),
+        (("no-map",), "no-map"),
+        (("ppo-mlp", "no-bonus"), "no-bonus"),
+        (("ppo-gru",), "ppo-gru"),
+    ],
+)
+def test_figure_captions_name_the_variant_the_figures_draw(tmp_path, variants, agent):
+    """A directory without `shwm-nm` (e.g. a `no-map` row of its own) draws its single-agent figures
+    from another variant (``figure_variant``, which ``experiments`` uses too); the captions say which."""
+    assert report.figure_variant(variants) == agent
+    figs = ("fig2_uncertainty.png", "fig3_learning_curves.png", "fig4_uncertainty_heatmap.png")
+    d = write_fixture(tmp_path / "exp", variants=variants, figures=figs)
+    text = report.build_report(d)
+    section = text[text.index("Figs. 4–7 show") :]
+    assert f"seed 0's trained `{agent}` agent:" in section
+    assert f"Uncertainty components of `{agent}` over" in section
+    assert (f"exploration rate ε of `{agent}`" in section) == (agent not in BASELINES)
+    assert f"trained `{agent}` agent, cropped" in section
+    if agent != "shwm-nm":
+        assert "`shwm-nm` agent" not in section and "{agent}" not in section
+
+
+def test_compare_rows_tests_rows_of_two_directories_against_a_reference(tmp_path):
+    """benchmarks/compare_rows.py: per-seed Welch / permutation against a reference row of another
+    directory, Holm over the compared rows; a different env or seeds is refused."""
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "compare_rows.py"
+    spec = importlib.util.spec_from_file_location("compare_rows", path)
+    compare_rows = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(compare_rows)
+
+    a = write_fixture(tmp_path / "a", variants=("ppo-mlp", "ppo-gru", "no-map"))
+    b = write_fixture(tmp_path / "b", variants=("shwm-nm",))
+    out = tmp_path / "cmp.json"
+    rows = [f"{a}:ppo-gru", f"{a}:no-map", f"{b}:shwm-nm"]
+    assert compare_rows.main(["--against", f"{a}:ppo-mlp", "--rows", *rows, "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    greedy = res["blocks"]["eval"]
+    ref = np.asarray(SUCCESS["ppo-mlp"])
+    assert greedy["reference"]["mean"] == pytest.approx(ref.mean())
+    welch = [stats.welch_t_test(np.asarray(SUCCESS[r.split(":")[-1]]), ref) for r in rows]
+    for r, w, h in zip(greedy["rows"], welch, stats.holm(welch), strict=True):
+        assert r["welch_p"] == pytest.approx(w) and r["welch_holm"] == pytest.approx(h)
+    assert greedy["rows"][0]["diff"] == pytest.approx(np.mean(SUCCESS["ppo-gru"]) - ref.mean())
+    sampled = res["blocks"]["eval_sampled"]["rows"][2]
+    assert sampled["mean"] == pytest.approx(np.mean(SAMPLED_SUCCESS["shwm-nm"]))
+
+    exp = json.loads((b / "experiment.json").read_text())
+    results.write_json(b / "experiment.json", {**exp, "env": "GridNav-PO-8x8"})
+    with pytest.raises(SystemExit, match="GridNav-PO-8x8"):
+        compare_rows.main(["--against", f"{a}:ppo-mlp", "--rows", f"{b}:shwm-nm"])
+    with pytest.raises(SystemExit, match="no row 'ppo-gru'"):
+        compare_rows.main(["--against", f"{a}:ppo-mlp", "--rows", f"{b}:ppo-gru"])

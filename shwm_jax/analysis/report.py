@@ -28,6 +28,7 @@ import numpy as np
 
 import envs
 from shwm_jax.analysis import stats
+from shwm_jax.core.config import BASELINES
 
 __all__ = [
     "TABLE3_ROWS",
@@ -120,14 +121,16 @@ CALIBRATION_KEYS = (
     "variance_scale",
 )
 
-# (file name, paper figure, caption)
+# Fig. 3's second axis, drawn when the figures' variant has an ε schedule (not a PPO baseline)
+EPS_CLAUSE = ", and the exploration rate ε of `{agent}` (Eq. 25)"
+# (file name, paper figure, caption; "{agent}" is the variant the figure draws, ``figure_variant``)
 FIGURES: tuple[tuple[str, str, str], ...] = (
     ("fig2_uncertainty.png", "Fig. 2",
-     "Uncertainty components of `shwm-nm` over world-model pre-training epochs (validation split; top) and "
+     "Uncertainty components of `{agent}` over world-model pre-training epochs (validation split; top) and "
      "PPO updates (training rollouts; bottom): mean over seeds with a 95% Student-t band."),
     ("fig3_learning_curves.png", "Fig. 3",
-     "Training episode return per PPO update for every trained variant (mean over seeds, 95% t-band), and "
-     "the exploration rate ε of `shwm-nm` (Eq. 25)."),
+     "Training episode return per PPO update for every trained variant (mean over seeds, 95% t-band)"
+     + EPS_CLAUSE + "."),
     ("fig3_success.png", "Fig. 3 (success)",
      "The same learning curves for the training success rate: the fraction of the episodes that end "
      "in an update's rollout segment that reach the goal; episodes span segments (the runner state "
@@ -138,10 +141,10 @@ FIGURES: tuple[tuple[str, str, str], ...] = (
      "`ppo-gru` and `ppo-mlp` (those trained): mean over seeds, 95% t-band; the world-model rows start "
      "after phase 1's random episodes (counted at their step limit)."),
     ("fig9_u_total_histogram.png", "U_total histogram (not in the paper)",
-     "U_total of `shwm-nm` before its clip over the PPO steps that are not an episode's first, over the "
+     "U_total of `{agent}` before its clip over the PPO steps that are not an episode's first, over the "
      "last 10 updates (mean of seeds, std as error bars); the hatched bar is the clipped fraction."),
     ("fig4_uncertainty_heatmap.png", "Fig. 4",
-     "Map uncertainty U_map after one greedy episode of seed 0's trained `shwm-nm` agent, cropped to the "
+     "Map uncertainty U_map after one greedy episode of seed 0's trained `{agent}` agent, cropped to the "
      "grid "
      "(walls hatched, start ●, goal ★, path)."),
     ("fig5_trajectory_uncertainty.png", "Fig. 5", "The same episode's trajectory and U_total (with its "
@@ -996,13 +999,22 @@ def _versions_section(run: dict) -> str:
     return stats.markdown_table(rows, ["package", "version"]) if rows else "No versions recorded."
 
 
+def figure_variant(variants: Sequence[str]) -> str:
+    """The variant that the single-agent figures (Figs. 2, 4-9) draw: ``shwm-nm``, else the first
+    with a world model (a PPO baseline has no map or uncertainty to draw), else the first."""
+    if BASELINE in variants:
+        return BASELINE
+    return next((v for v in variants if v not in BASELINES), variants[0])
+
+
 def _figures_section(run: dict) -> str:
     fig_dir = Path(run["dir"]) / "figures"
     traj = run["experiment"].get("trajectory") or {}
+    agent = figure_variant(run["experiment"].get("variants") or [BASELINE])
     parts = []
     if traj:
         parts.append(
-            f"Figs. 4–7 show one greedy episode of seed {traj.get('seed', 0)}'s trained `shwm-nm` agent: "
+            f"Figs. 4–7 show one greedy episode of seed {traj.get('seed', 0)}'s trained `{agent}` agent: "
             f"episode {traj.get('index', 0)} of {traj.get('candidates', '?')} played "
             f"(the first successful one, else the first; {traj.get('candidate_successes', '?')} of them "
             "succeeded), "
@@ -1012,6 +1024,9 @@ def _figures_section(run: dict) -> str:
         )
     for name, fig, caption in FIGURES:
         if (fig_dir / name).exists():
+            if agent in BASELINES:
+                caption = caption.replace(EPS_CLAUSE, "")
+            caption = caption.replace("{agent}", agent)
             parts.append(f"**{fig}.** {caption}\n\n![{fig}](figures/{name})")
         else:
             parts.append(f"**{fig}.** not generated (`figures/{name}` is missing).")

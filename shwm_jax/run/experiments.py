@@ -470,7 +470,7 @@ def run(args: Any, hooks: TestHooks = NO_HOOKS) -> Path:
         f"{refs['oracle']['summary']['success_rate']['mean']:.3f} "
         f"({experiment['timing']['references_s']:.1f} s)"
     )
-    main_variant = _main_variant(variants)
+    main_variant = report.figure_variant(variants)
     _train_variants(args, out, experiment, configs, seeds, refs, main_variant, save_experiment, hooks)
     return _finish(args, out, experiment, variants, main_variant, save_experiment)
 
@@ -508,7 +508,7 @@ def _run_append(args, t_start, configs, seeds, first, hooks: TestHooks = NO_HOOK
 
     save_experiment()
     log(f"{args.env}, preset {args.preset}: appending {', '.join(todo) or 'nothing'} to {out}")
-    main_variant = _main_variant(experiment["variants"])
+    main_variant = report.figure_variant(experiment["variants"])
     _train_variants(args, out, experiment, todo, seeds, refs, main_variant, save_experiment, hooks)
     record["finished"] = _now()
     if not todo:
@@ -598,14 +598,6 @@ def _train_variants(
             f"{ss['success_rate']['std']:.3f}"
         )
         save_experiment()
-
-
-def _main_variant(variants: Sequence[str]) -> str:
-    """The variant of the single-agent figures (Figs. 2, 4-9): ``shwm-nm``, else the first with a
-    world model (a baseline has no map or uncertainty to draw), else the first."""
-    if "shwm-nm" in variants:
-        return "shwm-nm"
-    return next((v for v in variants if v not in BASELINES), variants[0])
 
 
 def _finish(args, out, experiment, variants, main_variant, save_experiment) -> Path:
