@@ -40,7 +40,7 @@ def _load(spec, runs, metric, block):
     vals = report.values(runs[d], row, metric, block)
     if vals is None:
         sys.exit(f"error: {d} has no row {row!r} with {block}.{metric}")
-    return runs[d], vals
+    return vals
 
 
 def _seeds(spec, runs) -> list:
@@ -63,8 +63,8 @@ def compare(against, rows, metric="success_rate"):
                 f"{_seeds(against, runs)}; compare rows of the same seeds"
             )
     for block in BLOCKS:
-        _, ref = _load(against, runs, metric, block)
-        vals = [_load(r, runs, metric, block)[1] for r in rows]
+        ref = _load(against, runs, metric, block)
+        vals = [_load(r, runs, metric, block) for r in rows]
         welch = [stats.welch_t_test(v, ref) for v in vals]
         perm = [stats.permutation_test(v, ref) for v in vals]
         hw, hp = stats.holm(welch), stats.holm(perm)
