@@ -100,3 +100,18 @@ def test_every_front_end_gives_one_line_errors(capsys, main, argv, needle):
         main(argv)
     err = capsys.readouterr().err.strip()
     assert e.value.code == 2 and "\n" not in err and err.startswith("error: ") and needle in err, err
+
+
+def test_a_phase_1_dataset_too_big_for_memory_exits_2_before_writing(tmp_path, monkeypatch, capsys):
+    """Phase 1 that cannot fit in memory is refused when the runner is built, not killed mid-collect."""
+    from shwm_jax.run import runner
+
+    monkeypatch.setattr(runner, "available_memory", lambda: 10**6)  # 1 MB: less than one smoke dataset
+    out = tmp_path / "out"
+    plan = driver.make_plan(cli.parse_train_args(["--preset", "smoke", "--out", str(out)]))
+    with pytest.raises(SystemExit) as e:
+        driver.execute(plan)
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(lines) == 1 and lines[0].startswith("error: collect_episodes=20 "), lines
+    assert "more than the 1.0 MiB available; allowed: collect_episodes <= 1 at 5 rows" in lines[0]
+    assert not out.exists()

@@ -124,3 +124,36 @@ def test_epoch_orders_put_each_valid_transition_first_once():
     seen = orders[0][: -(-n_valid // 32) * 32]
     valid = np.asarray(mask)[seen]
     assert valid.sum() == n_valid and sorted(seen[valid].tolist()) == sorted(orders[0][:n_valid].tolist())
+
+
+def test_dataset_nbytes_is_the_collected_datasets_size(ds):
+    """``dataset_nbytes`` (what the phase-1 memory check counts) is the Dataset's size, field for field."""
+    assert data.dataset_nbytes(CFG) == sum(x.nbytes for x in jax.tree.leaves(ds))
+    mg = get_preset("smoke", env_id="MiniGrid-Memory-S8", collect_episodes=2)
+    got = data.collect(jax.random.PRNGKey(0), mg)
+    assert data.dataset_nbytes(mg) == sum(x.nbytes for x in jax.tree.leaves(got))
+
+
+def test_phase1_memory_check_names_the_largest_collect_that_fits(monkeypatch):
+    import re
+
+    from shwm_jax.run import runner
+
+    one = data.dataset_nbytes(CFG)  # 40 episodes
+    avail = int(runner.PHASE1_PEAK * 4 * one * 0.5)  # room for 20 of them at 4 rows
+    with pytest.raises(ValueError, match=r"collect_episodes=40 needs at least") as e:
+        runner.check_phase1_memory(CFG, 4, avail)
+    msg = str(e.value)
+    assert "GridNav-Paper-8x8" in msg and "8x8x3" in msg and "fewer seeds" in msg, msg
+    fits = int(re.search(r"allowed: collect_episodes <= (\d+) at 4 rows", msg).group(1))
+    assert fits == 20
+    runner.check_phase1_memory(CFG.replace(collect_episodes=fits), 4, avail)  # fits: no error
+    with pytest.raises(ValueError):
+        runner.check_phase1_memory(CFG.replace(collect_episodes=fits + 1), 4, avail)
+    runner.check_phase1_memory(CFG.replace(variant="ppo-mlp"), 4, 0)  # a baseline collects nothing
+    monkeypatch.setattr(runner, "available_memory", lambda: None)
+    runner.check_phase1_memory(CFG, 4)  # nothing to check against: no error
+    monkeypatch.setattr(runner, "available_memory", lambda: 1)
+    with pytest.raises(ValueError, match="allowed: collect_episodes <= 0"):
+        runner.check_phase1_memory(CFG, 1)
+    assert runner.available_memory() == 1

@@ -440,3 +440,26 @@ def test_a_sweep_of_baselines_only_writes_its_tables(tmp_path):
     assert by["ppo-mlp"]["status"] == "ok" and by["shwm-nm"]["status"] == "not run"
     results.validate_metrics(load(out / "runs" / "ppo-mlp" / "metrics.json"))
     assert (out / "report.md").is_file()
+
+
+def test_a_phase_1_too_big_for_memory_touches_no_directory(sweep, tmp_path, monkeypatch, capsys):
+    """The phase-1 memory check runs before ``--out`` is created or an ``--append`` is recorded."""
+    from shwm_jax.run import runner
+
+    monkeypatch.setattr(runner, "available_memory", lambda: 10**6)  # 1 MB: less than the smoke datasets
+    fresh = tmp_path / "fresh"
+    with pytest.raises(SystemExit) as e:
+        experiments.run(cli.parse_experiments_args([*ARGS, "--out", str(fresh)]))
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "collect_episodes=20 needs at least" in err, err
+    assert "(variant shwm-nm)" in err
+    assert not fresh.exists()
+    src, _ = sweep
+    out = tmp_path / "appended"
+    shutil.copytree(src, out)
+    before = (out / "experiment.json").read_bytes()
+    with pytest.raises(SystemExit) as e:
+        args = cli.parse_experiments_args([*_with_variants("no-bonus"), "--out", str(out), "--append"])
+        experiments.run(args)
+    assert e.value.code == 2 and "(variant no-bonus)" in capsys.readouterr().err
+    assert (out / "experiment.json").read_bytes() == before and not (out / "runs" / "no-bonus").exists()

@@ -70,6 +70,23 @@ def split_sizes(config) -> tuple[int, int, int]:
     return n_train, n_val, e - n_train - n_val
 
 
+def dataset_nbytes(config) -> int:
+    """Bytes of one seed's phase-1 ``Dataset`` (``collect(key, config)``), from the env's shapes alone.
+
+    ``obs`` and ``next_obs`` (float32 [E, T, N, N, C]) are nearly all of it: 2.1 GB per seed for
+    500 episodes of MiniGrid-DoorKey-8x8 (T = 640, 8 x 8 x 13).
+    """
+    _, params = envs.make(config.env_id)
+    e, t = config.collect_episodes, params.max_steps
+    n_obs = 1
+    for d in params.obs_shape:
+        n_obs *= int(d)
+    # obs, next_obs; action, reward; done, terminated, mask; pos, next_pos
+    per_step = 2 * 4 * n_obs + 4 + 4 + 3 * 1 + 2 * 2 * 4
+    per_episode = 2 * 2 * 4 + 4 + 1  # start_pos, goal_pos; length; split
+    return e * (t * per_step + per_episode)
+
+
 def _episode(key, env, params):
     t_max = params.max_steps
     k_reset, k_act, k_steps = jax.random.split(key, 3)

@@ -43,7 +43,7 @@ from shwm_jax.core.config import BASELINES, VARIANTS, Config
 from shwm_jax.run import checkpoint, results, sweep, tblog, world_model_store
 from shwm_jax.run.driver import build_config, chunk_rate, reference_rows
 from shwm_jax.run.errors import fail
-from shwm_jax.run.runner import NO_HOOKS, NonFiniteError, SeedRunner, TestHooks
+from shwm_jax.run.runner import NO_HOOKS, NonFiniteError, SeedRunner, TestHooks, check_phase1_memory
 
 TABLE_VARIANTS = {
     3: ("deterministic-latent", "no-ensemble", "no-map", "shwm-nm", "ppo-mlp", "ppo-gru"),
@@ -435,6 +435,12 @@ def run(args: Any, hooks: TestHooks = NO_HOOKS) -> Path:
         fail("no variant to train; allowed: --tables and/or --variants naming at least one variant")
     seeds = list(range(args.seed, args.seed + args.num_seeds))
     first = next(iter(configs.values()))
+    n_dev = jax.local_device_count()
+    for cfg in configs.values():  # what SeedRunner checks too, but before the out dir is touched
+        try:
+            check_phase1_memory(cfg, -(-len(seeds) // n_dev) * n_dev)
+        except ValueError as e:
+            fail(f"{e} (variant {cfg.variant})")
     if args.append:
         return _run_append(args, t_start, configs, seeds, first, hooks)
     out = prepare_out(args)

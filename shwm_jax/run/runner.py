@@ -26,7 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from shwm_jax.core import ppo, pretrain
+import envs
+from shwm_jax.core import data, ppo, pretrain
 from shwm_jax.core.algorithm import (
     PhaseKeys,
     TrainOutput,
@@ -217,6 +218,60 @@ class TestHooks:
 NO_HOOKS = TestHooks()
 
 
+# Peak host memory of phase 1 over its dataset's bytes: ru_maxrss of ``data.collect`` grows 1.47-1.51x
+# the dataset's size (MiniGrid-DoorKey-8x8, 20 -> 60 episodes, CPU, code of session 17).
+PHASE1_PEAK = 1.5
+
+
+def available_memory() -> int | None:
+    """Bytes that phase 1 may fill: the local devices' memory limit on an accelerator, the host's
+    ``MemAvailable`` (``/proc/meminfo``) on CPU; None where neither can be read."""
+    devs = jax.local_devices()
+    if devs[0].platform != "cpu":
+        try:
+            return sum(int(d.memory_stats()["bytes_limit"]) for d in devs)
+        except Exception:  # noqa: BLE001 - no memory_stats on this backend: nothing to check against
+            return None
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def check_phase1_memory(config: Config, rows: int, available: int | None = None) -> None:
+    """Raise ``ValueError`` if ``rows`` phase-1 datasets of ``config`` (``data.dataset_nbytes``, times
+    ``PHASE1_PEAK``) cannot fit in ``available`` bytes (default ``available_memory()``): a clear error
+    before anything runs, instead of the kernel killing the run mid-collect.  Baselines collect nothing."""
+    if not config.uses_world_model:
+        return
+    available = available_memory() if available is None else available
+    if available is None:
+        return
+    one = data.dataset_nbytes(config)
+    need = PHASE1_PEAK * rows * one
+    if need <= available:
+        return
+    _, params = envs.make(config.env_id)
+    per_episode = PHASE1_PEAK * rows * one / config.collect_episodes
+    fits = int(available // per_episode)
+    shape = "x".join(str(int(d)) for d in params.obs_shape)
+    raise ValueError(
+        f"collect_episodes={config.collect_episodes} needs at least {_size(need)} for phase 1's dataset "
+        f"({rows} rows (seeds x sweep points) x {config.collect_episodes} episodes x {params.max_steps} "
+        f"steps of {config.env_id}, obs and next_obs float32 {shape}; x{PHASE1_PEAK} at the peak), more "
+        f"than the {_size(available)} available; allowed: collect_episodes <= {fits} at {rows} rows, "
+        "or fewer seeds or sweep points"
+    )
+
+
+def _size(n: float) -> str:
+    return f"{n / 2**30:.1f} GiB" if n >= 2**28 else f"{n / 2**20:.1f} MiB"
+
+
 class SeedRunner:
     """Runs Algorithm 1 for rows = (config, seed) pairs, one sharded, vmapped, jitted call per phase.
 
@@ -261,6 +316,7 @@ class SeedRunner:
         self.local_ids = self.mesh.local_row_ids(self.padded_rows)
         self.local_real = [i for i in self.local_ids if i < self.num_rows]
         self._real_pos = np.array([i for i, g in enumerate(self.local_ids) if g < self.num_rows], dtype=int)
+        check_phase1_memory(self.config, len(self.local_ids))
 
         keys = np.asarray(jax.vmap(phase_keys)(seed_keys([s for _, s in self.rows])))  # [4, R, 2]
         self.keys = PhaseKeys(*[self.mesh.put(self._pad(k)) for k in keys])
