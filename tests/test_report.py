@@ -315,6 +315,17 @@ def test_findings_are_computed_from_the_numbers(run_dir):
     assert "(a different order: 1 of the paper's pairwise orderings are reversed)" in text
 
 
+def test_findings_of_a_directory_without_shwm_nm_say_what_they_cannot_test(tmp_path):
+    """Baselines only: no paper ordering among them to check, and no `shwm-nm` row to test against."""
+    root = write_fixture(tmp_path / "baselines", variants=BASELINES)
+    text = "\n".join(report.findings(report.load_run(root)))
+    ours = sorted(BASELINES, key=lambda v: -np.mean(SUCCESS[v]))
+    measured = " > ".join(f"`{v}` ({100 * np.mean(SUCCESS[v]):.1f}%)" for v in ours)
+    assert f"measured: {measured} (the paper's Table 4 ranks fewer than two of them)." in text
+    assert "paper: " not in text and "No `shwm-nm` row here, so no variant is tested against it." in text
+    assert "differs from `shwm-nm`" not in text and "against `shwm-nm`" not in text
+
+
 def test_cli(run_dir, capsys):
     assert cli.report_main([str(run_dir)]) == 0
     assert "report.md" in capsys.readouterr().out

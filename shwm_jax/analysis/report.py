@@ -776,21 +776,17 @@ def findings(run: dict) -> list[str]:
         ties = any(
             math.isclose(mean[a], mean[b], abs_tol=1e-12) for a in paper_order for b in paper_order if a < b
         )
-        if not reversed_pairs:
-            verdict = " (no pairwise ordering of the paper is reversed" + (
-                "; some variants tie)." if ties else ")."
-            )
+        if len(paper_order) < 2:  # e.g. baselines only: the paper ranks none of them against another
+            paper = " (the paper's Table 4 ranks fewer than two of them)."
+        elif not reversed_pairs:
+            paper = " (no pairwise ordering of the paper is reversed" + ("; some tie)." if ties else ").")
         else:
-            verdict = (
+            paper = (
                 f" (a different order: {len(reversed_pairs)} of the paper's pairwise orderings are reversed)."
             )
-        out.append(
-            "Order of the trained variants by mean success rate — measured: "
-            + text
-            + "; paper: "
-            + " > ".join(f"`{k}`" for k in paper_order)
-            + verdict
-        )
+        if len(paper_order) >= 2:
+            paper = "; paper: " + " > ".join(f"`{k}`" for k in paper_order) + paper
+        out.append("Order of the trained variants by mean success rate — measured: " + text + paper)
         sig = []
         adj = holm_family(run, list(trained), "success_rate")
         for k in trained:
@@ -801,7 +797,9 @@ def findings(run: dict) -> list[str]:
                 d = _mean(run, BASELINE, "success_rate") - _mean(run, k, "success_rate")
                 sig.append(f"`{k}` ({'+' if d > 0 else '−'}{100 * abs(d):.1f} points for `shwm-nm`)")
         n = len(run["experiment"].get("seeds") or []) or _n_seeds(run, BASELINE)
-        if sig:
+        if BASELINE not in trained:
+            out.append(f"No `{BASELINE}` row here, so no variant is tested against it.")
+        elif sig:
             out.append(
                 "Differences in success rate against `shwm-nm` with both Holm-corrected p < 0.05 "
                 f"({len(adj)} comparisons, {n} seeds): " + ", ".join(sig) + "."
