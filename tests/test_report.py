@@ -592,6 +592,21 @@ def test_figure_captions_name_the_variant_the_figures_draw(tmp_path, variants, a
         assert "`shwm-nm` agent" not in section and "{agent}" not in section
 
 
+def test_figure_captions_skip_a_listed_variant_that_has_no_run(tmp_path):
+    """An append stopped before its variant finished lists it in experiment.json with no run: the
+    captions name a variant that was trained (here a baseline: no ε clause), not the missing one."""
+    figs = ("fig2_uncertainty.png", "fig3_learning_curves.png", "fig4_uncertainty_heatmap.png")
+    d = write_fixture(tmp_path / "exp", variants=BASELINES, figures=figs)
+    exp = json.loads((d / "experiment.json").read_text())
+    exp["variants"] = ["no-map", *BASELINES]
+    results.write_json(d / "experiment.json", exp)
+    text = report.build_report(d)
+    start = text.index("Figs. 4–7 show")
+    section = text[start : text.index("\n## ", start)]  # the figures, up to the next section
+    assert "seed 0's trained `ppo-mlp` agent:" in section and "`no-map`" not in section
+    assert "exploration rate ε" not in section
+
+
 def test_compare_rows_tests_rows_of_two_directories_against_a_reference(tmp_path):
     """benchmarks/compare_rows.py: per-seed Welch / permutation against a reference row of another
     directory, Holm over the compared rows; a different env or seeds is refused."""

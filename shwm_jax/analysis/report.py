@@ -1008,7 +1008,9 @@ def figure_variant(variants: Sequence[str]) -> str:
 def _figures_section(run: dict) -> str:
     fig_dir = Path(run["dir"]) / "figures"
     traj = run["experiment"].get("trajectory") or {}
-    agent = figure_variant(run["experiment"].get("variants") or [BASELINE])
+    listed = run["experiment"].get("variants") or [BASELINE]
+    # the variants that have a run (an append stopped before its variant finished lists one without)
+    agent = figure_variant([v for v in listed if v in run["metrics"]] or listed)
     parts = []
     if traj:
         parts.append(

@@ -514,7 +514,8 @@ def _run_append(args, t_start, configs, seeds, first, hooks: TestHooks = NO_HOOK
 
     save_experiment()
     log(f"{args.env}, preset {args.preset}: appending {', '.join(todo) or 'nothing'} to {out}")
-    main_variant = report.figure_variant(experiment["variants"])
+    # of the variants that will have a run: an earlier append that stopped lists one without
+    main_variant = report.figure_variant([v for v in RUN_ORDER if v in present or v in todo])
     _train_variants(args, out, experiment, todo, seeds, refs, main_variant, save_experiment, hooks)
     record["finished"] = _now()
     if not todo:
@@ -609,7 +610,8 @@ def _train_variants(
 def _finish(args, out, experiment, variants, main_variant, save_experiment) -> Path:
     if args.figures:
         t0 = time.perf_counter()
-        trained = [v for v in variants if v not in experiment["failed"]]
+        ran = [v for v in variants if (out / "runs" / v / "metrics.json").exists()]  # not a stopped append's
+        trained = [v for v in ran if v not in experiment["failed"]]
         experiment["figure_errors"] = make_figures(out, trained, main_variant)
         experiment["timing"]["figures_s"] = time.perf_counter() - t0
     experiment["finished"] = experiment.get("finished") or _now()
