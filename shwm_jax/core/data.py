@@ -15,6 +15,8 @@ the last batch can be partial.  Notes: docs/design-choices.md, "shwm_jax.core.da
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -78,9 +80,7 @@ def dataset_nbytes(config) -> int:
     """
     _, params = envs.make(config.env_id)
     e, t = config.collect_episodes, params.max_steps
-    n_obs = 1
-    for d in params.obs_shape:
-        n_obs *= int(d)
+    n_obs = math.prod(int(d) for d in params.obs_shape)
     # obs, next_obs; action, reward; done, terminated, mask; pos, next_pos
     per_step = 2 * 4 * n_obs + 4 + 4 + 3 * 1 + 2 * 2 * 4
     per_episode = 2 * 2 * 4 + 4 + 1  # start_pos, goal_pos; length; split

@@ -256,8 +256,7 @@ def check_phase1_memory(config: Config, rows: int, available: int | None = None)
     if need <= available:
         return
     _, params = envs.make(config.env_id)
-    per_episode = PHASE1_PEAK * rows * one / config.collect_episodes
-    fits = int(available // per_episode)
+    fits = int(available // (need / config.collect_episodes))
     shape = "x".join(str(int(d)) for d in params.obs_shape)
     raise ValueError(
         f"collect_episodes={config.collect_episodes} needs at least {_size(need)} for phase 1's dataset "
