@@ -102,8 +102,8 @@ def test_every_front_end_gives_one_line_errors(capsys, main, argv, needle):
     assert e.value.code == 2 and "\n" not in err and err.startswith("error: ") and needle in err, err
 
 
-def test_a_phase_1_dataset_too_big_for_memory_exits_2_before_writing(tmp_path, monkeypatch, capsys):
-    """Phase 1 that cannot fit in memory is refused when the runner is built, not killed mid-collect."""
+def test_datasets_too_big_for_memory_exit_2_before_writing(tmp_path, monkeypatch, capsys):
+    """Datasets that cannot fit in memory are refused when the runner is built, not killed mid-run."""
     from shwm_jax.run import runner
 
     monkeypatch.setattr(runner, "available_memory", lambda: 10**6)  # 1 MB: less than one smoke dataset

@@ -442,8 +442,8 @@ def test_a_sweep_of_baselines_only_writes_its_tables(tmp_path):
     assert (out / "report.md").is_file()
 
 
-def test_a_phase_1_too_big_for_memory_touches_no_directory(sweep, tmp_path, monkeypatch, capsys):
-    """The phase-1 memory check runs before ``--out`` is created or an ``--append`` is recorded."""
+def test_datasets_too_big_for_memory_touch_no_directory(sweep, tmp_path, monkeypatch, capsys):
+    """The dataset memory check runs before ``--out`` is created or an ``--append`` is recorded."""
     from shwm_jax.run import runner
 
     monkeypatch.setattr(runner, "available_memory", lambda: 10**6)  # 1 MB: less than the smoke datasets

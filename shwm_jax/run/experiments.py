@@ -43,7 +43,7 @@ from shwm_jax.core.config import BASELINES, VARIANTS, Config
 from shwm_jax.run import checkpoint, results, sweep, tblog, world_model_store
 from shwm_jax.run.driver import build_config, chunk_rate, reference_rows
 from shwm_jax.run.errors import fail
-from shwm_jax.run.runner import NO_HOOKS, NonFiniteError, SeedRunner, TestHooks, check_phase1_memory
+from shwm_jax.run.runner import NO_HOOKS, NonFiniteError, SeedRunner, TestHooks, check_dataset_memory
 
 TABLE_VARIANTS = {
     3: ("deterministic-latent", "no-ensemble", "no-map", "shwm-nm", "ppo-mlp", "ppo-gru"),
@@ -438,7 +438,7 @@ def run(args: Any, hooks: TestHooks = NO_HOOKS) -> Path:
     n_dev = jax.local_device_count()
     for cfg in configs.values():  # what SeedRunner checks too, but before the out dir is touched
         try:
-            check_phase1_memory(cfg, -(-len(seeds) // n_dev) * n_dev)
+            check_dataset_memory(cfg, -(-len(seeds) // n_dev) * n_dev)
         except ValueError as e:
             fail(f"{e} (variant {cfg.variant})")
     if args.append:

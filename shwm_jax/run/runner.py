@@ -218,13 +218,18 @@ class TestHooks:
 NO_HOOKS = TestHooks()
 
 
-# Peak host memory of phase 1 over its dataset's bytes: ru_maxrss of ``data.collect`` grows 1.47-1.51x
-# the dataset's size (MiniGrid-DoorKey-8x8, 20 -> 60 episodes, CPU, code of session 17).
-PHASE1_PEAK = 1.5
+# Peak host memory of phases 1-2 over the datasets' bytes (they live until phase 2 ends), measured
+# with ru_maxrss on CPU by ``benchmarks/dataset_memory.py`` (MiniGrid-DoorKey-8x8, ``rooms`` preset,
+# 2 devices, through ``SeedRunner``): from 20 to 60 episodes x 2 rows and from 2 to 4 rows x 60
+# episodes, phase 1's peak grows 1.46-1.65x the added bytes and phase 2's 1.94-2.17x, above 1.42 GB
+# that does not grow (the runtime and compiled programs).  A full run (150 episodes x 10 rows, 6.42 GB
+# of datasets, 20 epochs) peaked at 16.0 GB, 2.49x.  Phase 2 holds the datasets, the train split's
+# shuffled copy and the losses' buffers.
+DATASET_PEAK = 2.5
 
 
 def available_memory() -> int | None:
-    """Bytes that phase 1 may fill: the local devices' memory limit on an accelerator, the host's
+    """Bytes that phases 1-2 may fill: the local devices' memory limit on an accelerator, the host's
     ``MemAvailable`` (``/proc/meminfo``) on CPU; None where neither can be read."""
     devs = jax.local_devices()
     if devs[0].platform != "cpu":
@@ -242,28 +247,29 @@ def available_memory() -> int | None:
     return None
 
 
-def check_phase1_memory(config: Config, rows: int, available: int | None = None) -> None:
-    """Raise ``ValueError`` if ``rows`` phase-1 datasets of ``config`` (``data.dataset_nbytes``, times
-    ``PHASE1_PEAK``) cannot fit in ``available`` bytes (default ``available_memory()``): a clear error
-    before anything runs, instead of the kernel killing the run mid-collect.  Baselines collect nothing."""
+def check_dataset_memory(config: Config, rows: int, available: int | None = None) -> None:
+    """Raise ``ValueError`` if ``rows`` datasets of ``config`` (``data.dataset_nbytes``, times
+    ``DATASET_PEAK``, the peak of phases 1-2) cannot fit in ``available`` bytes (default
+    ``available_memory()``): a clear error before anything runs, instead of the kernel killing the
+    run mid-collect or mid-pre-training.  Baselines collect nothing.  Phase 3 is not counted."""
     if not config.uses_world_model:
         return
     available = available_memory() if available is None else available
     if available is None:
         return
     one = data.dataset_nbytes(config)
-    need = PHASE1_PEAK * rows * one
+    need = DATASET_PEAK * rows * one
     if need <= available:
         return
     _, params = envs.make(config.env_id)
     fits = int(available // (need / config.collect_episodes))
     shape = "x".join(str(int(d)) for d in params.obs_shape)
     raise ValueError(
-        f"collect_episodes={config.collect_episodes} needs at least {_size(need)} for phase 1's dataset "
-        f"({rows} rows (seeds x sweep points) x {config.collect_episodes} episodes x {params.max_steps} "
-        f"steps of {config.env_id}, obs and next_obs float32 {shape}; x{PHASE1_PEAK} at the peak), more "
-        f"than the {_size(available)} available; allowed: collect_episodes <= {fits} at {rows} rows, "
-        "or fewer seeds or sweep points"
+        f"collect_episodes={config.collect_episodes} needs at least {_size(need)} for the datasets of "
+        f"phases 1-2 ({rows} rows (seeds x sweep points) x {config.collect_episodes} episodes x "
+        f"{params.max_steps} steps of {config.env_id}, obs and next_obs float32 {shape}; "
+        f"x{DATASET_PEAK} at phase 2's peak), more than the {_size(available)} available; allowed: "
+        f"collect_episodes <= {fits} at {rows} rows, or fewer seeds or sweep points"
     )
 
 
@@ -315,7 +321,7 @@ class SeedRunner:
         self.local_ids = self.mesh.local_row_ids(self.padded_rows)
         self.local_real = [i for i in self.local_ids if i < self.num_rows]
         self._real_pos = np.array([i for i, g in enumerate(self.local_ids) if g < self.num_rows], dtype=int)
-        check_phase1_memory(self.config, len(self.local_ids))
+        check_dataset_memory(self.config, len(self.local_ids))
 
         keys = np.asarray(jax.vmap(phase_keys)(seed_keys([s for _, s in self.rows])))  # [4, R, 2]
         self.keys = PhaseKeys(*[self.mesh.put(self._pad(k)) for k in keys])
