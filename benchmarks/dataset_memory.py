@@ -110,20 +110,23 @@ def main(argv=None) -> int:
     ap.add_argument("--devices", type=int, default=2, help="CPU devices of the runner (default 2)")
     ap.add_argument("--out", type=Path, default=None, help="write the numbers as JSON here")
     args = ap.parse_args(argv)
+    if len(args.points) < 2:
+        ap.error("--points needs at least two points: a factor is the growth between two of them")
     from shwm_jax.run.runner import DATASET_PEAK
 
     points = measure(args.env, args.points, args.devices)
     fs = factors(points)
-    worst = max((max(f["phase1"], f["phase2"]) for f in fs), default=None)
+    if not fs:
+        sys.exit("error: the datasets grow between no two consecutive points; allowed: growing sizes")
+    worst = max(max(f["phase1"], f["phase2"]) for f in fs)
     # what does not grow with the datasets (runtime, compiled programs), from the first pair's factor
-    fixed = points[0]["phase2"] - fs[0]["phase2"] * points[0]["datasets"] if fs else None
+    fixed = points[0]["phase2"] - fs[0]["phase2"] * points[0]["datasets"]
     for f in fs:
         print(f"{f['from']} -> {f['to']}: phase 1 grows {f['phase1']:.2f}x the added bytes, phase 2 ", end="")
         print(f"{f['phase2']:.2f}x")
-    covered = worst is not None and worst <= DATASET_PEAK
+    covered = worst <= DATASET_PEAK
     print(f"DATASET_PEAK = {DATASET_PEAK}: covers the largest factor ({worst:.2f}): {covered}")
-    if fixed is not None:
-        print(f"phase 2's peak that does not grow with the datasets: {fixed / 1e9:.2f} GB")
+    print(f"phase 2's peak that does not grow with the datasets: {fixed / 1e9:.2f} GB")
     result = {
         "env": args.env,
         "preset": "rooms",
