@@ -76,6 +76,17 @@ def make(name: str, **overrides) -> tuple[GridNav | MiniGrid, EnvParams | MiniGr
     return (MiniGrid() if isinstance(params, MiniGridParams) else GridNav()), params
 
 
+def rollout_params(params: EnvParams | MiniGridParams) -> EnvParams | MiniGridParams:
+    """The params of training rollouts: ``params`` without the per-episode bookkeeping that no
+    training quantity reads.  MiniGrid: no ``optimal_steps`` search at each auto-reset
+    (``MiniGridParams.optimal_steps_at_reset``; ``episode_optimal_steps`` is -1), the same
+    dynamics, observations and rewards.  GridNav: unchanged (its search is cheap).  Evaluation
+    and the reference policies keep ``params`` as ``make`` returns them."""
+    if isinstance(params, MiniGridParams):
+        return params.replace(optimal_steps_at_reset=False)
+    return params
+
+
 def register_gymnasium() -> list[str]:
     """Register every preset as ``shwm/<preset>-v0`` (idempotent); return the ids.
 
@@ -102,6 +113,7 @@ __all__ = [
     "oracle_policy",
     "random_policy",
     "register_gymnasium",
+    "rollout_params",
 ]
 
 # `gym.make("shwm/GridNav-Paper-8x8-v0")` works after `import envs`.

@@ -78,6 +78,11 @@ class MiniGridParams:
     ``task`` picks xminigrid's environment class; ``height``, ``width``, ``view_size`` and
     ``max_steps`` are passed to it; ``tiles`` lists the tile types the observation has a plane
     for (a tile type not listed is invisible, so a preset lists every type its task can show).
+    ``optimal_steps_at_reset``: whether ``reset_env`` computes the episode's ``optimal_steps``
+    (a breadth-first search over the grid); False leaves ``episode_optimal_steps`` at -1 (not
+    computed).  ``step`` resets every episode of a batch at every step and selects, so the search
+    runs at every step: it was 93% of a FourRooms step's time (``envs.rollout_params`` turns it
+    off for training rollouts, which read no optimal length).
     """
 
     task: str = struct.field(pytree_node=False, default="FourRooms")
@@ -86,6 +91,7 @@ class MiniGridParams:
     view_size: int = struct.field(pytree_node=False, default=7)
     max_steps: int = struct.field(pytree_node=False, default=100)
     tiles: tuple = struct.field(pytree_node=False, default=(FLOOR, WALL, GOAL))
+    optimal_steps_at_reset: bool = struct.field(pytree_node=False, default=True)
 
     def __post_init__(self):
         if self.task not in TASKS:
@@ -113,6 +119,11 @@ class MiniGridParams:
             raise ValueError(
                 f"MiniGridParams height={h!r}, width={w!r} do not fit task 'FourRooms'; allowed: "
                 "height == width >= 7"
+            )
+        if not isinstance(self.optimal_steps_at_reset, bool):
+            raise ValueError(
+                f"MiniGridParams.optimal_steps_at_reset={self.optimal_steps_at_reset!r} is invalid; "
+                "allowed: True or False"
             )
         tiles = tuple(self.tiles)
         bad = any(not _is_int(t) or not (FLOOR <= t <= STAR) for t in tiles)
@@ -371,6 +382,8 @@ class MiniGrid:
             episode_return=jnp.float32(0.0),
             episode_optimal_steps=jnp.int32(0),
         )
+        if not params.optimal_steps_at_reset:
+            return state.replace(episode_optimal_steps=jnp.int32(-1))
         return state.replace(episode_optimal_steps=self.optimal_steps(state, params))
 
     def reset(self, key: jax.Array, params: MiniGridParams | None = None) -> tuple[jax.Array, MiniGridState]:

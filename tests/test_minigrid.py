@@ -165,6 +165,7 @@ def test_actions_are_minigrids():
         ({"task": "DoorKey", "height": 8, "width": 9}, "width"),
         ({"tiles": (minigrid.WALL, minigrid.WALL)}, "tiles"),
         ({"tiles": (0,)}, "tiles"),
+        ({"optimal_steps_at_reset": 1}, "optimal_steps_at_reset"),
     ],
 )
 def test_invalid_params_raise_naming_the_field(kwargs, field):
@@ -178,6 +179,73 @@ def test_make_rejects_unknown_override():
 
 
 # ------------------------------------------------------------------------ dynamics
+@pytest.mark.parametrize("name", TASKS)
+def test_rollout_params_step_the_same_without_the_optimal_steps_search(name):
+    """``envs.rollout_params`` (training rollouts) changes nothing ``step`` returns but the new
+    episodes' ``episode_optimal_steps`` (-1: not computed), over 60 auto-reset steps of 64 envs."""
+    env, params = envs.make(name)
+    fast = envs.rollout_params(params)
+    assert fast.optimal_steps_at_reset is False and params.optimal_steps_at_reset is True
+    assert envs.rollout_params(envs.make("GridNav-Rooms-13x13")[1]) == envs.make("GridNav-Rooms-13x13")[1]
+    n = 64
+    _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), n), params)
+    # half of the episodes start 30 steps before the limit, so that every task has resets in 60 steps
+    clock = state.xm.step_num
+    near = jnp.where(jnp.arange(n) % 2 == 0, params.max_steps - 30, 0).astype(clock.dtype)
+    state = state.replace(xm=state.xm.replace(step_num=near))
+
+    @functools.partial(jax.jit, static_argnums=1)
+    def run(state, p):
+        def body(st, k):
+            k_act, k_env = jax.random.split(k)
+            a = jax.random.randint(k_act, (n,), 0, 6)
+            obs, st, r, te, tr, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+                jax.random.split(k_env, n), st, a, p
+            )
+            return st, (
+                obs,
+                r,
+                te,
+                tr,
+                info["episode_length"],
+                info["episode_return"],
+                st.xm.agent.position,
+                st.episode_optimal_steps,
+            )
+
+        return jax.lax.scan(body, state, jax.random.split(jax.random.PRNGKey(1), 60))[1]
+
+    a, b = run(state, params), run(state, fast)
+    for x, y in zip(a[:-1], b[:-1], strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    resets = np.asarray(a[2] | a[3])
+    assert resets.any(axis=0).sum() >= n // 2  # episodes ended (and the fresh ones are what differ)
+    opt_full, opt_fast = np.asarray(a[-1]), np.asarray(b[-1])
+    after = np.cumsum(resets, axis=0) > 0  # envs whose current episode began with a step's reset
+    assert np.all(opt_fast[after] == -1) and np.all(opt_full[after] >= 0)
+    np.testing.assert_array_equal(opt_fast[~after], opt_full[~after])  # the first episodes: reset() as given
+
+
+def test_rollout_params_change_no_training_number():
+    """PPO's rollouts use ``envs.rollout_params``; with ``make``'s params instead, every output of
+    a smoke run (parameters, histories, evaluations) is the same, bit for bit."""
+    from shwm_jax import get_preset
+    from shwm_jax.core import algorithm
+
+    cfg = get_preset("smoke", env_id="MiniGrid-FourRooms").for_variant("ppo-mlp").validate()
+    fast = jax.jit(algorithm.make_train(cfg))(jax.random.PRNGKey(3))
+    real = envs.rollout_params
+    try:
+        envs.rollout_params = lambda p: p
+        full = jax.jit(algorithm.make_train(cfg))(jax.random.PRNGKey(3))
+    finally:
+        envs.rollout_params = real
+    la, lb = jax.tree.leaves(fast), jax.tree.leaves(full)
+    assert len(la) == len(lb) > 10
+    for x, y in zip(la, lb, strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
 @pytest.mark.parametrize("name", TASKS)
 def test_transitions_agree_with_xminigrids_step(name):
     s = sample(name)

@@ -128,6 +128,7 @@ class Transition(NamedTuple):
 
 def init_carry(key: jax.Array, config: Config, num_envs: int) -> BaselineCarry:
     env, env_params = envs.make(config.env_id)
+    env_params = envs.rollout_params(env_params)  # the same transitions, no optimal-steps search
     obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), env_params)
     hidden = jnp.zeros((num_envs, config.baseline_hidden))
     return BaselineCarry(env_state, obs, hidden, jnp.ones((num_envs,), bool))
@@ -136,6 +137,7 @@ def init_carry(key: jax.Array, config: Config, num_envs: int) -> BaselineCarry:
 def rollout(params, carry: BaselineCarry, key, config: Config):
     """``rollout_steps`` x ``num_envs`` steps of pi from ``carry`` (auto-reset): (carry, [T, E] steps)."""
     env, env_params = envs.make(config.env_id)
+    env_params = envs.rollout_params(env_params)  # the same transitions, no optimal-steps search
 
     def one_env(c: BaselineCarry, k):
         k_act, k_env = jax.random.split(k)

@@ -83,8 +83,15 @@ def env_and_params(config: Config):
     return envs.make(config.env_id)
 
 
+def rollout_env_and_params(config: Config):
+    """The env and the params of training rollouts (``envs.rollout_params``: no per-episode
+    bookkeeping that no training quantity reads; the same transitions)."""
+    env, params = envs.make(config.env_id)
+    return env, envs.rollout_params(params)
+
+
 def init_actor(key: jax.Array, config: Config, num_envs: int) -> agent.ActorCarry:
-    env, env_params = env_and_params(config)
+    env, env_params = rollout_env_and_params(config)
     obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), env_params)
     maps = agent.fresh_maps(config, num_envs)
     return agent.ActorCarry(
@@ -118,7 +125,7 @@ def init_ppo(key: jax.Array, wm_params: dict, config: Config) -> PPOState:
 
 def rollout(state: PPOState, config: Config) -> tuple[PPOState, Transition]:
     """Collect ``rollout_steps`` x ``num_envs`` transitions from the carried runner state."""
-    env, env_params = env_and_params(config)
+    env, env_params = rollout_env_and_params(config)
 
     def one_env(c: agent.ActorCarry, key):
         k_z, k_act, k_env = jax.random.split(key, 3)

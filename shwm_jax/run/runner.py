@@ -402,14 +402,18 @@ class SeedRunner:
             self._programs[name] = {"mapped": self.mesh.map(row_fn, num_args), "compiled": None}
         return self._programs[name]
 
-    def _call(self, name: str, timing_key: str | None, row_fn, *args):
+    def _compiled(self, name: str, row_fn, args):
+        """The compiled program ``name`` for ``args`` (arrays or row-sharded shapes), compiled once."""
         prog = self._fn(name, row_fn, len(args))
         if prog["compiled"] is None:
             t0 = time.perf_counter()
             prog["compiled"] = prog["mapped"].lower(*args).compile()
             self.timing["compile_s"] += time.perf_counter() - t0
             self.compiles[name] = self.compiles.get(name, 0) + 1
-        out, dt = _timed(prog["compiled"], *args)
+        return prog["compiled"]
+
+    def _call(self, name: str, timing_key: str | None, row_fn, *args):
+        out, dt = _timed(self._compiled(name, row_fn, args), *args)
         if timing_key is not None:
             self.timing[timing_key] += dt
         return out, dt
@@ -471,6 +475,67 @@ class SeedRunner:
     def evaluate(self, state):
         """(greedy, sampled) evaluation dicts of every row (``TrainOutput.eval``, ``eval_sampled``)."""
         return self._call("eval", "eval_s", _eval_row, self.keys.eval, state, self.cfg_rows)[0]
+
+    def _abstract(self, tree):
+        """Row-sharded ``ShapeDtypeStruct``s of a shape tree (what ``lower`` needs, nothing allocated)."""
+        sharding = self.mesh.sharding
+        return jax.tree.map(
+            lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sharding, weak_type=s.weak_type), tree
+        )
+
+    def compiled_memory(self) -> dict[str, dict[str, int]]:
+        """XLA's memory analysis of each program ``run`` calls, compiled from shapes alone.
+
+        Nothing runs.  Each compiled program is kept, so a later ``run`` does not compile it again
+        (``compiles`` counts it once).  Per program name (``collect``, ``pretrain_init``,
+        ``pretrain<k>``, ``pretrain_metrics``, ``init_policy``, ``chunk<n>``, ``eval``; a baseline
+        has the last three): ``argument``, ``output``, ``temp`` and ``alias`` bytes summed over this
+        process's devices, and ``peak`` = argument + output + temp - alias, the bytes the program
+        holds while it runs.  What ``check_dataset_memory`` does not count (phases 3-4) is here;
+        ``benchmarks/phase_memory.py`` compares it with a run's resident memory.
+        """
+        cfg = self.config
+        self.carry_like("policy")  # fills self._shapes with the padded-row output shapes
+        s = self._shapes
+        n = min(cfg.updates_per_chunk, cfg.num_updates)
+        state = self._abstract(s["init_policy"])
+        progs = []
+        if cfg.uses_world_model:
+            k = min(cfg.pretrain_checkpoint_every, cfg.wm_epochs)
+            ds = self._abstract(s["collect"])
+            wm_params, opt_state = self._abstract(s["pretrain_init"])
+            progs += [
+                ("collect", _collect_row, (self.keys.collect, self.cfg_rows)),
+                ("pretrain_init", _pretrain_init_row, (self.keys.pretrain, ds, self._pretrain_cfg)),
+                (
+                    f"pretrain{k}",
+                    _pretrain_epochs_row(k),
+                    (self.keys.pretrain, ds, wm_params, opt_state, self._epoch_rows(0), self._pretrain_cfg),
+                ),
+                ("pretrain_metrics", _pretrain_metrics_row, (wm_params, ds, self._pretrain_cfg)),
+            ]
+        else:
+            wm_params = {}
+        progs += [
+            ("init_policy", _init_row, (self.keys.ppo, wm_params, self.cfg_rows)),
+            (f"chunk{n}", _chunk_row(n), (state, self.cfg_rows, self._nan_at)),
+            ("eval", _eval_row, (self.keys.eval, state, self.cfg_rows)),
+        ]
+        out = {}
+        for name, row_fn, args in progs:
+            m = self._compiled(name, row_fn, args).memory_analysis()
+            stats = {
+                "argument": int(m.argument_size_in_bytes),
+                "output": int(m.output_size_in_bytes),
+                "temp": int(m.temp_size_in_bytes),
+                "alias": int(m.alias_size_in_bytes),
+            }
+            # memory_analysis is per device on a sharded program: every device holds its block of rows
+            local = sum(1 for d in self.mesh.devices if d.process_index == self.mesh.process_index)
+            stats = {key: v * local for key, v in stats.items()}
+            stats["peak"] = stats["argument"] + stats["output"] + stats["temp"] - stats["alias"]
+            out[name] = stats
+        return out
 
     # ------------------------------------------------------------------ checkpoints
     def layout(self) -> dict:
