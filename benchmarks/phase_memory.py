@@ -112,7 +112,7 @@ def main(argv=None) -> int:
         record = {
             "env": args.env,
             "preset": args.preset,
-            "overrides": {k: v for k, v in args.overrides.items()},
+            "overrides": dict(args.overrides),
             "num_seeds": args.num_seeds,
             "devices": args.devices,
             "variants": results,

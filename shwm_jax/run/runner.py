@@ -521,6 +521,8 @@ class SeedRunner:
             (f"chunk{n}", _chunk_row(n), (state, self.cfg_rows, self._nan_at)),
             ("eval", _eval_row, (self.keys.eval, state, self.cfg_rows)),
         ]
+        # memory_analysis is per device on a sharded program: every device holds its block of rows
+        local = sum(1 for d in self.mesh.devices if d.process_index == self.mesh.process_index)
         out = {}
         for name, row_fn, args in progs:
             m = self._compiled(name, row_fn, args).memory_analysis()
@@ -530,8 +532,6 @@ class SeedRunner:
                 "temp": int(m.temp_size_in_bytes),
                 "alias": int(m.alias_size_in_bytes),
             }
-            # memory_analysis is per device on a sharded program: every device holds its block of rows
-            local = sum(1 for d in self.mesh.devices if d.process_index == self.mesh.process_index)
             stats = {key: v * local for key, v in stats.items()}
             stats["peak"] = stats["argument"] + stats["output"] + stats["temp"] - stats["alias"]
             out[name] = stats
