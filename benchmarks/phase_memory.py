@@ -9,9 +9,10 @@ For each variant it builds the ``SeedRunner`` of a run (``--preset``, ``--env``,
 0..N-1 on ``--devices`` CPU devices, 2 by default as on the 2-core machine), compiles the programs
 that ``run`` calls from their shapes alone (``SeedRunner.compiled_memory``) and prints, per
 program, the bytes it holds while it runs: its arguments, outputs and temporaries (less what its
-outputs alias).  ``runner.check_dataset_memory`` counts phases 1-2 only; this is how to see
-before a run whether phases 3-4 (PPO and evaluation) fit too.  Add the runtime's own resident
-memory (about 1-1.5 GB) to compare a number with a run's peak resident memory.  Compiling a
+outputs alias).  Every run checks phases 1-2 with ``runner.check_dataset_memory`` and phases 3-4
+with ``SeedRunner.check_policy_memory`` (these numbers plus ``runner.RUNTIME_BYTES``); this
+shows every program's bytes, phase 2's included.  Add the runtime's own resident memory (about
+1.5-2 GB) to compare a number with a run's peak resident memory.  Compiling a
 world-model variant's programs takes a minute or two; nothing is trained.
 """
 

@@ -102,6 +102,23 @@ def test_every_front_end_gives_one_line_errors(capsys, main, argv, needle):
     assert e.value.code == 2 and "\n" not in err and err.startswith("error: ") and needle in err, err
 
 
+def test_a_policy_too_big_for_memory_exits_2_before_writing(tmp_path, monkeypatch, capsys):
+    """Phase 3's PPO chunk that cannot fit in memory is refused before the run directory exists."""
+    from shwm_jax.run import runner
+
+    monkeypatch.setattr(runner, "available_memory", lambda: 10**6)  # 1 MB: less than the runtime
+    out = tmp_path / "out"
+    plan = driver.make_plan(
+        cli.parse_train_args(["--preset", "smoke", "--variant", "ppo-mlp", "--out", str(out)])
+    )
+    with pytest.raises(SystemExit) as e:
+        driver.execute(plan)
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(lines) == 1 and lines[0].startswith("error: ppo-mlp on GridNav"), lines
+    assert "'chunk2' needs about" in lines[0] and "allowed: fewer rows" in lines[0], lines
+    assert not out.exists()
+
+
 def test_datasets_too_big_for_memory_exit_2_before_writing(tmp_path, monkeypatch, capsys):
     """Datasets that cannot fit in memory are refused when the runner is built, not killed mid-run."""
     from shwm_jax.run import runner

@@ -9,6 +9,7 @@ import pytest
 
 from shwm_jax import get_preset
 from shwm_jax.core import data
+from shwm_jax.run import runner as runner_mod
 from shwm_jax.run.runner import SeedRunner
 
 CFG = get_preset("smoke")
@@ -99,3 +100,36 @@ def test_the_phase_memory_script_refuses_bad_input(args, message, capsys):
     with pytest.raises(SystemExit):
         _script().main(["--preset", "smoke", "--variant", "ppo-mlp", *args])
     assert message in capsys.readouterr().err
+
+
+def test_the_policy_memory_check_refuses_the_first_program_that_cannot_fit():
+    """``check_policy_memory``: phase 3's chunk and phase 4's evaluation against the memory there is,
+    with the runtime added on CPU; the error names the program and what to lower."""
+    runner = SeedRunner(CFG.for_variant("ppo-mlp"), [0, 1], devices=1)
+    programs = runner.compiled_memory()
+    chunk, ev = (
+        programs["chunk2"]["peak"] + runner_mod.RUNTIME_BYTES,
+        programs["eval"]["peak"] + runner_mod.RUNTIME_BYTES,
+    )
+    runner.check_policy_memory(available=max(chunk, ev))  # both fit exactly: no error
+    for available in (min(chunk, ev) - 1, max(chunk, ev) - 1):
+        first = "chunk2" if chunk > available else "eval"
+        with pytest.raises(runner_mod.InsufficientMemoryError) as e:
+            runner.check_policy_memory(available=available)
+        msg = str(e.value)
+        assert msg.startswith("ppo-mlp on GridNav") and f"the program {first!r} needs about" in msg, msg
+        allowed = "num_envs (now 4) or rollout_steps" if first == "chunk2" else "eval_episodes (now 32)"
+        assert "fewer rows (now 2: seeds x sweep points)" in msg and allowed in msg, msg
+    assert all(runner.compiles[name] == 1 for name in ("chunk2", "eval")), runner.compiles
+
+
+@pytest.mark.parametrize("variant", ["ppo-mlp", "shwm-nm"])
+def test_run_refuses_a_policy_that_cannot_fit_before_phase_1(variant, monkeypatch):
+    runner = SeedRunner(CFG.for_variant(variant), [0], devices=1)
+    monkeypatch.setattr(runner_mod, "available_memory", lambda: 10**6)  # 1 MB: less than the runtime
+    phases = []
+    with pytest.raises(runner_mod.InsufficientMemoryError, match="'chunk2' needs about"):
+        runner.run(on_phase=phases.append)
+    assert phases == [] and "collect" not in runner.compiles  # nothing ran
+    monkeypatch.setattr(runner_mod, "available_memory", lambda: None)  # nothing to check against
+    assert runner.run(on_phase=phases.append).eval and phases[-1] == "eval"

@@ -463,3 +463,18 @@ def test_datasets_too_big_for_memory_touch_no_directory(sweep, tmp_path, monkeyp
         experiments.run(args)
     assert e.value.code == 2 and "(variant no-bonus)" in capsys.readouterr().err
     assert (out / "experiment.json").read_bytes() == before and not (out / "runs" / "no-bonus").exists()
+
+
+def test_a_variant_whose_policy_cannot_fit_is_recorded_as_failed(tmp_path, monkeypatch):
+    """The policy-memory check (``SeedRunner.check_policy_memory``) fails that variant before its
+    phase 1, as a non-finite loss does: the sweep goes on and the report says why."""
+    from shwm_jax.run import runner
+
+    monkeypatch.setattr(runner, "available_memory", lambda: 10**6)  # 1 MB: less than the runtime
+    out = tmp_path / "no-room"
+    experiments.run(cli.parse_experiments_args([*_with_variants("ppo-mlp"), "--out", str(out)]))
+    exp = load(out / "experiment.json")
+    assert set(exp["failed"]) == {"ppo-mlp"} and "'chunk2' needs about" in exp["failed"]["ppo-mlp"], exp
+    assert not (out / "runs" / "ppo-mlp" / "metrics.json").exists()
+    by = {r["row"]: r for r in csv.DictReader(open(out / "table4.csv"))}
+    assert by["ppo-mlp"]["status"].startswith("failed"), by["ppo-mlp"]

@@ -321,6 +321,11 @@ def execute(plan: Plan, hooks: TestHooks = NO_HOOKS) -> dict:
                 rs = runner.restore(ck) if ck.latest_step() is not None else None
             except CheckpointError as e:
                 fail(f"cannot resume: {e}")
+        if rs is None or rs.phase != "policy":  # what run checks too, but before anything is written
+            try:
+                runner.check_policy_memory()
+            except ValueError as e:
+                fail(str(e))
         runners.append(runner)
         ckpts.append(ck if args.checkpoints else None)
         restored.append(rs)

@@ -43,7 +43,14 @@ from shwm_jax.core.config import BASELINES, VARIANTS, Config
 from shwm_jax.run import checkpoint, results, sweep, tblog, world_model_store
 from shwm_jax.run.driver import build_config, chunk_rate, reference_rows
 from shwm_jax.run.errors import fail
-from shwm_jax.run.runner import NO_HOOKS, NonFiniteError, SeedRunner, TestHooks, check_dataset_memory
+from shwm_jax.run.runner import (
+    NO_HOOKS,
+    InsufficientMemoryError,
+    NonFiniteError,
+    SeedRunner,
+    TestHooks,
+    check_dataset_memory,
+)
 
 TABLE_VARIANTS = {
     3: ("deterministic-latent", "no-ensemble", "no-map", "shwm-nm", "ppo-mlp", "ppo-gru"),
@@ -554,7 +561,7 @@ def _train_variants(
         try:
             tb_base = out / "runs" / v if args.tensorboard else None
             tout, timing, wall = run_variant(cfg, seeds, label, args.quiet, pretrained, hooks, keep, tb_base)
-        except NonFiniteError as e:
+        except (NonFiniteError, InsufficientMemoryError) as e:
             experiment["failed"][v] = str(e)
             log(f"{label}: FAILED: {e}")
             save_experiment()

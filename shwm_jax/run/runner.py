@@ -273,6 +273,36 @@ def check_dataset_memory(config: Config, rows: int, available: int | None = None
     )
 
 
+# Host memory a CPU run holds besides its programs' buffers (the Python process, jax's runtime, the
+# compiled programs): ``/usr/bin/time -v``'s peak of full 10-seed MiniGrid runs minus their largest
+# program's peak (``SeedRunner.compiled_memory``): 1.48 GiB (DoorKey-8x8 ``shwm-nm``, phases 3-4
+# only) and 1.93 GiB (DoorKey-8x8 ``no-map``, phase 2), docs/benchmarks.md "Phase memory".
+RUNTIME_BYTES = 2 * 2**30
+
+
+class InsufficientMemoryError(ValueError):
+    """A program of a run needs more memory than there is (``SeedRunner.check_policy_memory``)."""
+
+
+def check_program_memory(
+    label: str, programs: dict[str, dict[str, int]], what: dict[str, str], available: int | None, runtime: int
+) -> None:
+    """Raise ``InsufficientMemoryError`` if a program of ``programs`` (``SeedRunner.compiled_memory``'s stats)
+    holds more than ``available`` bytes with ``runtime`` bytes added; the error starts with
+    ``label`` (what runs) and ``what[name]`` says what to lower.  ``available`` None: nothing to
+    check against."""
+    if available is None:
+        return
+    for name, m in programs.items():
+        need = m["peak"] + runtime
+        if need > available:
+            raise InsufficientMemoryError(
+                f"{label}: the program {name!r} needs about {_size(need)} ({_size(m['peak'])} of buffers "
+                f"by XLA's memory analysis + {_size(runtime)} for the runtime), more than the "
+                f"{_size(available)} available; allowed: {what[name]}"
+            )
+
+
 def _size(n: float) -> str:
     return f"{n / 2**30:.1f} GiB" if n >= 2**28 else f"{n / 2**20:.1f} MiB"
 
@@ -521,21 +551,55 @@ class SeedRunner:
             (f"chunk{n}", _chunk_row(n), (state, self.cfg_rows, self._nan_at)),
             ("eval", _eval_row, (self.keys.eval, state, self.cfg_rows)),
         ]
+        return {name: self._memory_of(name, row_fn, args) for name, row_fn, args in progs}
+
+    def _memory_of(self, name: str, row_fn, args) -> dict[str, int] | None:
+        """The stats of ``compiled_memory`` for one program (compiled here if not yet); None where the
+        backend has no memory analysis."""
+        m = self._compiled(name, row_fn, args).memory_analysis()
+        if m is None:
+            return None
+        stats = {
+            "argument": int(m.argument_size_in_bytes),
+            "output": int(m.output_size_in_bytes),
+            "temp": int(m.temp_size_in_bytes),
+            "alias": int(m.alias_size_in_bytes),
+        }
         # memory_analysis is per device on a sharded program: every device holds its block of rows
         local = sum(1 for d in self.mesh.devices if d.process_index == self.mesh.process_index)
-        out = {}
-        for name, row_fn, args in progs:
-            m = self._compiled(name, row_fn, args).memory_analysis()
-            stats = {
-                "argument": int(m.argument_size_in_bytes),
-                "output": int(m.output_size_in_bytes),
-                "temp": int(m.temp_size_in_bytes),
-                "alias": int(m.alias_size_in_bytes),
-            }
-            stats = {key: v * local for key, v in stats.items()}
-            stats["peak"] = stats["argument"] + stats["output"] + stats["temp"] - stats["alias"]
-            out[name] = stats
-        return out
+        stats = {key: v * local for key, v in stats.items()}
+        stats["peak"] = stats["argument"] + stats["output"] + stats["temp"] - stats["alias"]
+        return stats
+
+    def check_policy_memory(self, available: int | None = None) -> None:
+        """Raise ``InsufficientMemoryError`` if phase 3's PPO chunk or phase 4's evaluation cannot
+        fit: its compiled program's peak (``compiled_memory``'s stats) plus, on CPU,
+        ``RUNTIME_BYTES``, against ``available`` bytes (default ``available_memory()``).  Phases 1-2
+        are ``check_dataset_memory``'s.
+        The programs are compiled from ``init_policy``'s shapes and kept, so ``run``, which calls this
+        before phase 1 (unless it resumes in phase 3), compiles nothing for it that it would not
+        compile anyway."""
+        available = available_memory() if available is None else available
+        if available is None:
+            return
+        cfg = self.config
+        self.carry_like("policy")  # fills self._shapes with the padded-row output shapes
+        state = self._abstract(self._shapes["init_policy"])
+        n = min(cfg.updates_per_chunk, cfg.num_updates)
+        rows = f"fewer rows (now {self.num_rows}: seeds x sweep points)"
+        what = {
+            f"chunk{n}": f"{rows}, or a smaller num_envs (now {cfg.num_envs}) or rollout_steps "
+            f"(now {cfg.rollout_steps}) for phase 3's PPO updates",
+            "eval": f"{rows}, or fewer eval_episodes (now {cfg.eval_episodes}) for phase 4's evaluation",
+        }
+        progs = {
+            f"chunk{n}": self._memory_of(f"chunk{n}", _chunk_row(n), (state, self.cfg_rows, self._nan_at)),
+            "eval": self._memory_of("eval", _eval_row, (self.keys.eval, state, self.cfg_rows)),
+        }
+        progs = {k: v for k, v in progs.items() if v is not None}
+        runtime = RUNTIME_BYTES if jax.local_devices()[0].platform == "cpu" else 0
+        label = f"{cfg.variant} on {cfg.env_id} ({self.num_rows} rows on {len(self.mesh.devices)} devices)"
+        check_program_memory(label, progs, what, available, runtime)
 
     # ------------------------------------------------------------------ checkpoints
     def layout(self) -> dict:
@@ -658,6 +722,8 @@ class SeedRunner:
         # 0 collect, 1 pretrain_epochs (partial pre-training), 2 pretrain, 3 policy
         at = -1 if restored is None else CHECKPOINT_PHASES.index(restored.phase)
         n_local = len(self.local_real)
+        if at < 3:  # a run resumed in phase 3 passed this check when it started, with the same rows
+            self.check_policy_memory()
 
         def save(phase, carry, updates_done=0, epochs_done=None, label=None):
             if checkpointer is not None:
