@@ -287,8 +287,8 @@ class InsufficientMemoryError(ValueError):
 def check_program_memory(
     label: str, programs: dict[str, dict[str, int]], what: dict[str, str], available: int | None, runtime: int
 ) -> None:
-    """Raise ``InsufficientMemoryError`` if a program of ``programs`` (``SeedRunner.compiled_memory``'s stats)
-    holds more than ``available`` bytes with ``runtime`` bytes added; the error starts with
+    """Raise ``InsufficientMemoryError`` if a program of ``programs`` (``SeedRunner.compiled_memory``'s
+    stats) holds more than ``available`` bytes with ``runtime`` bytes added; the error starts with
     ``label`` (what runs) and ``what[name]`` says what to lower.  ``available`` None: nothing to
     check against."""
     if available is None:
@@ -575,10 +575,9 @@ class SeedRunner:
         """Raise ``InsufficientMemoryError`` if phase 3's PPO chunk or phase 4's evaluation cannot
         fit: its compiled program's peak (``compiled_memory``'s stats) plus, on CPU,
         ``RUNTIME_BYTES``, against ``available`` bytes (default ``available_memory()``).  Phases 1-2
-        are ``check_dataset_memory``'s.
-        The programs are compiled from ``init_policy``'s shapes and kept, so ``run``, which calls this
-        before phase 1 (unless it resumes in phase 3), compiles nothing for it that it would not
-        compile anyway."""
+        are ``check_dataset_memory``'s.  The programs are compiled from ``init_policy``'s shapes and
+        kept, so ``run``, which calls this before phase 1 (unless it resumes in phase 3), compiles
+        nothing for it that it would not compile anyway."""
         available = available_memory() if available is None else available
         if available is None:
             return
