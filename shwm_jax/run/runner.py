@@ -527,8 +527,6 @@ class SeedRunner:
         cfg = self.config
         self.carry_like("policy")  # fills self._shapes with the padded-row output shapes
         s = self._shapes
-        n = min(cfg.updates_per_chunk, cfg.num_updates)
-        state = self._abstract(s["init_policy"])
         progs = []
         if cfg.uses_world_model:
             k = min(cfg.pretrain_checkpoint_every, cfg.wm_epochs)
@@ -546,12 +544,21 @@ class SeedRunner:
             ]
         else:
             wm_params = {}
-        progs += [
-            ("init_policy", _init_row, (self.keys.ppo, wm_params, self.cfg_rows)),
+        progs.append(("init_policy", _init_row, (self.keys.ppo, wm_params, self.cfg_rows)))
+        progs += self._policy_programs()
+        return {name: self._memory_of(name, row_fn, args) for name, row_fn, args in progs}
+
+    def _policy_programs(self) -> list[tuple[str, Any, tuple]]:
+        """(name, row function, abstract arguments) of phase 3's first PPO chunk and phase 4's
+        evaluation, from ``init_policy``'s shapes (what ``compiled_memory`` and
+        ``check_policy_memory`` compile)."""
+        self.carry_like("policy")  # fills self._shapes with the padded-row output shapes
+        state = self._abstract(self._shapes["init_policy"])
+        n = min(self.config.updates_per_chunk, self.config.num_updates)
+        return [
             (f"chunk{n}", _chunk_row(n), (state, self.cfg_rows, self._nan_at)),
             ("eval", _eval_row, (self.keys.eval, state, self.cfg_rows)),
         ]
-        return {name: self._memory_of(name, row_fn, args) for name, row_fn, args in progs}
 
     def _memory_of(self, name: str, row_fn, args) -> dict[str, int] | None:
         """The stats of ``compiled_memory`` for one program (compiled here if not yet); None where the
@@ -582,8 +589,6 @@ class SeedRunner:
         if available is None:
             return
         cfg = self.config
-        self.carry_like("policy")  # fills self._shapes with the padded-row output shapes
-        state = self._abstract(self._shapes["init_policy"])
         n = min(cfg.updates_per_chunk, cfg.num_updates)
         rows = f"fewer rows (now {self.num_rows}: seeds x sweep points)"
         what = {
@@ -591,10 +596,7 @@ class SeedRunner:
             f"(now {cfg.rollout_steps}) for phase 3's PPO updates",
             "eval": f"{rows}, or fewer eval_episodes (now {cfg.eval_episodes}) for phase 4's evaluation",
         }
-        progs = {
-            f"chunk{n}": self._memory_of(f"chunk{n}", _chunk_row(n), (state, self.cfg_rows, self._nan_at)),
-            "eval": self._memory_of("eval", _eval_row, (self.keys.eval, state, self.cfg_rows)),
-        }
+        progs = {name: self._memory_of(name, fn, args) for name, fn, args in self._policy_programs()}
         progs = {k: v for k, v in progs.items() if v is not None}
         runtime = RUNTIME_BYTES if jax.local_devices()[0].platform == "cpu" else 0
         label = f"{cfg.variant} on {cfg.env_id} ({self.num_rows} rows on {len(self.mesh.devices)} devices)"
