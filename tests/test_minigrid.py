@@ -1,6 +1,6 @@
 """The xminigrid adapter (envs/minigrid.py): its transitions against xminigrid's own step, its
 grid-frame observation against xminigrid's egocentric one, optimal_steps against a brute-force
-search over the true dynamics, the registration, and one end-to-end ``train.py`` run.
+search over the true dynamics, the registration, and an end-to-end ``train.py`` run per task.
 
 Compilation dominates: every jitted function is built once per task (module-level caches) and one
 program per task (``_sample``) yields all the states and steps the tests compare.
@@ -427,11 +427,13 @@ def test_oracle_follows_optimal_steps():
 
 
 # ------------------------------------------------------------------------ end to end
-def test_train_smoke_runs_end_to_end_on_doorkey(tmp_path):
+@pytest.mark.parametrize("name", ["MiniGrid-DoorKey-8x8", "MiniGrid-FourRooms", "MiniGrid-Memory-S13"])
+def test_train_smoke_runs_end_to_end_on_each_task(tmp_path, name):
+    """Issue 25's target: every task of its tables runs from ``train.py --env``."""
     out = tmp_path / "run"
     env = {**os.environ, "SHWM_CODE_VERSION": "tests"}
-    args = ["--preset", "smoke", "--env", "MiniGrid-DoorKey-8x8", "--num-seeds", "1", "--eval-episodes", "8"]
-    # 7 training episodes of 640 steps are plenty for a smoke run (compilation is most of its time)
+    args = ["--preset", "smoke", "--env", name, "--num-seeds", "1", "--eval-episodes", "8"]
+    # 10 training episodes (of up to 845 steps) are plenty for a smoke run (compilation is most of its time)
     args += ["--set", "collect_episodes=10", "wm_epochs=1"]
     args += ["--quiet", "--no-checkpoints", "--no-tensorboard", "--out", str(out)]
     proc = subprocess.run(
@@ -443,11 +445,11 @@ def test_train_smoke_runs_end_to_end_on_doorkey(tmp_path):
 
     metrics = json.loads((out / "metrics.json").read_text())
     results.validate_metrics(metrics)
-    assert metrics["env"] == "MiniGrid-DoorKey-8x8" and metrics["variant"] == "shwm-nm"
+    assert metrics["env"] == name and metrics["variant"] == "shwm-nm"
     assert metrics["references"]["oracle"]["summary"]["success_rate"]["mean"] == 1.0
     ev = metrics["per_seed"][0]["eval"]
     assert np.isfinite(ev["recon_mse"]) and 0.0 <= ev["success_rate"] <= 1.0
-    assert ev["trajectory_length"] <= 640 and ev["optimal_length"] > 0
+    assert ev["trajectory_length"] <= envs.PRESETS[name].max_steps and ev["optimal_length"] > 0
     # the saved agent acts on MiniGrid's 6 actions: the policy head and the ensemble's action input
     from shwm_jax.run import saved_agent
 
