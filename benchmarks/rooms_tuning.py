@@ -54,7 +54,7 @@ SETTINGS = {
     "rooms-lr3e3": dict(preset="rooms", policy_lr=3e-3),
     "rooms-u600": dict(preset="rooms", num_updates=600),
     "rooms-no-map": dict(preset="rooms", variant="no-map"),  # the same budget without the neural map
-    # the PPO baselines (DESIGN §9; no pre-training) at the rooms preset's phase 3, and variations
+    # the PPO baselines (docs/design.md §6; no pre-training) at the rooms preset's phase 3, and variations
     "gru-rooms": dict(preset="rooms", variant="ppo-gru"),
     "mlp-rooms": dict(preset="rooms", variant="ppo-mlp"),
     "mlp-rooms-lr3e4-ent01": dict(preset="rooms", variant="ppo-mlp", policy_lr=3e-4, ent_coef=0.01),

@@ -1,4 +1,5 @@
-"""Pure-JAX GridNav environments (DESIGN §2), MiniGrid tasks of xminigrid, and their gymnasium adapter.
+"""Pure-JAX GridNav environments (docs/design.md §2), MiniGrid tasks of xminigrid, and their
+gymnasium adapter.
 
     env, params = envs.make("GridNav-Paper-8x8")
     env, params = envs.make("MiniGrid-DoorKey-8x8")     # envs.minigrid: xminigrid behind the same API

@@ -1,6 +1,6 @@
 """GridNav: the paper's partially observable grid-navigation task in pure JAX.
 
-Paper §3.1 (Eq. 1-4) and §3.3.1; DESIGN §2 pins the details.  The API follows gymnax: an
+Paper §3.1 (Eq. 1-4) and §3.3.1; docs/design.md §2 pins the details.  The API follows gymnax: an
 environment object without state, explicit ``EnvParams`` and ``step = step_env + reset_env +
 select``::
 

@@ -1,5 +1,5 @@
-"""Gymnasium adapters for every preset of ``envs.PRESETS`` (DESIGN §2; GridNav and the MiniGrid tasks): a
-single ``gymnasium.Env`` and a JAX ``VectorEnv``.
+"""Gymnasium adapters for every preset of ``envs.PRESETS`` (docs/design.md §2; GridNav and the MiniGrid
+tasks): a single ``gymnasium.Env`` and a JAX ``VectorEnv``.
 
     import gymnasium as gym
     import envs                                   # registers shwm/<preset>-v0 (cheap)

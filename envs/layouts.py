@@ -1,4 +1,4 @@
-"""Wall layouts for GridNav (DESIGN §2).
+"""Wall layouts for GridNav (docs/design.md §2).
 
 Every layout returns a boolean ``walls[N, N]`` whose border is always wall, plus a
 boolean mask of cells a start or goal may be drawn from.  All functions are pure and
@@ -28,7 +28,7 @@ def border_walls(size: int) -> jax.Array:
 
 
 def has_inner_walls(layout: str) -> bool:
-    """Whether the observation carries a wall channel (DESIGN §2: only with inner walls)."""
+    """Whether the observation carries a wall channel (docs/design.md §2: only with inner walls)."""
     return layout != "empty"
 
 

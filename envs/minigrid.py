@@ -1,4 +1,4 @@
-"""MiniGrid tasks of XLand-MiniGrid (``xminigrid``) behind the project's env API (DESIGN §2).
+"""MiniGrid tasks of XLand-MiniGrid (``xminigrid``) behind the project's env API (docs/design.md §2).
 
     env, params = envs.make("MiniGrid-FourRooms")  # also "MiniGrid-DoorKey-8x8", "MiniGrid-Memory-S8"/"-S13"
     obs, state = env.reset(key, params)
@@ -21,7 +21,7 @@ are xminigrid's.  What the adapter adds:
   the agent, the agent on its back row's middle, no occlusion), placed at the cells it covers.
   Colours are left out: in these tasks each tile type has one colour (tests/test_minigrid.py).
 * **Reward / end**: xminigrid's (``1 - 0.9 t / max_steps`` on success, else 0); ``terminated`` is
-  xminigrid's, ``truncated`` = xminigrid's and not terminated (DESIGN §2's convention; on the
+  xminigrid's, ``truncated`` = xminigrid's and not terminated (docs/design.md §2's convention; on the
   last step a success counts as terminated only).  Memory also terminates at the wrong object
   (reward 0): ``is_success`` = terminated with reward > 0.
 * **optimal_steps**: the fewest actions (turns included) from the current state to success,

@@ -1,4 +1,4 @@
-"""The PPO baselines (DESIGN §9, ``shwm_jax.core.baselines``): ``ppo-mlp`` and ``ppo-gru``.
+"""The PPO baselines (docs/design.md §6, ``shwm_jax.core.baselines``): ``ppo-mlp`` and ``ppo-gru``.
 
 What is checked: the config switches; the GRU's reset at episode starts; the loss's replay of a
 segment from its stored first hidden state reproduces the rollout's log-probabilities and values

@@ -1,4 +1,4 @@
-"""Tests of the functional GridNav environment (envs/grid_nav.py, envs/layouts.py; DESIGN §2).
+"""Tests of the functional GridNav environment (envs/grid_nav.py, envs/layouts.py; docs/design.md §2).
 
 Every jitted function is module-level so each static ``EnvParams`` configuration compiles
 once for the whole file; traceable parameters (slip, density, rewards) are arguments.

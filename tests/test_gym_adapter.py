@@ -1,4 +1,4 @@
-"""Tests of the gymnasium adapters (envs/gym_adapter.py; DESIGN §2)."""
+"""Tests of the gymnasium adapters (envs/gym_adapter.py; docs/design.md §2)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Tests for shwm_jax.core.neural_map (paper Eq. 16–23, DESIGN §3)."""
+"""Tests for shwm_jax.core.neural_map (paper Eq. 16–23, docs/design.md §3)."""
 
 from __future__ import annotations
 

@@ -124,7 +124,7 @@ def write_fixture(root, variants=VARIANTS, failed=None, figures=(), legacy=()):
     for v in variants:
         m = fake_metrics(v, legacy=v in legacy)
         if v not in legacy:
-            results.validate_metrics(m)  # the fixture itself follows DESIGN §5
+            results.validate_metrics(m)  # the fixture itself follows docs/design.md §5
         (root / "runs" / v).mkdir()
         results.write_json(root / "runs" / v / "metrics.json", m)
     refs = {}
@@ -466,7 +466,7 @@ def test_validate_metrics_checks_the_sampled_block():
         r"per_seed\[0\]\.eval\.timeout_rate",
     )
     bad(lambda m: m["per_seed"][0]["eval"].pop("timeout_rate"), r"eval lacks \['timeout_rate'\]")
-    # an old-style file (no sampled evaluation) is not DESIGN §5's schema any more
+    # an old-style file (no sampled evaluation) is not docs/design.md §5's schema any more
     with pytest.raises(ValueError, match="lacks"):
         results.validate_metrics(fake_metrics("shwm-nm", legacy=True))
 

@@ -12,7 +12,7 @@ the path it wrote (``str``).  Shared conventions:
   ``t_{0.975, n-1} · s / sqrt(n)`` (``ddof=1``, the ``n`` finite seeds; none for ``n < 2``);
 * bad shapes raise ``ValueError`` naming the argument and the expected shape.
 
-Cells are ``(row, col)`` (DESIGN §2), row 0 at the top.  Reasons: docs/design-choices.md.
+Cells are ``(row, col)`` (docs/design.md §2), row 0 at the top.  Reasons: docs/design-choices.md.
 """
 
 from __future__ import annotations
@@ -478,7 +478,7 @@ def fig4_uncertainty_heatmap(u_map, walls, start, goal, path, map_offset, out_pa
     * ``walls``: ``[N, M]`` bool (usually N = M); ``start``, ``goal``: ``(row, col)`` grid cells.
     * ``path``: ``[T, 2]`` / list of ``(row, col)`` grid cells visited in order (may be empty).
     * ``map_offset``: ``(dr, dc)`` with ``map cell = grid cell + (dr, dc)``; in the start-relative
-      frame (DESIGN §3) ``map_size // 2 - start``, which ``None`` computes from ``start`` and
+      frame (docs/design.md §3) ``map_size // 2 - start``, which ``None`` computes from ``start`` and
       ``u_map``'s shape.  ``out_path``: the PNG to write.
 
     The map is cropped to the grid through the offset (grid cells outside the map stay white);
@@ -733,7 +733,7 @@ def fig7_reconstructions(
 ) -> str:
     """Fig. 7: observations (top row) and their reconstructions (bottom row).
 
-    * ``obs``, ``recon``: ``[K, N, N, C]`` float (channels last, DESIGN §2), same shape.
+    * ``obs``, ``recon``: ``[K, N, N, C]`` float (channels last, docs/design.md §2), same shape.
     * ``channel_names``: at least C names (the first C are used).  Recognised names make an RGB
       composite: ``"agent"`` → red, ``"goal"`` → green, ``"noise"`` → blue **scaled x10** (the noise
       is U(0, 0.1), so x10 fills [0, 1]), ``"walls"`` → grey 0.5; others are not drawn; sums are

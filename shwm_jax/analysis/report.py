@@ -63,7 +63,7 @@ TABLE3_ROWS: tuple[tuple[str, str, dict], ...] = (
     ("shwm-nm", "SHWM-NM (`shwm-nm`)",
      {"avg_reward": (4.61, 1.45), "success_rate": 0.46, "trajectory_length": 30.7, "latent_mse": 0.122,
       "recon_mse": 0.010}),
-    # DESIGN §9: plain PPO on the observation, with and without memory, at the same env steps
+    # docs/design.md §6: plain PPO on the observation, with and without memory, at the same env steps
     ("ppo-mlp", "PPO, memoryless MLP on the observation (`ppo-mlp`; not in the paper)", {}),
     ("ppo-gru", "PPO with a GRU on the observation (`ppo-gru`; not in the paper)", {}),
     ("oracle", "Oracle, BFS shortest path (not in the paper)", {}),
@@ -228,7 +228,7 @@ def _per_seed(run: dict, row: str) -> list[dict] | None:
 def values(run: dict, row: str, key: str, block: str = "eval") -> np.ndarray | None:
     """Per-seed values of ``key`` for a row (a trained variant or a reference policy); None if absent.
 
-    ``block``: ``"eval"`` (greedy, DESIGN §5) or ``"eval_sampled"`` (actions drawn from pi; absent
+    ``block``: ``"eval"`` (greedy, docs/design.md §5) or ``"eval_sampled"`` (actions drawn from pi; absent
     in runs written before it existed and for the reference policies).
     """
     per_seed = _per_seed(run, row)

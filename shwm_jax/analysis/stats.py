@@ -1,4 +1,4 @@
-"""Seed-level statistics for every results table (DESIGN §1, §5).
+"""Seed-level statistics for every results table (docs/design.md §1, §5).
 
 All functions are plain NumPy/SciPy (not jitted) and deterministic given ``seed``.
 

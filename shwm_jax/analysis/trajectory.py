@@ -8,7 +8,7 @@ i.e. ``agent.forward``) for exactly ``max_steps`` = T steps with ``env.reset`` +
 [T, N, N, C] (what step t's action responds to), ``action``, ``reward``, ``alive`` (still running
 at t), ``u_enc``, ``u_dyn``, ``u_map`` (read *before* step t's write), ``u_total``, ``map_norm``
 [T], and the dense ``neural_map.MapState`` right *after* step t's write: ``map_features``
-[T, H, W, F], ``map_uncertainty`` [T, H, W] (start-relative frame, DESIGN §3: map cell = grid cell
+[T, H, W, F], ``map_uncertainty`` [T, H, W] (start-relative frame, docs/design.md §3: map cell = grid cell
 + map_size // 2 - start).  After the episode ends nothing changes (``evaluate.scan_episodes``'s
 masked scan); ``select_episode`` cuts one episode to its own length.  ``reconstruct(wm_params,
 obs, config)``: the world model's reconstruction (encode with the latent mean, decode), Fig. 7.
@@ -109,7 +109,7 @@ def pick_episode(rec: dict[str, np.ndarray]) -> int:
 
 
 def map_offset(episode: dict, map_size: int) -> np.ndarray:
-    """``(dr, dc)`` with ``map cell = grid cell + (dr, dc)`` (start-relative frame, DESIGN §3)."""
+    """``(dr, dc)`` with ``map cell = grid cell + (dr, dc)`` (start-relative frame, docs/design.md §3)."""
     return np.asarray([map_size // 2, map_size // 2]) - np.asarray(episode["start"])
 
 

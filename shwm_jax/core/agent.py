@@ -1,6 +1,6 @@
 """The SHWM-NM agent's per-step computation: the one owner of perceive, map step and act.
 
-Per step (DESIGN §3, paper §3.2.2-3.2.3): 1. z_t = [d_t; s_t] and U_enc (Eq. 8-11); 2. U_dyn of
+Per step (docs/design.md §3, paper §3.2.2-3.2.3): 1. z_t = [d_t; s_t] and U_enc (Eq. 8-11); 2. U_dyn of
 the ensemble's prediction of z_t from (z_{t-1}, a_{t-1}) (Eq. 12-14; 0 on a first step);
 3. read the map with q = MLP_query(z_t): context c_t and U_map (Eq. 19-22); 4. U_total
 (Eq. 7, 15); 5. write f(z_t) at the agent's cell (Eq. 17-18, write uncertainty of
@@ -119,7 +119,7 @@ def write_uncertainty(u_enc, u_dyn, u_total, config: Config):
 
 
 def epsilon(u_total, updates_done, config: Config):
-    """Eq. 25 (DESIGN §3); the un-modulated schedule without uncertainty propagation."""
+    """Eq. 25 (docs/design.md §3); the un-modulated schedule without uncertainty propagation."""
     if not config.propagate_uncertainty:
         return jnp.maximum(config.eps_min, config.eps_max * config.eps_decay**updates_done)
     return uncertainty.exploration_epsilon(u_total, updates_done, config)
@@ -374,7 +374,7 @@ def act_fn(agent_params, wm_params, config, sampled: bool = False):
     """SHWM-NM policy step for ``run_episodes``, no epsilon, the latent of ``config.policy_latent``
     (the mean by default, as in training).
 
-    Greedy (``sampled=False``, DESIGN §5's ``eval``): the argmax of pi; the step's key goes to
+    Greedy (``sampled=False``, docs/design.md §5's ``eval``): the argmax of pi; the step's key goes to
     ``forward`` as is (it is used only for a sampled latent).  Sampled
     (``sampled=True``, ``eval_sampled``): the key is split in two, one for the latent and one
     for the action, drawn from ``distrax.Categorical(logits)`` (pi itself, not the

@@ -32,7 +32,7 @@ class TrainOutput(NamedTuple):
     wm_history: dict  # per pre-training epoch
     ppo_history: dict  # per PPO update
     wm_metrics: dict  # test split (Eq. 33-35) + calibration inputs
-    eval: dict  # greedy evaluation (DESIGN §5): argmax of pi, no epsilon
+    eval: dict  # greedy evaluation (docs/design.md §5): argmax of pi, no epsilon
     eval_sampled: dict  # the same metrics with actions drawn from pi (no epsilon)
 
 
@@ -105,7 +105,7 @@ def train_fn(key: jax.Array, config: Config) -> TrainOutput:
     if config.uses_world_model:
         dataset = phase1(ks.collect, config)
         wm_params, wm_hist, wm_metrics = phase2(ks.pretrain, dataset, config)
-    else:  # a baseline (DESIGN §9): no world model, phases 1-2 skipped
+    else:  # a baseline (docs/design.md §6): no world model, phases 1-2 skipped
         wm_params, wm_hist, wm_metrics = {}, {}, {}
     state = phase3_init(ks.ppo, wm_params, config)
     state, ppo_hist = ppo.run_updates(state, config, config.num_updates)

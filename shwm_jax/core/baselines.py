@@ -1,4 +1,4 @@
-"""Baselines that are not in the paper (DESIGN §9): PPO on the observation itself.
+"""Baselines that are not in the paper (docs/design.md §6): PPO on the observation itself.
 
 * ``ppo-mlp``: a memoryless actor-critic on the flattened observation [N*N*C]:
   Dense(H) -> ReLU -> Dense(H) -> ReLU, then separate heads Dense(H) -> ReLU -> Dense(A) (pi)

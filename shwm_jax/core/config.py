@@ -1,5 +1,5 @@
 """Configuration: every hyperparameter of the paper's Table 2 and §3.3.2, the budgets of
-Algorithm 1 and the variant switches of DESIGN §4, in one frozen dataclass.
+Algorithm 1 and the variant switches of docs/design.md §4, in one frozen dataclass.
 
 ``Config`` is a ``flax.struct`` dataclass, i.e. a pytree:
 
@@ -33,7 +33,7 @@ VARIANTS = (
     "ppo-mlp",
     "ppo-gru",
 )
-# Not in the paper (DESIGN §9): PPO on the observation itself, no world model, map or uncertainty.
+# Not in the paper (docs/design.md §6): PPO on the observation itself, no world model, map or uncertainty.
 BASELINES = ("ppo-mlp", "ppo-gru")
 REFERENCE_POLICIES = ("random", "oracle")
 MAP_WRITE_UNCERTAINTY = ("local", "total")
@@ -71,7 +71,7 @@ class Config:
     ensemble_size: int = static(5)  # M (Eq. 12)
     wm_lr: float = 3e-4
     kl_weight: float = 0.01  # beta_KL (Eq. 28)
-    logvar_min: float = -10.0  # clip of log sigma^2 (DESIGN §3)
+    logvar_min: float = -10.0  # clip of log sigma^2 (docs/design.md §3)
     logvar_max: float = 5.0
     # Scale of the reward loss's gradient that reaches the encoder (1 = the plain joint gradient of
     # Eq. 28, 0 = stop-gradient); the reward head itself always gets the full gradient (world_model).
@@ -107,7 +107,7 @@ class Config:
     # evaluation alike: "mean" = [d; mu], "sample" = [d; mu + sigma*eps] (Eq. 10).  A policy
     # trained on samples and evaluated on means sees another input distribution (see README).
     policy_latent: str = static("mean")
-    # Joint training (DESIGN §3): off = the encoder and world model are frozen in phase 3; on = the
+    # Joint training (docs/design.md §3): off = the encoder and world model are frozen in phase 3; on = the
     # world-model losses of Eq. 28 (recon + kl_weight*KL + dyn + reward, ``world_model.joint_update``)
     # keep training on the rollout transitions.
     joint_training: bool = static(False)
@@ -146,12 +146,12 @@ class Config:
     # ------------------------------------------------------------ derived switches
     @property
     def uses_world_model(self) -> bool:
-        """False for the baselines (DESIGN §9): phases 1-2 are skipped, PPO sees the observation."""
+        """False for the baselines (docs/design.md §6): phases 1-2 are skipped, PPO sees the observation."""
         return self.variant not in BASELINES
 
     @property
     def use_map(self) -> bool:
-        """``no-map``: c = 0 and U_map = 0 (DESIGN §4); the baselines have no map either."""
+        """``no-map``: c = 0 and U_map = 0 (docs/design.md §4); the baselines have no map either."""
         return self.variant != "no-map" and self.uses_world_model
 
     @property
@@ -176,7 +176,7 @@ class Config:
         return dataclasses.replace(self, **updates)
 
     def for_variant(self, variant: str) -> Config:
-        """The config with ``variant`` set and the numbers it implies (DESIGN §4)."""
+        """The config with ``variant`` set and the numbers it implies (docs/design.md §4)."""
         cfg = self.replace(variant=variant)
         if variant == "no-ensemble":
             cfg = cfg.replace(ensemble_size=1)
@@ -184,7 +184,7 @@ class Config:
             cfg = cfg.replace(eta=0.0)
         elif variant == "no-uncertainty-propagation":
             cfg = cfg.replace(map_gamma=0.0)
-        elif variant in BASELINES:  # plain PPO: no bonus, no epsilon-random actions (DESIGN §9)
+        elif variant in BASELINES:  # plain PPO: no bonus, no epsilon-random actions (docs/design.md §6)
             # (and no extra observation embedding: the baseline's network sees the observation)
             cfg = cfg.replace(eta=0.0, eps_max=0.0, eps_min=0.0, obs_embed_dim=0)
         return cfg

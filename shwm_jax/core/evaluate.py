@@ -1,4 +1,4 @@
-"""Episode runner and reference-policy evaluation (DESIGN §5).
+"""Episode runner and reference-policy evaluation (docs/design.md §5).
 
 ``run_episodes`` plays ``num_episodes`` episodes in parallel for exactly ``max_steps`` steps in
 one ``lax.scan`` with an "alive" mask (no auto-reset; a finished episode's state, observation
@@ -159,7 +159,7 @@ run_episodes_jit = jax.jit(run_episodes, static_argnames=("env", "act_fn", "num_
 run_episodes_jit.__doc__ = "``jax.jit(run_episodes)`` with ``env``, ``act_fn`` and ``num_episodes`` static."
 
 
-# DESIGN §5's name of each per-episode mean -> the ``EpisodeMetrics`` field it averages.
+# docs/design.md §5's name of each per-episode mean -> the ``EpisodeMetrics`` field it averages.
 SUMMARY_FIELDS = {
     "avg_reward": "episode_return",
     "success_rate": "success",
@@ -175,7 +175,7 @@ def _means(metrics: EpisodeMetrics, mean: Callable) -> dict:
 
 
 def summarize(metrics: EpisodeMetrics, aux: dict[str, jax.Array] | None = None) -> dict[str, float]:
-    """Means over episodes with DESIGN §5's names (plus the mean of every aux key, if given).
+    """Means over episodes with docs/design.md §5's names (plus the mean of every aux key, if given).
 
     ``avg_reward`` (undiscounted return), ``success_rate`` (fraction in [0, 1]),
     ``trajectory_length``, ``optimal_length``, ``path_efficiency``, ``timeout_rate`` (fraction

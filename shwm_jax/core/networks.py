@@ -1,4 +1,4 @@
-"""Flax linen modules of the stochastic hybrid world model (paper §3.2.1, §3.3.2; DESIGN §3).
+"""Flax linen modules of the stochastic hybrid world model (paper §3.2.1, §3.3.2; docs/design.md §3).
 
 * ``Encoder`` (Eq. 8-10): 3 x Conv(3x3, stride 2, padding 1; 32/64/128 channels, ReLU), flatten,
   three Dense(16) heads ``d``, ``mu``, ``log sigma^2`` (clipped to ``[logvar_min, logvar_max]``);
@@ -209,7 +209,7 @@ class TransitionEnsemble(nn.Module):
     * ``__call__(z [..., 32], action_onehot [..., 4])`` -> ``[..., M, 32]`` (member axis second
       to last): every member on the same input.
     * ``__call__(z [M, ..., 32], action_onehot [M, ..., 4], per_member=True)`` -> ``[M, ..., 32]``
-      (member axis first): member m on its own input ``z[m]`` (own minibatch, DESIGN §3).
+      (member axis first): member m on its own input ``z[m]`` (own minibatch, docs/design.md §3).
     """
 
     num_members: int = 5

@@ -1,4 +1,4 @@
-"""Uncertainty-aware neural map memory (paper §3.2.2, Eq. 16-23; DESIGN §3).
+"""Uncertainty-aware neural map memory (paper §3.2.2, Eq. 16-23; docs/design.md §3).
 
 ``MapState`` (a pytree): ``features`` M float32[H, W, F], ``uncertainty`` U float32[H, W] in
 [0, 1] (Eq. 16), ``written`` bool[H, W] (cells written this episode); ``SlotMap`` holds the same
@@ -67,7 +67,7 @@ class MapState:
 
 
 def init(map_size: int, feature_dim: int) -> MapState:
-    """The map at episode start (DESIGN §3): features 0, uncertainty 1, nothing written."""
+    """The map at episode start (docs/design.md §3): features 0, uncertainty 1, nothing written."""
     return MapState(
         features=jnp.zeros((map_size, map_size, feature_dim), jnp.float32),
         uncertainty=jnp.ones((map_size, map_size), jnp.float32),

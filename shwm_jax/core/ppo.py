@@ -1,4 +1,4 @@
-"""Phase 3: uncertainty-driven PPO (paper §3.2.3, Eq. 24-27; DESIGN §3).
+"""Phase 3: uncertainty-driven PPO (paper §3.2.3, Eq. 24-27; docs/design.md §3).
 
 * ``PPOState.actor`` (PureJaxRL-style runner state: env, map, previous latent/action, U_dyn
   per env) carries over between updates, so episodes span segments.
@@ -447,7 +447,7 @@ def update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
 
 
 def baseline_update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
-    """``update`` of a baseline (``baselines``, DESIGN §9): rollout of pi, GAE on r (no bonus), the
+    """``update`` of a baseline (``baselines``, docs/design.md §6): rollout of pi, GAE on r (no bonus), the
     clipped loss replayed from the segment's first hidden state, the same epochs and minibatches."""
     h0 = state.actor.hidden  # the GRU states at the segment start (the loss replays from them)
     key, k_roll, k_ep = jax.random.split(state.key, 3)

@@ -1,5 +1,5 @@
 """Phase 2 of Algorithm 1: pre-training the world model on the collected dataset (paper §3.2.4-3.2.5,
-Eq. 28-35; DESIGN §3).
+Eq. 28-35; docs/design.md §3).
 
 ``pretrain(key, dataset, config) -> (WMParams, history)`` is jittable and vmaps over seeds.  An
 epoch is ceil(n_valid / B) fixed-shape Adam steps of ``world_model.wm_loss`` in blocks of M

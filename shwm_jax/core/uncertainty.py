@@ -1,4 +1,4 @@
-"""Uncertainty estimates of the world model (paper §3.2.1.3-3.2.1.6, Eq. 11, 13-15, 25; DESIGN §3).
+"""Uncertainty estimates of the world model (paper §3.2.1.3-3.2.1.6, Eq. 11, 13-15, 25; docs/design.md §3).
 
 Pure functions of arrays; every numeric weight is read from the ``Config`` argument so it stays a
 traced leaf under ``jit``.
@@ -7,7 +7,7 @@ traced leaf under ``jit``.
 * ``ensemble_mean`` (Eq. 13) and ``u_dyn`` (Eq. 14): epistemic uncertainty,
   (1/M) sum_m ||z^(m) - z_bar||^2 (a squared norm: summed over the latent dims).
 * ``u_local``: clip(U_enc/10 + U_dyn/10, 0, 1), the neural map's default write uncertainty.
-* ``u_total`` (Eq. 15, clipped to [0, 1] as in DESIGN §3): U_enc/10 + U_dyn/10 + U_map.
+* ``u_total`` (Eq. 15, clipped to [0, 1] as in docs/design.md §3): U_enc/10 + U_dyn/10 + U_map.
 * ``exploration_epsilon`` (Eq. 25).
 """
 
@@ -44,7 +44,7 @@ def u_dyn(z_members: jax.Array, axis: int = MEMBER_AXIS) -> jax.Array:
 
 
 def u_local(u_enc, u_dyn, config) -> jax.Array:
-    """DESIGN §3 "local" write uncertainty: clip(U_enc * u_enc_scale + U_dyn * u_dyn_scale, 0, 1)."""
+    """docs/design.md §3 "local" write uncertainty: clip(U_enc * u_enc_scale + U_dyn * u_dyn_scale, 0, 1)."""
     return jnp.clip(u_enc * config.u_enc_scale + u_dyn * config.u_dyn_scale, 0.0, 1.0)
 
 
@@ -54,7 +54,7 @@ def u_total_raw(u_enc, u_dyn, u_map, config) -> jax.Array:
 
 
 def u_total(u_enc, u_dyn, u_map, config) -> jax.Array:
-    """Eq. 15 (clipped, DESIGN §3): clip(U_enc * u_enc_scale + U_dyn * u_dyn_scale + U_map, 0, 1)."""
+    """Eq. 15 (clipped, docs/design.md §3): clip(U_enc * u_enc_scale + U_dyn * u_dyn_scale + U_map, 0, 1)."""
     return jnp.clip(u_total_raw(u_enc, u_dyn, u_map, config), 0.0, 1.0)
 
 

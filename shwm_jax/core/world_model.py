@@ -1,4 +1,4 @@
-"""The stochastic hybrid world model (paper §3.2.1, Eq. 8-14 and 28-32; DESIGN §3).
+"""The stochastic hybrid world model (paper §3.2.1, Eq. 8-14 and 28-32; docs/design.md §3).
 
 ``WMParams = {"encoder", "decoder", "ensemble", "reward"}`` (flax trees); every function is pure.
 ``encode``: z = [d; s], s ~ N(mu, sigma^2) (Eq. 8-10; mean latent [d; mu] without a key), U_enc

@@ -173,7 +173,7 @@ TRAIN_DESCRIPTION = """Train SHWM-NM: the whole of Algorithm 1 for several seeds
 (``shwm-train`` and ``python -m shwm_jax train`` are the same command.)  Prints a progress bar per
 phase (``--quiet``: one log line per phase/chunk instead), then a results table (mean ± std [95%
 CI] across seeds, with the ``random`` and ``oracle`` reference policies beside it), and writes the
-run directory of DESIGN §5: ``config.json`` (written first; it holds the command's arguments,
+run directory of docs/design.md §5: ``config.json`` (written first; it holds the command's arguments,
 which ``--resume`` reuses), ``metrics.json``, ``history.csv``, ``checkpoints/`` (orbax; the last 2
 kept) and ``agent/``: the final trained parameters of every seed (agent networks and world model,
 ``shwm_jax.run.saved_agent``), which ``shwm_jax.load_run`` / ``shwm_jax.load_policy`` load and

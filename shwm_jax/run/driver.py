@@ -4,7 +4,7 @@ The command line (``shwm_jax.run.cli``) checks the arguments, then calls ``make_
 config validated, the run directory chosen; writes nothing, starts no JAX backend),
 ``cli.setup_jax`` (devices, multi-host) and ``execute``: one ``runner.SeedRunner`` per static
 group of sweep points (phases, checkpoints, Ctrl-C / SIGTERM, non-finite stops), then the saved
-agents, the ``random`` and ``oracle`` reference rows and the run directory of DESIGN §5
+agents, the ``random`` and ``oracle`` reference rows and the run directory of docs/design.md §5
 (``config.json``, ``metrics.json``, ``history.csv``, ``agent/``, ``tb/``; a sweep adds ``points/``,
 ``sweep.json``, ``summary.md``).  A run goes down the layers: cli -> driver -> runner -> core.
 Shared with the other front ends: ``build_config`` (the one config builder), ``reference_rows``

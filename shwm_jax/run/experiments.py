@@ -181,8 +181,8 @@ def run_variant(
 
 
 def per_seed_rows(tout, seeds: Sequence[int]) -> list[dict]:
-    """``[{"seed", "eval", "eval_sampled"}]``: DESIGN §5's greedy eval block plus the scaled calibration
-    numbers, and the sampled evaluation's block."""
+    """``[{"seed", "eval", "eval_sampled"}]``: docs/design.md §5's greedy eval block plus the scaled
+    calibration numbers, and the sampled evaluation's block."""
     calib = calibration.calibration_metrics(tout.wm_metrics)
     rows = []
     for i, seed in enumerate(seeds):

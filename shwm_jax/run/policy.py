@@ -8,7 +8,7 @@ docs/cli.md)::
 ``reset(key) -> PolicyState`` and ``act(key, obs, state) -> (action, state)`` are pure and jittable
 (``act`` is jitted); a batch ``[B, N, N, C]`` needs ``reset(key, num_envs=B)`` (``act`` splits
 ``key`` per row), and with ``GridNavVectorEnv``'s same-step autoreset ``state = policy.reset_done(state,
-terminated | truncated)`` after every step.  The step is ``agent.act_fn``'s (DESIGN §3
+terminated | truncated)`` after every step.  The step is ``agent.act_fn``'s (docs/design.md §3
 order, no epsilon, ``config.policy_latent``): greedy = ``eval``, sampled = ``eval_sampled``.  It
 needs only observations: the agent's cell is the argmax of channel 0, the map's start cell the one
 at the episode's first observation.  ``PolicyState``: map, previous latent and action, start cell,

@@ -1,8 +1,8 @@
-"""Run directories and their files (DESIGN §5): ``config.json``, ``metrics.json``, ``history.csv``,
+"""Run directories and their files (docs/design.md §5): ``config.json``, ``metrics.json``, ``history.csv``,
 and the results table printed by ``train.py``.
 
 Files are written atomically one by one (a temporary name, then ``os.replace``), so an interrupted
-write never leaves a half-written JSON.  Evaluation blocks of ``metrics.json`` (DESIGN §5):
+write never leaves a half-written JSON.  Evaluation blocks of ``metrics.json`` (docs/design.md §5):
 
 * ``per_seed[].eval``: greedy evaluation (argmax of pi, latent of ``policy_latent``, no epsilon)
   plus the world-model and calibration metrics (``EVAL_KEYS``);
@@ -189,7 +189,8 @@ def environment_info() -> dict:
 
 
 def validate_metrics(metrics: dict) -> None:
-    """Check a ``metrics.json`` dict against DESIGN §5's schema; raise ``ValueError`` naming the problem."""
+    """Check a ``metrics.json`` dict against docs/design.md §5's schema; raise ``ValueError`` naming
+    the problem."""
 
     def need(cond, msg):
         if not cond:

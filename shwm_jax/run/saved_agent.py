@@ -82,7 +82,7 @@ def params_like(config: Config, num_seeds: int) -> dict:
     def init(key):
         return {
             "agent_params": agent.init_agent_params(key, config),
-            # a baseline (DESIGN §9) has no world model
+            # a baseline (docs/design.md §6) has no world model
             "wm_params": world_model.init_world_model(key, config, obs_shape)
             if config.uses_world_model
             else {},
