@@ -12,9 +12,9 @@ phase 3 (``ppo.run_updates``, vmapped over the seeds) and the greedy and sampled
 Algorithm 1 with the seeds' own phase keys, i.e. what ``train.py --preset full --env
 GridNav-Rooms-13x13`` with the same overrides computes.  One JSON line per setting is appended to
 ``--out`` (greedy/sampled success, lengths, env steps, wall time of phase 3 + evaluation); the tuning
-log in docs/rooms-tuning.md is made from it.  ``--env`` runs the same settings on another env
-(the budget probes of docs/minigrid.md), ``--set KEY=VALUE`` overrides a field in every setting and
-in the shared pre-training (each record names both).
+log in docs/experiments/rooms-tuning.md is made from it.  ``--env`` runs the same settings on
+another env (the budget probes of docs/experiments/minigrid.md), ``--set KEY=VALUE`` overrides a
+field in every setting and in the shared pre-training (each record names both).
 """
 
 from __future__ import annotations

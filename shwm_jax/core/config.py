@@ -105,7 +105,7 @@ class Config:
     # -------------------------------------------------------- phase 3: PPO (Eq. 24-27)
     # The z of the policy input [z; c; U_total] and of the map (Eq. 24), in training and in
     # evaluation alike: "mean" = [d; mu], "sample" = [d; mu + sigma*eps] (Eq. 10).  A policy
-    # trained on samples and evaluated on means sees another input distribution (see README).
+    # trained on samples and evaluated on means sees another input distribution (docs/design-choices.md).
     policy_latent: str = static("mean")
     # Joint training (docs/design.md §3): off = the encoder and world model are frozen in phase 3; on = the
     # world-model losses of Eq. 28 (recon + kl_weight*KL + dyn + reward, ``world_model.joint_update``)
@@ -355,7 +355,7 @@ def get_preset(name: str, **overrides) -> Config:
             updates_per_chunk=25,
             policy_lr=5e-4,
         )
-    elif name == "rooms":  # full's pre-training, phase 3 tuned on GridNav-Rooms-13x13 (docs/rooms-tuning.md)
+    elif name == "rooms":  # full's pre-training, phase 3 tuned on Rooms (docs/experiments/rooms-tuning.md)
         cfg = get_preset("full").replace(
             preset="rooms",
             num_envs=128,
@@ -367,7 +367,7 @@ def get_preset(name: str, **overrides) -> Config:
             lr_schedule="linear",
             ent_coef=0.003,
         )
-    elif name == "rooms-obs":  # rooms + the heads' observation embedding (not in the paper; rooms-tuning.md)
+    elif name == "rooms-obs":  # rooms + the heads' observation embedding (not in the paper; same page)
         cfg = get_preset("rooms").replace(preset="rooms-obs", obs_embed_dim=64)
     elif name == "smoke":
         cfg = Config(

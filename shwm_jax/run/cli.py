@@ -182,9 +182,10 @@ sweep writes ``points/<NNN-key=value...>/`` with one ``metrics.json``/``history.
 ``config.json``/``agent/`` per point, plus ``sweep.json`` and ``summary.md`` (the summary table).
 
 Presets: ``full`` (the default) trains an agent that solves the paper's env (0.999 greedy success
-over 10 seeds, README); ``paper`` is Algorithm 1 at the paper's own budget (100 PPO updates of
-one env, one episode each), whose greedy policy is still near uniform and scores below the random
-policy (README, "Algorithm 1 at the paper's own budget"); ``smoke`` is for tests.
+over 10 seeds, results/full-paper); ``paper`` is Algorithm 1 at the paper's own budget (100 PPO
+updates of one env, one episode each), whose greedy policy is still near uniform and scores below
+the random policy (docs/experiments/results.md, "Algorithm 1 at the paper's own budget");
+``smoke`` is for tests.
 
 An existing run directory is never overwritten unless ``--overwrite`` is given (without ``--out``
 a fresh ``runs/<preset>-<variant>-<env>[-k]`` name is chosen).

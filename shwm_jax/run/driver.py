@@ -521,8 +521,8 @@ def envs_obs_shape(env_id: str) -> tuple:
 PAPER_PRESET_NOTE = (
     "note: preset paper reproduces Algorithm 1 at the paper's own budget (100 PPO updates of one env, one "
     "episode each).  At that budget the policy is still close to uniform, so its greedy argmax mostly "
-    "repeats one action and scores below the random policy (README, 'Algorithm 1 at the paper's own "
-    "budget'); the default --preset full trains an agent that solves this env."
+    "repeats one action and scores below the random policy (docs/experiments/results.md, 'Algorithm 1 at "
+    "the paper's own budget'); the default --preset full trains an agent that solves this env."
 )
 
 

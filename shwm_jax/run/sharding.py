@@ -68,7 +68,7 @@ def auto_cpu_devices(rows: int) -> int | None:
     ``JAX_NUM_CPU_DEVICES`` or ``XLA_FLAGS=--xla_force_host_platform_device_count`` is already
     set (returning that ``JAX_NUM_CPU_DEVICES``, or None for ``XLA_FLAGS``), or when JAX's backends
     are already up (returning their device count).  Per-seed results on another device count agree
-    to float tolerance, not bitwise (README, "Sweeps and clusters").
+    to float tolerance, not bitwise (docs/cli.md, "Sweeps and clusters").
     """
     if os.environ.get("JAX_NUM_CPU_DEVICES"):
         return int(os.environ["JAX_NUM_CPU_DEVICES"])
