@@ -3,7 +3,7 @@
     python train.py ...                 = shwm-train ...        = python -m shwm_jax train ...
     python -m shwm_jax.experiments ...  = shwm-experiments ...  = python -m shwm_jax experiments ...
     shwm-evaluate RUN_DIR ...           = python -m shwm_jax evaluate RUN_DIR ...
-    shwm-report DIR                     = python -m shwm_jax report DIR
+    shwm-report DIR                     = python -m shwm_jax report DIR   (--index DIR: the results index)
 
 Each front end is an arguments dataclass (``TrainArgs``, ``ExperimentsArgs``, ``EvaluateArgs``,
 ``ReportArgs``) parsed by ``parse`` (``precheck``, then ``tyro.cli``), a check of the arguments
@@ -548,19 +548,34 @@ def evaluate_main(argv: Sequence[str] | None = None, prog: str | None = None) ->
 # --------------------------------------------------------------------------- report
 REPORT_DESCRIPTION = (
     "Tables 3-5 of the paper, measured, and the results report of an experiment directory: rewrites "
-    "table{3,4,5}.md/.csv, headline.md and report.md from its JSON files alone (shwm_jax.analysis.report)."
+    "table{3,4,5}.md/.csv, headline.md and report.md from its JSON files alone (shwm_jax.analysis.report).  "
+    "With --index, DIR holds results directories (e.g. results): writes DIR/README.md, one table row per "
+    "directory with its env, budget, seeds, rows, commits, dates and machine (shwm_jax.analysis.index)."
 )
 
 
 @dataclasses.dataclass
 class ReportArgs:
     run_dir: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="DIR")]
-    """An experiment directory written by shwm-experiments."""
+    """An experiment directory written by shwm-experiments (with --index: a directory of results
+    directories, e.g. results)."""
+    index: bool = False
+    """Write DIR/README.md, the index of the results directories in DIR, instead of a report."""
 
 
 def report_main(argv: Sequence[str] | None = None, prog: str | None = None) -> int:
-    """``shwm-report DIR`` / ``python -m shwm_jax report DIR``."""
+    """``shwm-report DIR`` / ``python -m shwm_jax report DIR``; ``--index DIR``: ``DIR/README.md``."""
     args = parse(ReportArgs, argv, prog=prog, description=REPORT_DESCRIPTION)
+    if args.index:
+        from shwm_jax.analysis import index
+
+        if not Path(args.run_dir).is_dir():
+            fail(f"--index {args.run_dir!r}: no such directory; allowed: a directory of results directories")
+        try:
+            print(index.write_index(args.run_dir))
+        except ValueError as e:
+            fail(f"--index {e}; allowed: a directory of results directories")
+        return 0
     if not (Path(args.run_dir) / "runs").is_dir():
         fail(f"{args.run_dir}: no runs/ directory; allowed: a directory written by shwm-experiments")
     from shwm_jax.analysis import report
@@ -581,7 +596,8 @@ USAGE = """usage: python -m shwm_jax {train,experiments,evaluate,report} [ARGS .
   train        Algorithm 1 for several seeds and sweep points (= train.py, shwm-train)
   experiments  the paper's Tables 3-5, figures and report (= shwm-experiments)
   evaluate     re-evaluate, transfer or replay a run's saved agents (= shwm-evaluate)
-  report       rebuild the tables and report of an experiment directory (= shwm-report)
+  report       rebuild the tables and report of an experiment directory, or with --index the
+               results index DIR/README.md (= shwm-report)
 
 python -m shwm_jax COMMAND --help prints the command's flags."""
 
