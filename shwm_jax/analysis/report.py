@@ -678,7 +678,7 @@ def _atomic_write(path: Path, text: str) -> None:
 
 
 def headline(run: dict) -> str:
-    """The short table for the README: success, return and length of the Table 3 rows."""
+    """The short table of a directory (headline.md): success, return and length of the Table 3 rows."""
     rows = []
     for key, label, paper in TABLE3_ROWS:
         status = _status(run, key)
