@@ -41,7 +41,8 @@ class PolicyNet(nn.Module):
 
 
 class ValueNet(nn.Module):
-    """MLP(97 -> 128 -> 64 -> 1) (§3.3.2)."""
+    """MLP(97 -> 128 -> 64 -> 1) (§3.3.2); with ``Config.bonus == "non-episodic"`` a second one,
+    ``value_int``, learns the intrinsic return (``shwm_jax.core.bonus``)."""
 
     @nn.compact
     def __call__(self, x):
@@ -67,6 +68,13 @@ class AgentNets(NamedTuple):
     proj: nn.Module
     query: nn.Module
     obs_embed: nn.Module | None = None
+    value_int: nn.Module | None = None  # the intrinsic value head (``Config.bonus == "non-episodic"``)
+
+
+def two_value_heads(config: Config) -> bool:
+    """Whether the agent has the intrinsic value head ``value_int`` beside ``value`` (the
+    non-episodic bonus, ``shwm_jax.core.bonus``): its value outputs are then [..., 2] = (V_ext, V_int)."""
+    return config.bonus == "non-episodic"
 
 
 def make_nets(config: Config) -> AgentNets:
@@ -76,6 +84,7 @@ def make_nets(config: Config) -> AgentNets:
         neural_map.MapProjection(config.feature_dim),
         neural_map.QueryMLP(feature_dim=config.feature_dim),
         ObsEmbed(config.obs_embed_dim) if config.obs_embed_dim > 0 else None,
+        ValueNet() if two_value_heads(config) else None,
     )
 
 
@@ -95,12 +104,14 @@ def init_agent_params(key: jax.Array, config: Config) -> dict:
     if nets.obs_embed is not None:  # its own key: the paper's parameters are drawn as without it
         obs = jnp.zeros(envs.PRESETS[config.env_id].obs_shape)
         params["obs_embed"] = nets.obs_embed.init(jax.random.fold_in(key, 5), obs)["params"]
+    if nets.value_int is not None:  # its own key too: the other parameters are drawn as without it
+        params["value_int"] = nets.value_int.init(jax.random.fold_in(key, 6), x)["params"]
     return params
 
 
 class MapStepOut(NamedTuple):
     logits: jax.Array  # [A]
-    value: jax.Array  # []
+    value: jax.Array  # [], or [2] = (V_ext, V_int) with two value heads (``two_value_heads``)
     u_map: jax.Array
     u_total: jax.Array
     eps: jax.Array
@@ -212,7 +223,8 @@ def sequential_writes(config: Config) -> bool:
 
 def _heads(params, nets, z, context, u_tot, config: Config, obs=None):
     """pi and V on [z; c; U_total] (Eq. 24), and the observation's embedding when
-    ``config.obs_embed_dim`` > 0 (``obs`` [..., H, W, C] is then required)."""
+    ``config.obs_embed_dim`` > 0 (``obs`` [..., H, W, C] is then required).  With the intrinsic
+    value head (``two_value_heads``) V is [..., 2] = (V_ext, V_int) on the same input."""
     u_in = u_tot if config.propagate_uncertainty else jnp.zeros_like(u_tot)
     parts = [z, context, u_in[..., None]]
     if nets.obs_embed is not None:
@@ -221,7 +233,10 @@ def _heads(params, nets, z, context, u_tot, config: Config, obs=None):
         parts.append(nets.obs_embed.apply({"params": params["obs_embed"]}, obs))
     x = jnp.concatenate(parts, axis=-1)
     logits = nets.policy.apply({"params": params["policy"]}, x)
-    return logits, nets.value.apply({"params": params["value"]}, x)
+    value = nets.value.apply({"params": params["value"]}, x)
+    if nets.value_int is not None:
+        value = jnp.stack([value, nets.value_int.apply({"params": params["value_int"]}, x)], axis=-1)
+    return logits, value
 
 
 def segment_plan(

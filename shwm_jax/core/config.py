@@ -23,7 +23,9 @@ from typing import Any
 
 from flax import struct
 
-VARIANTS = (
+# The paper's variants (its Table 4's ablations) and the PPO baselines: the default rows of
+# ``experiments`` (Table 4) and of the report.
+PAPER_VARIANTS = (
     "shwm-nm",
     "no-map",
     "no-uncertainty-propagation",
@@ -33,6 +35,15 @@ VARIANTS = (
     "ppo-mlp",
     "ppo-gru",
 )
+# Not in the paper (docs/design-choices.md, "The repaired agent"): the heads' observation embedding
+# (obs_embed_dim 64) with the potential-based bonus (eta 0.1), the same without the bonus (eta 0) and
+# without the map; they run only where asked for (``--variant``, ``--variants``).
+REPAIRED_VARIANTS = ("shwm-obs", "shwm-obs-no-bonus", "shwm-obs-no-map")
+VARIANTS = PAPER_VARIANTS + REPAIRED_VARIANTS
+# The variants without the neural map (c = 0, U_map = 0; ``Config.use_map``).
+NO_MAP_VARIANTS = ("no-map", "shwm-obs-no-map")
+# The form of the uncertainty bonus (``Config.bonus``, ``shwm_jax.core.bonus``).
+BONUS_FORMS = ("eq27", "potential", "non-episodic")
 # Not in the paper (docs/design.md §6): PPO on the observation itself, no world model, map or uncertainty.
 BASELINES = ("ppo-mlp", "ppo-gru")
 REFERENCE_POLICIES = ("random", "oracle")
@@ -133,6 +144,13 @@ class Config:
     ent_coef: float = 0.01
     max_grad_norm: float = 0.5
     eta: float = 0.01  # uncertainty bonus (Eq. 27)
+    # The form of the bonus (``shwm_jax.core.bonus``; docs/design-choices.md, "The bonus's form"):
+    # "eq27" (default) = the paper's per-step r + eta * U_total; "potential" = potential-based
+    # shaping eta * (gamma * Phi(s') - Phi(s)) with Phi = U_total (Ng et al. 1999), which cannot pay
+    # for staying alive; "non-episodic" = RND's (Burda et al. 2018) intrinsic return, normalised and
+    # learned by a second value head (``value_int``), never cut by the end of an episode.
+    bonus: str = static("eq27")
+    int_discount: float = 0.99  # the discount of the non-episodic intrinsic return (RND's gamma_int)
     eps_max: float = 0.3  # Eq. 25
     eps_min: float = 0.01
     eps_decay: float = 0.995
@@ -151,8 +169,9 @@ class Config:
 
     @property
     def use_map(self) -> bool:
-        """``no-map``: c = 0 and U_map = 0 (docs/design.md §4); the baselines have no map either."""
-        return self.variant != "no-map" and self.uses_world_model
+        """``no-map`` and ``shwm-obs-no-map`` (``NO_MAP_VARIANTS``): c = 0 and U_map = 0 (docs/design.md
+        §4); the baselines have no map either."""
+        return self.variant not in NO_MAP_VARIANTS and self.uses_world_model
 
     @property
     def propagate_uncertainty(self) -> bool:
@@ -186,7 +205,10 @@ class Config:
             cfg = cfg.replace(map_gamma=0.0)
         elif variant in BASELINES:  # plain PPO: no bonus, no epsilon-random actions (docs/design.md §6)
             # (and no extra observation embedding: the baseline's network sees the observation)
-            cfg = cfg.replace(eta=0.0, eps_max=0.0, eps_min=0.0, obs_embed_dim=0)
+            cfg = cfg.replace(eta=0.0, eps_max=0.0, eps_min=0.0, obs_embed_dim=0, bonus="eq27")
+        elif variant in REPAIRED_VARIANTS:  # the same settings on every env (docs/design-choices.md)
+            eta = 0.0 if variant == "shwm-obs-no-bonus" else 0.1
+            cfg = cfg.replace(obs_embed_dim=64, bonus="potential", eta=eta)
         return cfg
 
     def without_host_only(self) -> Config:
@@ -236,6 +258,8 @@ class Config:
             bad("policy_latent", ", ".join(POLICY_LATENT))
         if self.lr_schedule not in LR_SCHEDULES:
             bad("lr_schedule", ", ".join(LR_SCHEDULES))
+        if self.bonus not in BONUS_FORMS:
+            bad("bonus", ", ".join(BONUS_FORMS))
         positive_ints = (
             "collect_episodes wm_epochs wm_batch_size det_dim sto_dim ensemble_size feature_dim "
             "num_envs rollout_steps num_updates ppo_epochs num_minibatches updates_per_chunk eval_episodes "
@@ -282,6 +306,8 @@ class Config:
         for name in ("map_alpha", "map_beta", "discount", "gae_lambda", "eps_max", "eps_min", "eps_decay"):
             if not (0.0 <= _num(getattr(self, name)) <= 1.0):
                 bad(name, "[0, 1]")
+        if not (0.0 <= _num(self.int_discount) < 1.0):  # never cut: < 1 keeps the return finite
+            bad("int_discount", "[0, 1) (the non-episodic intrinsic return is never cut, so it must be < 1)")
         if not (0.0 < _num(self.clip_eps) < 1.0):
             bad("clip_eps", "(0, 1)")
         if _num(self.eps_min) > _num(self.eps_max):
@@ -300,6 +326,8 @@ class Config:
                 f"baseline {self.variant!r} (plain PPO, no bonus, no epsilon); "
                 "allowed: 0 and 0 (Config.for_variant)"
             )
+        if self.variant in BASELINES and self.bonus != "eq27":
+            bad("bonus", f"'eq27' for the baseline {self.variant!r} (plain PPO, no bonus; for_variant)")
         if self.variant in BASELINES and self.obs_embed_dim != 0:
             bad("obs_embed_dim", f"0 for the baseline {self.variant!r} (its network sees the obs already)")
         if self.variant == "no-ensemble" and self.ensemble_size != 1:

@@ -5,7 +5,10 @@
 * ``rollout``: ``lax.scan`` over ``rollout_steps`` of ``num_envs`` vmapped ``agent.forward``
   steps (auto-reset; the map resets at each episode start); ``Transition`` is [T, E].
 * ``gae`` on r_t + eta * U_total_t (Eq. 27): termination does not bootstrap; a truncation and
-  the segment end bootstrap from V of the next observation (``bootstrap_values``).
+  the segment end bootstrap from V of the next observation (``bootstrap_values``).  The bonus's
+  other forms (``Config.bonus``, ``shwm_jax.core.bonus``): potential-based shaping in place of
+  eta * U_total, or RND's non-episodic intrinsic return with its own value head and a GAE that no
+  episode end cuts (``advantages``).
 * ``ppo_loss``: clipped objective with the epsilon-mixture ratio (Eq. 26), value loss, entropy
   and lambda_map * Eq. 23, replaying the map from the segment's first map (``replay``;
   truncated BPTT), minibatches over envs.  ``update`` = rollout + ``ppo_epochs`` epochs.
@@ -23,7 +26,7 @@ import optax
 from flax import struct
 
 import envs
-from shwm_jax.core import agent, baselines, neural_map, uncertainty, world_model
+from shwm_jax.core import agent, baselines, bonus, neural_map, uncertainty, world_model
 from shwm_jax.core.config import Config
 
 
@@ -38,7 +41,7 @@ class Transition(NamedTuple):
     action: jax.Array
     behav_logp: jax.Array
     eps: jax.Array
-    value: jax.Array
+    value: jax.Array  # [T, E], or [T, E, 2] = (V_ext, V_int) with the non-episodic bonus
     reward: jax.Array
     terminated: jax.Array
     truncated: jax.Array
@@ -63,6 +66,7 @@ class PPOState:
     key: jax.Array
     updates_done: jax.Array
     wm_opt_state: optax.OptState | None = None  # joint_training only
+    int_stats: bonus.IntStats | None = None  # the non-episodic bonus only (RND's normalisation)
 
 
 def learning_rate(config: Config):
@@ -120,6 +124,7 @@ def init_ppo(key: jax.Array, wm_params: dict, config: Config) -> PPOState:
         key=k_run,
         updates_done=jnp.int32(0),
         wm_opt_state=world_model.joint_init(wm_params, config) if config.joint_training else None,
+        int_stats=bonus.init_int_stats(config.num_envs) if agent.two_value_heads(config) else None,
     )
 
 
@@ -201,7 +206,8 @@ def post_step(wm_params, traj: Transition, key, config: Config, index=None) -> a
 def bootstrap_values(
     agent_params, wm_params, init_map, traj: Transition, key, updates_done, config, plans=None
 ):
-    """V(s_{t+1}) of every step [T, E], the map after the write at t (GAE's next values).
+    """V(s_{t+1}) of every step [T, E] ([T, E, 2] with two value heads), the map after the write at t
+    (GAE's next values).
 
     A step whose episode goes on is followed by s_{t+1} itself, whose value the rollout computed
     (``traj.value[t + 1]``), so only the truncations and the segment end are encoded and read
@@ -324,7 +330,13 @@ def clipped_loss(new_logp, old_logp, adv, logits, values, targets, config: Confi
     ratio = jnp.exp(new_logp - old_logp)
     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     pg = -jnp.mean(jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - config.clip_eps, 1 + config.clip_eps) * adv))
-    v_loss = 0.5 * jnp.mean((values - targets) ** 2)
+    extra = {}
+    if values.ndim > adv.ndim:  # two value heads (V_ext, V_int): RND's sum of their losses
+        v_int_loss = 0.5 * jnp.mean((values[..., 1] - targets[..., 1]) ** 2)
+        v_loss = 0.5 * jnp.mean((values[..., 0] - targets[..., 0]) ** 2) + v_int_loss
+        extra["value_loss_int"] = v_int_loss
+    else:
+        v_loss = 0.5 * jnp.mean((values - targets) ** 2)
     entropy = jnp.mean(distrax.Categorical(logits=logits).entropy())
     total = pg + config.vf_coef * v_loss - config.ent_coef * entropy
     aux = {
@@ -332,6 +344,7 @@ def clipped_loss(new_logp, old_logp, adv, logits, values, targets, config: Confi
         "value_loss": v_loss,
         "entropy": entropy,
         "approx_kl": jnp.mean(old_logp - new_logp),
+        **extra,
     }
     return total, aux
 
@@ -393,17 +406,7 @@ def update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
     next_values = bootstrap_values(
         state.agent_params, state.wm_params, init_map, traj, k_post, state.updates_done, config, plans
     )
-    rewards = traj.reward + config.eta * traj.u_total
-    adv, targets = gae(
-        rewards,
-        traj.value,
-        next_values,
-        next_values[-1],
-        traj.terminated,
-        traj.truncated,
-        config.discount,
-        config.gae_lambda,
-    )
+    adv, targets, int_stats, bonus_metrics = advantages(traj, next_values, state.int_stats, config)
     # what the loss needs (the observations only for the heads' embedding)
     loss_traj = traj._replace(next_obs=None, obs=traj.obs if config.obs_embed_dim > 0 else None)
 
@@ -440,10 +443,49 @@ def update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
             "value": traj.value.mean(),
         }
     )
+    metrics.update(bonus_metrics)  # (and "value" is V_ext's mean with two value heads)
     state = state.replace(
         agent_params=params, opt_state=opt_state, key=key, updates_done=state.updates_done + 1
     )
+    if int_stats is not None:
+        state = state.replace(int_stats=int_stats)
     return state, metrics
+
+
+def advantages(traj: Transition, next_values, int_stats, config: Config):
+    """GAE's (advantages, value targets) of a segment with the bonus of ``config.bonus``
+    (``shwm_jax.core.bonus``), the new ``int_stats`` (None but for the non-episodic form) and the
+    bonus's metrics ({} for Eq. 27).
+
+    ``"eq27"`` and ``"potential"``: one GAE on r + eta * U_total (Eq. 27) or r + F, episodic (a
+    termination does not bootstrap, a truncation bootstraps).  ``"non-episodic"`` (RND): the GAE of r
+    on V_ext, episodic, and that of the normalised intrinsic reward on V_int with ``int_discount``
+    and no cut at all; advantage A_ext + eta * A_int, targets [T, E, 2] for both value heads.
+    """
+    gamma, lam = config.discount, config.gae_lambda
+    if not agent.two_value_heads(config):
+        rewards = bonus.episodic_rewards(traj.reward, traj.u_total, traj.terminated, traj.truncated, config)
+        adv, targets = gae(
+            rewards, traj.value, next_values, next_values[-1], traj.terminated, traj.truncated, gamma, lam
+        )  # fmt: skip
+        metrics = {}
+        if config.bonus == "potential":
+            metrics["bonus_shaping"] = (rewards - traj.reward).mean()
+        return adv, targets, None, metrics
+    int_stats, r_int = bonus.intrinsic_rewards(int_stats, traj.u_total, config.int_discount)
+    v, nv = traj.value, next_values
+    adv_ext, tgt_ext = gae(
+        traj.reward, v[..., 0], nv[..., 0], nv[-1, :, 0], traj.terminated, traj.truncated, gamma, lam
+    )
+    never = jnp.zeros_like(traj.terminated)  # the intrinsic return flows on across episodes
+    adv_int, tgt_int = gae(r_int, v[..., 1], nv[..., 1], nv[-1, :, 1], never, never, config.int_discount, lam)
+    metrics = {
+        "value": v[..., 0].mean(),
+        "value_int": v[..., 1].mean(),
+        "int_reward": r_int.mean(),
+        "int_return_std": jnp.sqrt(int_stats.var),
+    }
+    return adv_ext + config.eta * adv_int, jnp.stack([tgt_ext, tgt_int], axis=-1), int_stats, metrics
 
 
 def baseline_update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
