@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from shwm_jax.analysis import report, stats
-from shwm_jax.core.config import VARIANTS
+from shwm_jax.core.config import PAPER_VARIANTS as VARIANTS  # the paper's rows (and the baselines)
+from shwm_jax.core.config import REPAIRED_VARIANTS
 from shwm_jax.run import cli, results
 
 SEEDS = [0, 1, 2, 3]
@@ -29,6 +30,9 @@ SUCCESS = {
     "deterministic-latent": [0.40, 0.45, 0.42, 0.47],
     "ppo-mlp": [0.45, 0.50, 0.40, 0.55],
     "ppo-gru": [0.90, 0.95, 0.85, 0.92],
+    "shwm-obs": [0.80, 0.85, 0.75, 0.90],
+    "shwm-obs-no-bonus": [0.78, 0.80, 0.76, 0.82],
+    "shwm-obs-no-map": [0.50, 0.52, 0.54, 0.56],
     "random": [0.47, 0.50, 0.49, 0.48],
     "oracle": [1.0, 1.0, 1.0, 1.0],
 }
@@ -42,6 +46,9 @@ SAMPLED_SUCCESS = {
     "deterministic-latent": [0.50, 0.52, 0.48, 0.54],
     "ppo-mlp": [0.70, 0.75, 0.72, 0.68],
     "ppo-gru": [0.92, 0.96, 0.90, 0.94],
+    "shwm-obs": [0.85, 0.88, 0.80, 0.92],
+    "shwm-obs-no-bonus": [0.80, 0.84, 0.78, 0.86],
+    "shwm-obs-no-map": [0.55, 0.58, 0.60, 0.62],
 }
 BASELINES = ("ppo-mlp", "ppo-gru")
 
@@ -637,3 +644,22 @@ def test_compare_rows_tests_rows_of_two_directories_against_a_reference(tmp_path
         compare_rows.main(["--against", f"{a}:ppo-mlp", "--rows", f"{b}:shwm-nm"])
     with pytest.raises(SystemExit, match="no row 'ppo-gru'"):
         compare_rows.main(["--against", f"{a}:ppo-mlp", "--rows", f"{b}:ppo-gru"])
+
+
+def test_repaired_agent_rows_appear_in_table4_only_for_the_variants_that_ran(tmp_path):
+    """The repaired agent's rows (``report.REPAIRED_ROWS``, not in the paper) follow the paper's rows
+    of Table 4 for the variants that ran (or failed) only; without them Table 4 is the paper's."""
+    assert [k for k, _, _ in report.REPAIRED_ROWS] == list(REPAIRED_VARIANTS)
+    plain = write_fixture(tmp_path / "plain")
+    report.write_tables(plain)
+    assert [r["row"] for r in read_csv(plain / "table4.csv")] == list(VARIANTS)
+    ran = write_fixture(tmp_path / "ran", variants=(*VARIANTS, "shwm-obs"), failed={"shwm-obs-no-map": "oom"})
+    report.write_tables(ran)
+    rows = {r["row"]: r for r in read_csv(ran / "table4.csv")}
+    assert list(rows) == [*VARIANTS, "shwm-obs", "shwm-obs-no-map"]  # not shwm-obs-no-bonus: not run
+    assert float(rows["shwm-obs"]["success_rate_mean"]) == pytest.approx(np.mean(SUCCESS["shwm-obs"]))
+    assert rows["shwm-obs-no-map"]["status"].startswith("failed")
+    md = (ran / "table4.md").read_text()
+    assert "`shwm-obs`; not in the paper" in md and "shwm-obs-no-bonus" not in md
+    calib = [r["variant"] for r in report.table5_variants(report.load_run(ran))[1]]
+    assert calib[-1] == "shwm-obs"  # its world model's calibration, after the paper's rows

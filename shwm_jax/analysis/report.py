@@ -83,6 +83,13 @@ TABLE4_ROWS: tuple[tuple[str, str, dict], ...] = (
     ("ppo-mlp", "PPO, memoryless MLP (`ppo-mlp`; not in the paper)", {}),
     ("ppo-gru", "PPO with a GRU (`ppo-gru`; not in the paper)", {}),
 )  # fmt: skip
+# Not in the paper (config.REPAIRED_VARIANTS; docs/design-choices.md, "The repaired agent"): Table 4's
+# rows after TABLE4_ROWS for the variants that ran (or failed) only (``table4_rows``).
+REPAIRED_ROWS: tuple[tuple[str, str, dict], ...] = (
+    ("shwm-obs", "Repaired agent: obs embedding + potential bonus (`shwm-obs`; not in the paper)", {}),
+    ("shwm-obs-no-bonus", "Repaired agent w/o bonus (`shwm-obs-no-bonus`; not in the paper)", {}),
+    ("shwm-obs-no-map", "Repaired agent w/o Neural Map (`shwm-obs-no-map`; not in the paper)", {}),
+)  # fmt: skip
 
 # (metric key or None, label, paper value as the paper prints it, definition)
 TABLE5_ROWS: tuple[tuple[str | None, str, Any, str], ...] = (
@@ -522,11 +529,17 @@ def table3(run: dict) -> tuple[str, list[dict], list[str]]:
     return md, rows, cols
 
 
+def table4_rows(run: dict) -> tuple[tuple[str, str, dict], ...]:
+    """``TABLE4_ROWS``, then the ``REPAIRED_ROWS`` of the variants that ran (or failed) in ``run``."""
+    failed = run["experiment"].get("failed") or {}
+    return TABLE4_ROWS + tuple(r for r in REPAIRED_ROWS if r[0] in run["metrics"] or r[0] in failed)
+
+
 def table4(run: dict) -> tuple[str, list[dict], list[str]]:
-    """Table 4 (ablations): markdown, csv rows, csv columns."""
+    """Table 4 (ablations, and the repaired agent's rows that ran): markdown, csv rows, csv columns."""
     return _nav_table(
         run,
-        TABLE4_ROWS,
+        table4_rows(run),
         T4_METRICS,
         [("avg_reward", "Avg reward"), ("success_rate", "Success %"), ("u_total", "Final U_total")],
     )
@@ -567,8 +580,8 @@ def table5_variants(run: dict) -> tuple[str, list[dict], list[str]]:
     """Calibration of every trained variant's world model (mean ± std [CI] across seeds); the PPO
     baselines (``BASELINE_ROWS``) have no world model and no row."""
     md_rows, csv_rows = [], []
-    names = {k: lbl for k, lbl, _ in TABLE4_ROWS}
-    order = [k for k, _, _ in TABLE4_ROWS] + sorted(run["metrics"])
+    names = {k: lbl for k, lbl, _ in TABLE4_ROWS + REPAIRED_ROWS}
+    order = [k for k, _, _ in TABLE4_ROWS + REPAIRED_ROWS] + sorted(run["metrics"])
     for variant in dict.fromkeys(v for v in order if v in run["metrics"] and v not in BASELINE_ROWS):
         md = {"Variant": f"{names.get(variant, variant)} (`{variant}`)"}
         row = {"variant": variant}

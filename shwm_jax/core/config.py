@@ -13,6 +13,11 @@ Algorithm 1 and the variant switches of docs/design.md §4, in one frozen datacl
 Presets: ``paper`` (Algorithm 1 as written), ``full`` (more envs and updates), ``rooms``
 (``full``'s pre-training, phase 3 tuned for GridNav-Rooms-13x13), ``smoke`` (seconds, for tests).
 ``Config.validate()`` rejects out-of-range values, naming the field, the value and the range.
+
+Variants (docs/design.md §4): ``PAPER_VARIANTS`` (the paper's ablations and the PPO baselines) and
+``REPAIRED_VARIANTS`` (not in the paper: the heads' observation embedding with the potential-based
+bonus, ``shwm_jax.core.bonus``; docs/design-choices.md, "The repaired agent").  ``Config.bonus``
+selects the bonus's form (Eq. 27 by default; docs/design-choices.md, "The bonus's form").
 """
 
 from __future__ import annotations

@@ -39,7 +39,7 @@ from envs import grid_nav
 from shwm_jax.analysis import plots, report, trajectory
 from shwm_jax.core import calibration
 from shwm_jax.core.algorithm import ppo_env_steps, pretrain_signature
-from shwm_jax.core.config import BASELINES, VARIANTS, Config
+from shwm_jax.core.config import BASELINES, PAPER_VARIANTS, VARIANTS, Config
 from shwm_jax.run import checkpoint, results, sweep, tblog, world_model_store
 from shwm_jax.run.driver import build_config, chunk_rate, reference_rows
 from shwm_jax.run.errors import fail
@@ -54,7 +54,7 @@ from shwm_jax.run.runner import (
 
 TABLE_VARIANTS = {
     3: ("deterministic-latent", "no-ensemble", "no-map", "shwm-nm", "ppo-mlp", "ppo-gru"),
-    4: VARIANTS,  # every ablation and the PPO baselines
+    4: PAPER_VARIANTS,  # every ablation and the PPO baselines (the repaired agent's rows: --variants)
     5: ("shwm-nm",),
 }
 RUN_ORDER = VARIANTS  # shwm-nm first: the variants sharing its pre-training reuse it
