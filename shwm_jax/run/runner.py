@@ -41,7 +41,7 @@ from shwm_jax.core.algorithm import (
     seed_keys,
 )
 from shwm_jax.core.config import Config
-from shwm_jax.run.sharding import SeedMesh, all_finite, pad_rows
+from shwm_jax.run.sharding import RowLayout, SeedMesh, all_finite, any_process
 
 
 # ----------------------------------------------------------------------- per-row phase functions
@@ -347,31 +347,31 @@ class SeedRunner:
         self.rows = [(p, s) for p in range(len(configs)) for s in self.seeds]
         self.num_rows = len(self.rows)
         self.mesh = mesh if mesh is not None else SeedMesh(devices)
-        self.padded_rows = self.mesh.padded(self.num_rows)
-        self.local_ids = self.mesh.local_row_ids(self.padded_rows)
-        self.local_real = [i for i in self.local_ids if i < self.num_rows]
-        self._real_pos = np.array([i for i, g in enumerate(self.local_ids) if g < self.num_rows], dtype=int)
+        self.row_layout = RowLayout(self.mesh, self.num_rows)
+        self.padded_rows = self.row_layout.padded_rows
+        self.local_ids = self.row_layout.local_ids
+        self.local_real = self.row_layout.local_real
         check_dataset_memory(self.config, len(self.local_ids))
 
         keys = np.asarray(jax.vmap(phase_keys)(seed_keys([s for _, s in self.rows])))  # [4, R, 2]
-        self.keys = PhaseKeys(*[self.mesh.put(self._pad(k)) for k in keys])
+        self.keys = PhaseKeys(*[self.put_rows(k) for k in keys])
         # The programs see the host-only fields (config.HOST_ONLY_FIELDS) at their defaults, so those
         # change no compiled program (and share the persistent compilation cache).
         traced = [c.without_host_only() for c in configs]
         cfg_rows = jax.tree.map(
             lambda *xs: np.stack([_canon_row_leaf(x) for x in xs]), *[traced[p] for p, _ in self.rows]
         )
-        self.cfg_rows = self.mesh.put(self._pad(cfg_rows))
+        self.cfg_rows = self.put_rows(cfg_rows)
 
         self.hooks = hooks
         nan_at = np.full((self.num_rows,), -1, np.int32)
         if hooks.nan_at_policy_update is not None:
             nan_at[:] = int(hooks.nan_at_policy_update) - 1
-        self._nan_at = self.mesh.put(self._pad(nan_at))
+        self._nan_at = self.put_rows(nan_at)
         self._pretrain_cfg = self.cfg_rows
         if hooks.nan_in_pretrain:
             bad = cfg_rows.replace(kl_weight=np.full_like(cfg_rows.kl_weight, np.nan))
-            self._pretrain_cfg = self.mesh.put(self._pad(bad))
+            self._pretrain_cfg = self.put_rows(bad)
         self._pause_at = hooks.pause_at_step
 
         self.timing = {"compile_s": 0.0, "collect_s": 0.0, "pretrain_s": 0.0, "policy_s": 0.0, "eval_s": 0.0}
@@ -384,31 +384,21 @@ class SeedRunner:
         self._shapes: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ rows and host views
-    def _pad(self, tree):
-        """Host arrays of the real rows -> of the padded rows (repeat the last row)."""
-        return pad_rows(tree, self.padded_rows)
-
     def host(self, tree):
         """Numpy copies of this process's real rows (padding dropped)."""
-        return jax.tree.map(lambda x: x[self._real_pos], self.mesh.local_rows(tree))
+        return self.row_layout.host(tree)
 
     def gather(self, tree):
         """Numpy copies of all real rows, on every process (a collective with several processes)."""
-        block = self.mesh.local_rows(tree)
-        if self.mesh.process_count > 1:
-            from jax.experimental import multihost_utils
-
-            block = jax.tree.map(np.asarray, multihost_utils.process_allgather(block, tiled=True))
-        return jax.tree.map(lambda x: x[: self.num_rows], block)
+        return self.row_layout.gather(tree)
 
     def put_rows(self, tree):
         """Global row-sharded arrays from host arrays of all real rows (as returned by ``gather``)."""
-        return self.mesh.put(self._pad(tree))
+        return self.row_layout.put(tree)
 
     def local_view(self, tree):
         """This process's rows of host arrays of all real rows."""
-        idx = np.asarray(self.local_real, dtype=int)
-        return jax.tree.map(lambda x: np.asarray(x)[idx], tree)
+        return self.row_layout.local_view(tree)
 
     def row_labels(self, rows: Sequence[int]) -> list[str]:
         """Human labels of real rows (global row indices)."""
@@ -417,14 +407,6 @@ class SeedRunner:
             p, s = self.rows[r]
             out.append(f"seed {s}" + (f", point {p}" if len(self.configs) > 1 else ""))
         return out
-
-    def _any(self, flag: bool) -> bool:
-        """``flag`` or-ed over processes (so every process takes the same decision)."""
-        if self.mesh.process_count == 1:
-            return bool(flag)
-        from jax.experimental import multihost_utils
-
-        return bool(np.any(multihost_utils.process_allgather(np.array([bool(flag)]))))
 
     # ------------------------------------------------------------------ programs
     def _fn(self, name: str, row_fn, num_args: int):
@@ -464,7 +446,7 @@ class SeedRunner:
         )[0]
 
     def _epoch_rows(self, start: int):
-        return self.mesh.put(self._pad(np.full((self.num_rows,), start, np.int32)))
+        return self.put_rows(np.full((self.num_rows,), start, np.int32))
 
     def pretrain_epochs(self, dataset, wm_params, opt_state, start: int, n: int):
         """Pre-training epochs ``start + 1 .. start + n``; returns (wm_params, opt_state, history
@@ -506,13 +488,6 @@ class SeedRunner:
         """(greedy, sampled) evaluation dicts of every row (``TrainOutput.eval``, ``eval_sampled``)."""
         return self._call("eval", "eval_s", _eval_row, self.keys.eval, state, self.cfg_rows)[0]
 
-    def _abstract(self, tree):
-        """Row-sharded ``ShapeDtypeStruct``s of a shape tree (what ``lower`` needs, nothing allocated)."""
-        sharding = self.mesh.sharding
-        return jax.tree.map(
-            lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sharding, weak_type=s.weak_type), tree
-        )
-
     def compiled_memory(self) -> dict[str, dict[str, int]]:
         """XLA's memory analysis of each program ``run`` calls, compiled from shapes alone.
 
@@ -530,8 +505,8 @@ class SeedRunner:
         progs = []
         if cfg.uses_world_model:
             k = min(cfg.pretrain_checkpoint_every, cfg.wm_epochs)
-            ds = self._abstract(s["collect"])
-            wm_params, opt_state = self._abstract(s["pretrain_init"])
+            ds = self.row_layout.abstract(s["collect"])
+            wm_params, opt_state = self.row_layout.abstract(s["pretrain_init"])
             progs += [
                 ("collect", _collect_row, (self.keys.collect, self.cfg_rows)),
                 ("pretrain_init", _pretrain_init_row, (self.keys.pretrain, ds, self._pretrain_cfg)),
@@ -553,7 +528,7 @@ class SeedRunner:
         evaluation, from ``init_policy``'s shapes (what ``compiled_memory`` and
         ``check_policy_memory`` compile)."""
         self.carry_like("policy")  # fills self._shapes with the padded-row output shapes
-        state = self._abstract(self._shapes["init_policy"])
+        state = self.row_layout.abstract(self._shapes["init_policy"])
         n = min(self.config.updates_per_chunk, self.config.num_updates)
         return [
             (f"chunk{n}", _chunk_row(n), (state, self.cfg_rows, self._nan_at)),
@@ -573,7 +548,7 @@ class SeedRunner:
             "alias": int(m.alias_size_in_bytes),
         }
         # memory_analysis is per device on a sharded program: every device holds its block of rows
-        local = sum(1 for d in self.mesh.devices if d.process_index == self.mesh.process_index)
+        local = self.row_layout.local_devices
         stats = {key: v * local for key, v in stats.items()}
         stats["peak"] = stats["argument"] + stats["output"] + stats["temp"] - stats["alias"]
         return stats
@@ -607,16 +582,13 @@ class SeedRunner:
         """What a checkpoint's arrays depend on besides the fingerprint: the row count (not the devices)."""
         return {"rows": self.num_rows}
 
-    def _rows_like(self, tree):
-        return jax.tree.map(lambda s: jax.ShapeDtypeStruct((self.num_rows, *s.shape[1:]), s.dtype), tree)
-
     def carry_like(self, phase: str, updates_done: int = 0, epochs_done: int = 0) -> dict:
         """The ``like`` tree of a checkpointed carry (``jax.eval_shape``: nothing is computed)."""
         if not self.config.uses_world_model:  # a baseline: only policy checkpoints, no world model
             return self._policy_like({"wm_hist": {}, "wm_metrics": {}}, {}, updates_done)
         ds = self._shape("collect", _collect_row, self.keys.collect, self.cfg_rows)
         if phase == "collect":
-            return {"dataset": self._rows_like(ds)}
+            return {"dataset": self.row_layout.like(ds)}
         wm_params, opt_state = self._shape(
             "pretrain_init", _pretrain_init_row, self.keys.pretrain, ds, self.cfg_rows
         )
@@ -640,14 +612,14 @@ class SeedRunner:
 
         if phase == "pretrain_epochs":
             return {
-                "wm_params": self._rows_like(wm_params),
-                "opt_state": self._rows_like(opt_state),
+                "wm_params": self.row_layout.like(wm_params),
+                "opt_state": self.row_layout.like(opt_state),
                 "wm_hist": wm_hist(epochs_done),
             }
         wm_metrics = self._shape("pretrain_metrics", _pretrain_metrics_row, wm_params, ds, self.cfg_rows)
-        pre = {"wm_hist": wm_hist(self.config.wm_epochs), "wm_metrics": self._rows_like(wm_metrics)}
+        pre = {"wm_hist": wm_hist(self.config.wm_epochs), "wm_metrics": self.row_layout.like(wm_metrics)}
         if phase == "pretrain":
-            return {"wm_params": self._rows_like(wm_params), **pre}
+            return {"wm_params": self.row_layout.like(wm_params), **pre}
         return self._policy_like(pre, wm_params, updates_done)
 
     def _policy_like(self, pre: dict, wm_params, updates_done: int) -> dict:
@@ -655,7 +627,7 @@ class SeedRunner:
         n = min(self.config.updates_per_chunk, self.config.num_updates)
         _, metrics, _ = self._shape(f"chunk{n}", _chunk_row(n), state, self.cfg_rows, self._nan_at)
         hist = {k: jax.ShapeDtypeStruct((self.num_rows, updates_done), v.dtype) for k, v in metrics.items()}
-        return {**pre, "state": self._rows_like(state), "ppo_history": hist}
+        return {**pre, "state": self.row_layout.like(state), "ppo_history": hist}
 
     def restore(self, checkpointer) -> Restored:
         """Read the latest checkpoint (``CheckpointError`` if absent, mismatching or corrupt)."""
@@ -739,7 +711,7 @@ class SeedRunner:
                     print(f"paused after checkpoint step {step}", file=sys.stderr, flush=True)
                     while not stop():
                         time.sleep(0.05)
-            if self._any(stop()):
+            if any_process(stop()):
                 raise Interrupted(box["step"], label or phase)
 
         # ---- phase 1 (recomputed when resuming partial pre-training: its checkpoints hold no

@@ -225,6 +225,80 @@ def pad_rows(host_tree: Any, padded_rows: int) -> Any:
     return jax.tree.map(one, host_tree)
 
 
+class RowLayout:
+    """``num_rows`` rows on a ``SeedMesh``: the padding, this process's rows, and every move of row
+    arrays between the host and the devices (the one place a runner touches the mesh's rows).
+
+    ``padded_rows``: the rows the programs see (a multiple of the device count; padding rows repeat
+    the last row); ``local_ids``: the global rows this process holds, padding included, ascending;
+    ``local_real``: those of them that are real rows.  *Host arrays of all real rows* (leading axis
+    ``num_rows``) are what checkpoints hold and ``gather`` returns; *global arrays* are row-sharded
+    ``jax.Array``s of the padded rows, what the programs take and return.
+    """
+
+    def __init__(self, mesh: SeedMesh, num_rows: int):
+        self.mesh = mesh
+        self.num_rows = int(num_rows)
+        self.padded_rows = mesh.padded(self.num_rows)
+        self.local_ids = mesh.local_row_ids(self.padded_rows)
+        self.local_real = [i for i in self.local_ids if i < self.num_rows]
+        self._real_pos = np.array([i for i, g in enumerate(self.local_ids) if g < self.num_rows], dtype=int)
+
+    @property
+    def local_devices(self) -> int:
+        """This process's devices of the mesh."""
+        return sum(1 for d in self.mesh.devices if d.process_index == self.mesh.process_index)
+
+    def pad(self, tree: Any) -> Any:
+        """Host arrays of the real rows -> of the padded rows (repeat the last row)."""
+        return pad_rows(tree, self.padded_rows)
+
+    def put(self, tree: Any) -> Any:
+        """Global row-sharded arrays from host arrays of all real rows (as returned by ``gather``)."""
+        return self.mesh.put(self.pad(tree))
+
+    def host(self, tree: Any) -> Any:
+        """Numpy copies of this process's real rows of global arrays (padding dropped)."""
+        import jax
+
+        return jax.tree.map(lambda x: x[self._real_pos], self.mesh.local_rows(tree))
+
+    def gather(self, tree: Any) -> Any:
+        """Numpy copies of all real rows of global arrays, on every process (a collective with several
+        processes)."""
+        import jax
+
+        block = self.mesh.local_rows(tree)
+        if self.mesh.process_count > 1:
+            from jax.experimental import multihost_utils
+
+            block = jax.tree.map(np.asarray, multihost_utils.process_allgather(block, tiled=True))
+        return jax.tree.map(lambda x: x[: self.num_rows], block)
+
+    def local_view(self, tree: Any) -> Any:
+        """This process's real rows of host arrays of all real rows."""
+        import jax
+
+        idx = np.asarray(self.local_real, dtype=int)
+        return jax.tree.map(lambda x: np.asarray(x)[idx], tree)
+
+    def like(self, shapes: Any) -> Any:
+        """``ShapeDtypeStruct``s of host arrays of all real rows, from shapes of padded rows."""
+        import jax
+
+        return jax.tree.map(lambda s: jax.ShapeDtypeStruct((self.num_rows, *s.shape[1:]), s.dtype), shapes)
+
+    def abstract(self, shapes: Any) -> Any:
+        """Row-sharded ``ShapeDtypeStruct``s of shapes of padded rows (what ``lower`` needs, nothing
+        allocated)."""
+        import jax
+
+        sharding = self.mesh.sharding
+        return jax.tree.map(
+            lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sharding, weak_type=s.weak_type), shapes
+        )
+
+
 def all_finite(tree: Any):
     """Jittable: True iff every floating leaf of ``tree`` is finite."""
     import jax
@@ -242,6 +316,18 @@ def barrier(name: str) -> None:
         from jax.experimental import multihost_utils
 
         multihost_utils.sync_global_devices(name)
+
+
+def any_process(flag: bool) -> bool:
+    """``flag`` or-ed over processes, so that every process takes the same decision (a collective with
+    several processes)."""
+    import jax
+
+    if jax.process_count() == 1:
+        return bool(flag)
+    from jax.experimental import multihost_utils
+
+    return bool(np.any(multihost_utils.process_allgather(np.array([bool(flag)]))))
 
 
 # --------------------------------------------------------------------------- per-process checkpoints
