@@ -1,4 +1,4 @@
-"""Peak host memory of phases 1-2 against the datasets' bytes: what ``runner.DATASET_PEAK`` claims.
+"""Peak host memory of phases 1-2 against the datasets' bytes: what ``preflight.DATASET_PEAK`` claims.
 
     python benchmarks/dataset_memory.py                      # DoorKey-8x8, rooms preset, 2 CPU devices
     python benchmarks/dataset_memory.py --points 20:2 60:2 60:4 --out benchmarks/results/dataset_memory.json
@@ -8,7 +8,7 @@ Each point ``EPISODES:ROWS`` runs in a fresh subprocess (``ru_maxrss`` is a proc
 one epoch and computes the test metrics (phase 2, the same programs as a full run's, one chunk).
 It records the peak after phase 1 and after phase 2.  Between two points the peak's growth over
 the datasets' growth is the per-byte factor (the runtime and compiled programs add a constant
-that cancels; it is printed too).  The check, ``runner.check_dataset_memory``, multiplies the
+that cancels; it is printed too).  The check, ``preflight.check_dataset_memory``, multiplies the
 datasets by ``DATASET_PEAK``; the script says whether that covers every measured factor, and exits
 1 where it does not.  Memory, not speed: other jobs on the machine do not change the numbers much.
 """
@@ -112,7 +112,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if len(args.points) < 2:
         ap.error("--points needs at least two points: a factor is the growth between two of them")
-    from shwm_jax.run.runner import DATASET_PEAK
+    from shwm_jax.run.preflight import DATASET_PEAK
 
     points = measure(args.env, args.points, args.devices)
     fs = factors(points)

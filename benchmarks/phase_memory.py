@@ -9,8 +9,8 @@ For each variant it builds the ``SeedRunner`` of a run (``--preset``, ``--env``,
 0..N-1 on ``--devices`` CPU devices, 2 by default as on the 2-core machine), compiles the programs
 that ``run`` calls from their shapes alone (``SeedRunner.compiled_memory``) and prints, per
 program, the bytes it holds while it runs: its arguments, outputs and temporaries (less what its
-outputs alias).  Every run checks phases 1-2 with ``runner.check_dataset_memory`` and phases 3-4
-with ``SeedRunner.check_policy_memory`` (these numbers plus ``runner.RUNTIME_BYTES``); this
+outputs alias).  Every run checks phases 1-2 with ``preflight.check_dataset_memory`` and phases 3-4
+with ``SeedRunner.check_policy_memory`` (these numbers plus ``preflight.RUNTIME_BYTES``); this
 shows every program's bytes, phase 2's included.  Add the runtime's own resident memory (about
 1.5-2 GB) to compare a number with a run's peak resident memory.  Compiling a
 world-model variant's programs takes a minute or two; nothing is trained.
@@ -43,7 +43,8 @@ def phase_of(program: str) -> int:
 
 def measure(args, variant: str) -> dict:
     from shwm_jax.run.driver import build_config
-    from shwm_jax.run.runner import SeedRunner, check_dataset_memory
+    from shwm_jax.run.preflight import check_dataset_memory
+    from shwm_jax.run.runner import SeedRunner
 
     cfg = build_config(args.preset, variant, args.env, base=args.overrides)
     seeds = list(range(args.num_seeds))

@@ -68,8 +68,8 @@ def test_bad_value_from_the_command_line(tmp_path, argv, needle):
 
 def test_the_test_hooks_are_read_from_the_environment_in_one_place():
     """The subprocess tests steer the runner through environment variables; ``cli.hooks_from_env`` turns
-    them into the ``runner.TestHooks`` that in-process tests pass directly."""
-    from shwm_jax.run.runner import TestHooks
+    them into the ``hooks.TestHooks`` that in-process tests pass directly."""
+    from shwm_jax.run.hooks import TestHooks
 
     assert cli.hooks_from_env({}) == TestHooks()
     env = {"SHWM_DEBUG_NAN": "policy:3", "SHWM_TEST_PAUSE_AT_STEP": "2", "SHWM_CODE_VERSION": "tests"}
@@ -104,9 +104,9 @@ def test_every_front_end_gives_one_line_errors(capsys, main, argv, needle):
 
 def test_a_policy_too_big_for_memory_exits_2_before_writing(tmp_path, monkeypatch, capsys):
     """Phase 3's PPO chunk that cannot fit in memory is refused before the run directory exists."""
-    from shwm_jax.run import runner
+    from shwm_jax.run import preflight
 
-    monkeypatch.setattr(runner, "available_memory", lambda: 10**6)  # 1 MB: less than the runtime
+    monkeypatch.setattr(preflight, "available_memory", lambda: 10**6)  # 1 MB: less than the runtime
     out = tmp_path / "out"
     plan = driver.make_plan(
         cli.parse_train_args(["--preset", "smoke", "--variant", "ppo-mlp", "--out", str(out)])
@@ -120,10 +120,10 @@ def test_a_policy_too_big_for_memory_exits_2_before_writing(tmp_path, monkeypatc
 
 
 def test_datasets_too_big_for_memory_exit_2_before_writing(tmp_path, monkeypatch, capsys):
-    """Datasets that cannot fit in memory are refused when the runner is built, not killed mid-run."""
-    from shwm_jax.run import runner
+    """Datasets that cannot fit in memory are refused before the run starts, not killed mid-run."""
+    from shwm_jax.run import preflight
 
-    monkeypatch.setattr(runner, "available_memory", lambda: 10**6)  # 1 MB: less than one smoke dataset
+    monkeypatch.setattr(preflight, "available_memory", lambda: 10**6)  # 1 MB: less than one smoke dataset
     out = tmp_path / "out"
     plan = driver.make_plan(cli.parse_train_args(["--preset", "smoke", "--out", str(out)]))
     with pytest.raises(SystemExit) as e:

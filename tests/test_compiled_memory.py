@@ -9,7 +9,7 @@ import pytest
 
 from shwm_jax import get_preset
 from shwm_jax.core import data
-from shwm_jax.run import runner as runner_mod
+from shwm_jax.run import preflight
 from shwm_jax.run.runner import SeedRunner
 
 CFG = get_preset("smoke")
@@ -108,13 +108,13 @@ def test_the_policy_memory_check_refuses_the_first_program_that_cannot_fit():
     runner = SeedRunner(CFG.for_variant("ppo-mlp"), [0, 1], devices=1)
     programs = runner.compiled_memory()
     chunk, ev = (
-        programs["chunk2"]["peak"] + runner_mod.RUNTIME_BYTES,
-        programs["eval"]["peak"] + runner_mod.RUNTIME_BYTES,
+        programs["chunk2"]["peak"] + preflight.RUNTIME_BYTES,
+        programs["eval"]["peak"] + preflight.RUNTIME_BYTES,
     )
     runner.check_policy_memory(available=max(chunk, ev))  # both fit exactly: no error
     for available in (min(chunk, ev) - 1, max(chunk, ev) - 1):
         first = "chunk2" if chunk > available else "eval"
-        with pytest.raises(runner_mod.InsufficientMemoryError) as e:
+        with pytest.raises(preflight.InsufficientMemoryError) as e:
             runner.check_policy_memory(available=available)
         msg = str(e.value)
         assert msg.startswith("ppo-mlp on GridNav") and f"the program {first!r} needs about" in msg, msg
@@ -126,10 +126,11 @@ def test_the_policy_memory_check_refuses_the_first_program_that_cannot_fit():
 @pytest.mark.parametrize("variant", ["ppo-mlp", "shwm-nm"])
 def test_run_refuses_a_policy_that_cannot_fit_before_phase_1(variant, monkeypatch):
     runner = SeedRunner(CFG.for_variant(variant), [0], devices=1)
-    monkeypatch.setattr(runner_mod, "available_memory", lambda: 10**6)  # 1 MB: less than the runtime
+    # 100 MiB: more than the datasets of one smoke row (they are checked first), less than the runtime
+    monkeypatch.setattr(preflight, "available_memory", lambda: 100 * 2**20)
     phases = []
-    with pytest.raises(runner_mod.InsufficientMemoryError, match="'chunk2' needs about"):
+    with pytest.raises(preflight.InsufficientMemoryError, match="'chunk2' needs about"):
         runner.run(on_phase=phases.append)
     assert phases == [] and "collect" not in runner.compiles  # nothing ran
-    monkeypatch.setattr(runner_mod, "available_memory", lambda: None)  # nothing to check against
+    monkeypatch.setattr(preflight, "available_memory", lambda: None)  # nothing to check against
     assert runner.run(on_phase=phases.append).eval and phases[-1] == "eval"

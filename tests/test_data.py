@@ -137,37 +137,37 @@ def test_dataset_nbytes_is_the_collected_datasets_size(ds):
 def test_dataset_memory_check_names_the_largest_collect_that_fits(monkeypatch):
     import re
 
-    from shwm_jax.run import runner
+    from shwm_jax.run import preflight
 
     one = data.dataset_nbytes(CFG)  # 40 episodes
-    avail = int(runner.DATASET_PEAK * 4 * one * 0.5)  # room for 20 of them at 4 rows
+    avail = int(preflight.DATASET_PEAK * 4 * one * 0.5)  # room for 20 of them at 4 rows
     with pytest.raises(ValueError, match=r"collect_episodes=40 needs at least") as e:
-        runner.check_dataset_memory(CFG, 4, avail)
+        preflight.check_dataset_memory(CFG, 4, avail)
     msg = str(e.value)
     assert "GridNav-Paper-8x8" in msg and "8x8x3" in msg and "fewer seeds" in msg, msg
     fits = int(re.search(r"allowed: collect_episodes <= (\d+) at 4 rows", msg).group(1))
     assert fits == 20
-    runner.check_dataset_memory(CFG.replace(collect_episodes=fits), 4, avail)  # fits: no error
+    preflight.check_dataset_memory(CFG.replace(collect_episodes=fits), 4, avail)  # fits: no error
     with pytest.raises(ValueError):
-        runner.check_dataset_memory(CFG.replace(collect_episodes=fits + 1), 4, avail)
-    runner.check_dataset_memory(CFG.replace(variant="ppo-mlp"), 4, 0)  # a baseline collects nothing
-    monkeypatch.setattr(runner, "available_memory", lambda: None)
-    runner.check_dataset_memory(CFG, 4)  # nothing to check against: no error
-    monkeypatch.setattr(runner, "available_memory", lambda: 1)
+        preflight.check_dataset_memory(CFG.replace(collect_episodes=fits + 1), 4, avail)
+    preflight.check_dataset_memory(CFG.replace(variant="ppo-mlp"), 4, 0)  # a baseline collects nothing
+    monkeypatch.setattr(preflight, "available_memory", lambda: None)
+    preflight.check_dataset_memory(CFG, 4)  # nothing to check against: no error
+    monkeypatch.setattr(preflight, "available_memory", lambda: 1)
     with pytest.raises(ValueError, match="allowed: collect_episodes <= 0"):
-        runner.check_dataset_memory(CFG, 1)
-    assert runner.available_memory() == 1
+        preflight.check_dataset_memory(CFG, 1)
+    assert preflight.available_memory() == 1
 
 
 def test_dataset_peak_covers_the_committed_memory_measurement():
-    """``runner.DATASET_PEAK`` is at least every per-byte factor that benchmarks/dataset_memory.py
+    """``preflight.DATASET_PEAK`` is at least every per-byte factor that benchmarks/dataset_memory.py
     measured (benchmarks/results/dataset_memory.json), and the script's arithmetic is the peak's
     growth over the datasets' growth between consecutive points."""
     import importlib.util
     import json
     from pathlib import Path
 
-    from shwm_jax.run import runner
+    from shwm_jax.run import preflight
 
     root = Path(__file__).resolve().parents[1]
     spec = importlib.util.spec_from_file_location("dataset_memory", root / "benchmarks" / "dataset_memory.py")
@@ -183,5 +183,5 @@ def test_dataset_peak_covers_the_committed_memory_measurement():
     assert fs[0]["phase1"] == pytest.approx(1.5) and fs[0]["phase2"] == pytest.approx(2.1)
     res = json.loads((root / "benchmarks" / "results" / "dataset_memory.json").read_text())
     measured = [max(f["phase1"], f["phase2"]) for f in res["factors"]]
-    assert measured and max(measured) <= runner.DATASET_PEAK
+    assert measured and max(measured) <= preflight.DATASET_PEAK
     assert res["factors"] == bench.factors(res["points"])

@@ -444,9 +444,9 @@ def test_a_sweep_of_baselines_only_writes_its_tables(tmp_path):
 
 def test_datasets_too_big_for_memory_touch_no_directory(sweep, tmp_path, monkeypatch, capsys):
     """The dataset memory check runs before ``--out`` is created or an ``--append`` is recorded."""
-    from shwm_jax.run import runner
+    from shwm_jax.run import preflight
 
-    monkeypatch.setattr(runner, "available_memory", lambda: 10**6)  # 1 MB: less than the smoke datasets
+    monkeypatch.setattr(preflight, "available_memory", lambda: 10**6)  # 1 MB: less than the smoke datasets
     fresh = tmp_path / "fresh"
     with pytest.raises(SystemExit) as e:
         experiments.run(cli.parse_experiments_args([*ARGS, "--out", str(fresh)]))
@@ -466,11 +466,11 @@ def test_datasets_too_big_for_memory_touch_no_directory(sweep, tmp_path, monkeyp
 
 
 def test_a_variant_whose_policy_cannot_fit_is_recorded_as_failed(tmp_path, monkeypatch):
-    """The policy-memory check (``SeedRunner.check_policy_memory``) fails that variant before its
-    phase 1, as a non-finite loss does: the sweep goes on and the report says why."""
-    from shwm_jax.run import runner
+    """The policy-memory check (``SeedRunner.preflight``) fails that variant before its phase 1, as a
+    non-finite loss does: the sweep goes on and the report says why."""
+    from shwm_jax.run import preflight
 
-    monkeypatch.setattr(runner, "available_memory", lambda: 10**6)  # 1 MB: less than the runtime
+    monkeypatch.setattr(preflight, "available_memory", lambda: 10**6)  # 1 MB: less than the runtime
     out = tmp_path / "no-room"
     experiments.run(cli.parse_experiments_args([*_with_variants("ppo-mlp"), "--out", str(out)]))
     exp = load(out / "experiment.json")

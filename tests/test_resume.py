@@ -23,7 +23,7 @@ from train_runs import (
 )
 
 from shwm_jax.run import cli
-from shwm_jax.run.runner import TestHooks
+from shwm_jax.run.hooks import TestHooks
 
 ARGS = (*SMOKE, "--num-seeds", "4", "--devices", "1")
 

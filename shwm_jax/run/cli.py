@@ -132,12 +132,12 @@ def parse(cls, argv: Sequence[str] | None = None, **tyro_kwargs):
 
 
 def hooks_from_env(environ: typing.Mapping[str, str] | None = None):
-    """The tests' hooks (``runner.TestHooks``) from the environment: the one place they are read.
+    """The tests' hooks (``hooks.TestHooks``) from the environment: the one place they are read.
 
     ``SHWM_DEBUG_NAN=policy:<u>`` (PPO update u uses a NaN reward bonus) or ``=pretrain`` (phase 2
     with a NaN KL weight), ``SHWM_TEST_PAUSE_AT_STEP=<k>`` (pause after checkpoint step k),
     ``SHWM_CODE_VERSION`` (the code version in the checkpoint fingerprint).  docs/testing.md."""
-    from shwm_jax.run.runner import TestHooks
+    from shwm_jax.run.hooks import TestHooks
 
     env = os.environ if environ is None else environ
     nan = env.get("SHWM_DEBUG_NAN", "")
@@ -331,9 +331,9 @@ def setup_jax(args: TrainArgs, rows: int | None = None) -> None:
 
 def run_train(args: TrainArgs, hooks=None) -> dict:
     """Train checked ``args``: ``driver.make_plan``, ``setup_jax``, ``driver.execute``; returns the
-    metrics (or the sweep summary).  ``hooks``: ``runner.TestHooks`` (default none)."""
+    metrics (or the sweep summary).  ``hooks``: ``hooks.TestHooks`` (default none)."""
     from shwm_jax.run import driver
-    from shwm_jax.run.runner import NO_HOOKS
+    from shwm_jax.run.hooks import NO_HOOKS
 
     plan = driver.make_plan(args)
     setup_jax(args, driver.plan_rows(plan))

@@ -38,8 +38,9 @@ from shwm_jax.core import algorithm, calibration, evaluate
 from shwm_jax.core.config import HOST_ONLY_FIELDS, REFERENCE_POLICIES, VARIANTS, Config, get_preset
 from shwm_jax.run import checkpoint, results, saved_agent, sharding, sweep, tblog
 from shwm_jax.run.checkpoint import CheckpointError
-from shwm_jax.run.errors import fail
-from shwm_jax.run.runner import NO_HOOKS, Interrupted, NonFiniteError, SeedRunner, TestHooks
+from shwm_jax.run.errors import Interrupted, NonFiniteError, fail
+from shwm_jax.run.hooks import NO_HOOKS, TestHooks
+from shwm_jax.run.runner import SeedRunner
 from shwm_jax.run.sharding import SeedMesh, barrier
 
 
@@ -321,11 +322,10 @@ def execute(plan: Plan, hooks: TestHooks = NO_HOOKS) -> dict:
                 rs = runner.restore(ck) if ck.latest_step() is not None else None
             except CheckpointError as e:
                 fail(f"cannot resume: {e}")
-        if rs is None or rs.phase != "policy":  # what run checks too, but before anything is written
-            try:
-                runner.check_policy_memory()
-            except ValueError as e:
-                fail(str(e))
+        try:  # the memory preflight, before anything is written (run then has nothing left to check)
+            runner.preflight(None if rs is None else rs.phase)
+        except ValueError as e:
+            fail(str(e))
         runners.append(runner)
         ckpts.append(ck if args.checkpoints else None)
         restored.append(rs)

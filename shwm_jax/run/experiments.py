@@ -40,17 +40,11 @@ from shwm_jax.analysis import plots, report, trajectory
 from shwm_jax.core import calibration
 from shwm_jax.core.algorithm import ppo_env_steps, pretrain_signature
 from shwm_jax.core.config import BASELINES, VARIANTS, Config
-from shwm_jax.run import checkpoint, results, sweep, tblog, world_model_store
+from shwm_jax.run import checkpoint, preflight, results, sweep, tblog, world_model_store
 from shwm_jax.run.driver import build_config, chunk_rate, reference_rows
-from shwm_jax.run.errors import fail
-from shwm_jax.run.runner import (
-    NO_HOOKS,
-    InsufficientMemoryError,
-    NonFiniteError,
-    SeedRunner,
-    TestHooks,
-    check_dataset_memory,
-)
+from shwm_jax.run.errors import InsufficientMemoryError, NonFiniteError, fail
+from shwm_jax.run.hooks import NO_HOOKS, TestHooks
+from shwm_jax.run.runner import SeedRunner
 
 TABLE_VARIANTS = {
     3: ("deterministic-latent", "no-ensemble", "no-map", "shwm-nm", "ppo-mlp", "ppo-gru"),
@@ -432,6 +426,21 @@ def prepare_append(args: Any, seeds: Sequence[int], eval_episodes: int) -> tuple
     return experiment, present
 
 
+def check_datasets(configs: dict, num_seeds: int) -> None:
+    """The memory preflight of every variant's datasets (``preflight.check_dataset_memory``, at the
+    rows of one ``SeedRunner`` of ``num_seeds`` seeds on every local device), once, before ``--out``
+    is created or an ``--append`` is recorded; exit 2 naming the variant.  A variant's policy
+    programs are checked when it starts (``SeedRunner.preflight``): one that cannot fit is recorded
+    as failed."""
+    n_dev = jax.local_device_count()
+    available = preflight.available_memory()
+    for cfg in configs.values():
+        try:
+            preflight.check_dataset_memory(cfg, -(-num_seeds // n_dev) * n_dev, available)
+        except ValueError as e:
+            fail(f"{e} (variant {cfg.variant})")
+
+
 def run(args: Any, hooks: TestHooks = NO_HOOKS) -> Path:
     """Run the sweep described by ``args`` (checked ``cli.ExperimentsArgs``, ``cli.parse_experiments_args``);
     returns the report's path.  ``hooks``: the tests' ``TestHooks`` (default none)."""
@@ -442,12 +451,7 @@ def run(args: Any, hooks: TestHooks = NO_HOOKS) -> Path:
         fail("no variant to train; allowed: --tables and/or --variants naming at least one variant")
     seeds = list(range(args.seed, args.seed + args.num_seeds))
     first = next(iter(configs.values()))
-    n_dev = jax.local_device_count()
-    for cfg in configs.values():  # what SeedRunner checks too, but before the out dir is touched
-        try:
-            check_dataset_memory(cfg, -(-len(seeds) // n_dev) * n_dev)
-        except ValueError as e:
-            fail(f"{e} (variant {cfg.variant})")
+    check_datasets(configs, len(seeds))
     if args.append:
         return _run_append(args, t_start, configs, seeds, first, hooks)
     out = prepare_out(args)

@@ -16,7 +16,6 @@ docs/design-choices.md, "The seed runner".
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -27,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from shwm_jax.core import data, ppo, pretrain
+from shwm_jax.core import ppo, pretrain
 from shwm_jax.core.algorithm import (
     PhaseKeys,
     TrainOutput,
@@ -41,6 +40,9 @@ from shwm_jax.core.algorithm import (
     seed_keys,
 )
 from shwm_jax.core.config import Config
+from shwm_jax.run import preflight
+from shwm_jax.run.errors import Interrupted, NonFiniteError
+from shwm_jax.run.hooks import NO_HOOKS, TestHooks
 from shwm_jax.run.sharding import RowLayout, SeedMesh, all_finite, any_process
 
 
@@ -106,41 +108,6 @@ PRETRAIN_LOSS_TERMS = (
 POLICY_LOSS_TERMS = ("pg_loss", "value_loss", "entropy", "smooth_loss", "approx_kl", "grad_norm")
 
 
-class NonFiniteError(RuntimeError):
-    """A loss or the parameters became NaN/inf; the message names the phase, step, terms and seeds."""
-
-    def __init__(
-        self,
-        phase: str,
-        where: str,
-        terms: Sequence[str],
-        rows: Sequence[str],
-        last_step: int | None,
-        checkpoint_dir: str | None,
-    ):
-        self.phase, self.where, self.terms, self.rows = phase, where, list(terms), list(rows)
-        self.last_step = last_step
-        if checkpoint_dir is None:
-            saved = "no checkpoint was written (checkpointing is off)"
-        elif last_step is None:
-            saved = f"no good checkpoint exists yet in {checkpoint_dir}"
-        else:
-            saved = f"the last good checkpoint is step {last_step} in {checkpoint_dir}"
-        msg = (
-            f"non-finite {', '.join(self.terms)} in {phase} at {where} ({', '.join(self.rows)}); "
-            f"the run was stopped and {saved}"
-        )
-        super().__init__(msg)
-
-
-class Interrupted(Exception):
-    """``should_stop()`` became true; ``step`` is the checkpoint just saved (None if none)."""
-
-    def __init__(self, step: int | None, phase: str):
-        self.step, self.phase = step, phase
-        super().__init__(f"interrupted after {phase} (checkpoint step {step})")
-
-
 class Restored(NamedTuple):
     step: int
     phase: str  # one of CHECKPOINT_PHASES
@@ -193,120 +160,6 @@ def _canon_row_leaf(x):
     return x
 
 
-@dataclasses.dataclass(frozen=True)
-class TestHooks:
-    """Fault and pause injection for the tests; the default injects nothing.
-
-    ``nan_at_policy_update=u``: PPO update ``u`` (1-based) runs with eta = NaN (a NaN reward bonus,
-    so that update's value and policy losses are NaN); the selection ``where(updates_done == u - 1,
-    nan, eta)`` is compiled in always, so the hook changes no program.  ``nan_in_pretrain``: phase 2
-    runs with kl_weight = NaN.  ``pause_at_step=k``: after saving checkpoint step ``k``, ``run``
-    prints ``paused after checkpoint step k`` to stderr and waits until ``should_stop()`` (or a
-    signal kills the process).  ``code_version`` replaces the code version in the checkpoint
-    fingerprint (``shwm_jax.run.driver.run_fingerprint``), so that tests running beside edits of the
-    source tree can resume their own checkpoints.  The command-line front ends read these from
-    environment variables (``shwm_jax.run.cli.hooks_from_env``, docs/testing.md)."""
-
-    __test__ = False  # not a pytest test class
-
-    nan_at_policy_update: int | None = None
-    nan_in_pretrain: bool = False
-    pause_at_step: int | None = None
-    code_version: str | None = None
-
-
-NO_HOOKS = TestHooks()
-
-
-# Peak host memory of phases 1-2 over the datasets' bytes (they live until phase 2 ends), measured
-# with ru_maxrss on CPU by ``benchmarks/dataset_memory.py`` (MiniGrid-DoorKey-8x8, ``rooms`` preset,
-# 2 devices, through ``SeedRunner``): from 20 to 60 episodes x 2 rows and from 2 to 4 rows x 60
-# episodes, phase 1's peak grows 1.46-1.65x the added bytes and phase 2's 1.94-2.17x, above 1.42 GB
-# that does not grow (the runtime and compiled programs).  A full run (150 episodes x 10 rows, 6.42 GB
-# of datasets, 20 epochs) peaked at 16.0 GB, 2.49x.  Phase 2 holds the datasets, the train split's
-# shuffled copy and the losses' buffers.
-DATASET_PEAK = 2.5
-
-
-def available_memory() -> int | None:
-    """Bytes that phases 1-2 may fill: the local devices' memory limit on an accelerator, the host's
-    ``MemAvailable`` (``/proc/meminfo``) on CPU; None where neither can be read."""
-    devs = jax.local_devices()
-    if devs[0].platform != "cpu":
-        try:
-            return sum(int(d.memory_stats()["bytes_limit"]) for d in devs)
-        except Exception:  # noqa: BLE001 - no memory_stats on this backend: nothing to check against
-            return None
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
-
-
-def check_dataset_memory(config: Config, rows: int, available: int | None = None) -> None:
-    """Raise ``ValueError`` if ``rows`` datasets of ``config`` (``data.dataset_nbytes``, times
-    ``DATASET_PEAK``, the peak of phases 1-2) cannot fit in ``available`` bytes (default
-    ``available_memory()``): a clear error before anything runs, instead of the kernel killing the
-    run mid-collect or mid-pre-training.  Baselines collect nothing.  Phase 3 is not counted."""
-    if not config.uses_world_model:
-        return
-    available = available_memory() if available is None else available
-    if available is None:
-        return
-    one = data.dataset_nbytes(config)
-    need = DATASET_PEAK * rows * one
-    if need <= available:
-        return
-    _, params = envs.make(config.env_id)
-    fits = int(available // (need / config.collect_episodes))
-    shape = "x".join(str(int(d)) for d in params.obs_shape)
-    raise ValueError(
-        f"collect_episodes={config.collect_episodes} needs at least {_size(need)} for the datasets of "
-        f"phases 1-2 ({rows} rows (seeds x sweep points) x {config.collect_episodes} episodes x "
-        f"{params.max_steps} steps of {config.env_id}, obs and next_obs float32 {shape}; "
-        f"x{DATASET_PEAK} at phase 2's peak), more than the {_size(available)} available; allowed: "
-        f"collect_episodes <= {fits} at {rows} rows, or fewer seeds or sweep points"
-    )
-
-
-# Host memory a CPU run holds besides its programs' buffers (the Python process, jax's runtime, the
-# compiled programs): ``/usr/bin/time -v``'s peak of full 10-seed MiniGrid runs minus their largest
-# program's peak (``SeedRunner.compiled_memory``): 1.48 GiB (DoorKey-8x8 ``shwm-nm``, phases 3-4
-# only) and 1.93 GiB (DoorKey-8x8 ``no-map``, phase 2), docs/benchmarks.md "Phase memory".
-RUNTIME_BYTES = 2 * 2**30
-
-
-class InsufficientMemoryError(ValueError):
-    """A program of a run needs more memory than there is (``SeedRunner.check_policy_memory``)."""
-
-
-def check_program_memory(
-    label: str, programs: dict[str, dict[str, int]], what: dict[str, str], available: int | None, runtime: int
-) -> None:
-    """Raise ``InsufficientMemoryError`` if a program of ``programs`` (``SeedRunner.compiled_memory``'s
-    stats) holds more than ``available`` bytes with ``runtime`` bytes added; the error starts with
-    ``label`` (what runs) and ``what[name]`` says what to lower.  ``available`` None: nothing to
-    check against."""
-    if available is None:
-        return
-    for name, m in programs.items():
-        need = m["peak"] + runtime
-        if need > available:
-            raise InsufficientMemoryError(
-                f"{label}: the program {name!r} needs about {_size(need)} ({_size(m['peak'])} of buffers "
-                f"by XLA's memory analysis + {_size(runtime)} for the runtime), more than the "
-                f"{_size(available)} available; allowed: {what[name]}"
-            )
-
-
-def _size(n: float) -> str:
-    return f"{n / 2**30:.1f} GiB" if n >= 2**28 else f"{n / 2**20:.1f} MiB"
-
-
 class SeedRunner:
     """Runs Algorithm 1 for rows = (config, seed) pairs, one sharded, vmapped, jitted call per phase.
 
@@ -351,7 +204,6 @@ class SeedRunner:
         self.padded_rows = self.row_layout.padded_rows
         self.local_ids = self.row_layout.local_ids
         self.local_real = self.row_layout.local_real
-        check_dataset_memory(self.config, len(self.local_ids))
 
         keys = np.asarray(jax.vmap(phase_keys)(seed_keys([s for _, s in self.rows])))  # [4, R, 2]
         self.keys = PhaseKeys(*[self.put_rows(k) for k in keys])
@@ -382,6 +234,7 @@ class SeedRunner:
         self.final_params: dict | None = None
         self._programs: dict[str, Any] = {}
         self._shapes: dict[str, Any] = {}
+        self._preflighted: set[str] = set()  # the parts of ``preflight`` done
 
     # ------------------------------------------------------------------ rows and host views
     def host(self, tree):
@@ -496,7 +349,7 @@ class SeedRunner:
         ``pretrain<k>``, ``pretrain_metrics``, ``init_policy``, ``chunk<n>``, ``eval``; a baseline
         has the last three): ``argument``, ``output``, ``temp`` and ``alias`` bytes summed over this
         process's devices, and ``peak`` = argument + output + temp - alias, the bytes the program
-        holds while it runs.  What ``check_dataset_memory`` does not count (phases 3-4) is here;
+        holds while it runs.  What ``preflight.check_dataset_memory`` does not count (phases 3-4) is here;
         ``benchmarks/phase_memory.py`` compares it with a run's resident memory.
         """
         cfg = self.config
@@ -538,44 +391,38 @@ class SeedRunner:
     def _memory_of(self, name: str, row_fn, args) -> dict[str, int] | None:
         """The stats of ``compiled_memory`` for one program (compiled here if not yet); None where the
         backend has no memory analysis."""
-        m = self._compiled(name, row_fn, args).memory_analysis()
-        if m is None:
-            return None
-        stats = {
-            "argument": int(m.argument_size_in_bytes),
-            "output": int(m.output_size_in_bytes),
-            "temp": int(m.temp_size_in_bytes),
-            "alias": int(m.alias_size_in_bytes),
-        }
-        # memory_analysis is per device on a sharded program: every device holds its block of rows
-        local = self.row_layout.local_devices
-        stats = {key: v * local for key, v in stats.items()}
-        stats["peak"] = stats["argument"] + stats["output"] + stats["temp"] - stats["alias"]
-        return stats
+        return preflight.program_memory(self._compiled(name, row_fn, args), self.row_layout.local_devices)
+
+    def preflight(self, start: str | None = None) -> None:
+        """The memory preflight (``shwm_jax.run.preflight``) of a run that starts after checkpoint
+        phase ``start`` (None: from the beginning): the datasets of phases 1-2
+        (``preflight.check_dataset_memory``, this process's rows, padding included), then, unless
+        the run resumes inside phase 3, which passed it when it started, ``check_policy_memory``.
+        ``run`` calls it before phase 1; a caller that must refuse before it writes anything (the
+        train driver) calls it first.  Each part is done once per runner, so the later call has
+        nothing left to do."""
+        available = preflight.available_memory()
+        if "datasets" not in self._preflighted:
+            preflight.check_dataset_memory(self.config, len(self.local_ids), available)
+            self._preflighted.add("datasets")
+        if start != "policy" and "policy" not in self._preflighted:
+            self.check_policy_memory(available)
+            self._preflighted.add("policy")
 
     def check_policy_memory(self, available: int | None = None) -> None:
         """Raise ``InsufficientMemoryError`` if phase 3's PPO chunk or phase 4's evaluation cannot
         fit: its compiled program's peak (``compiled_memory``'s stats) plus, on CPU,
-        ``RUNTIME_BYTES``, against ``available`` bytes (default ``available_memory()``).  Phases 1-2
-        are ``check_dataset_memory``'s.  The programs are compiled from ``init_policy``'s shapes and
-        kept, so ``run``, which calls this before phase 1 (unless it resumes in phase 3), compiles
-        nothing for it that it would not compile anyway."""
-        available = available_memory() if available is None else available
+        ``preflight.RUNTIME_BYTES``, against ``available`` bytes (default
+        ``preflight.available_memory()``; ``preflight.check_policy_memory``).  The programs are
+        compiled from ``init_policy``'s shapes and kept, so ``run`` compiles nothing for this that
+        it would not compile anyway."""
+        available = preflight.available_memory() if available is None else available
         if available is None:
             return
-        cfg = self.config
-        n = min(cfg.updates_per_chunk, cfg.num_updates)
-        rows = f"fewer rows (now {self.num_rows}: seeds x sweep points)"
-        what = {
-            f"chunk{n}": f"{rows}, or a smaller num_envs (now {cfg.num_envs}) or rollout_steps "
-            f"(now {cfg.rollout_steps}) for phase 3's PPO updates",
-            "eval": f"{rows}, or fewer eval_episodes (now {cfg.eval_episodes}) for phase 4's evaluation",
-        }
         progs = {name: self._memory_of(name, fn, args) for name, fn, args in self._policy_programs()}
-        progs = {k: v for k, v in progs.items() if v is not None}
-        runtime = RUNTIME_BYTES if jax.local_devices()[0].platform == "cpu" else 0
-        label = f"{cfg.variant} on {cfg.env_id} ({self.num_rows} rows on {len(self.mesh.devices)} devices)"
-        check_program_memory(label, progs, what, available, runtime)
+        preflight.check_policy_memory(
+            self.config, progs, rows=self.num_rows, devices=len(self.mesh.devices), available=available
+        )
 
     # ------------------------------------------------------------------ checkpoints
     def layout(self) -> dict:
@@ -695,8 +542,7 @@ class SeedRunner:
         # 0 collect, 1 pretrain_epochs (partial pre-training), 2 pretrain, 3 policy
         at = -1 if restored is None else CHECKPOINT_PHASES.index(restored.phase)
         n_local = len(self.local_real)
-        if at < 3:  # a run resumed in phase 3 passed this check when it started, with the same rows
-            self.check_policy_memory()
+        self.preflight(None if restored is None else restored.phase)
 
         def save(phase, carry, updates_done=0, epochs_done=None, label=None):
             if checkpointer is not None:
@@ -883,6 +729,4 @@ class SeedRunner:
 
 
 def _max_steps(cfg: Config) -> int:
-    import envs
-
     return int(envs.PRESETS[cfg.env_id].max_steps)
