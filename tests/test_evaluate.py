@@ -16,7 +16,7 @@ import envs
 from shwm_jax.core import agent, algorithm, evaluate, world_model
 from shwm_jax.core.config import get_preset
 from shwm_jax.core.evaluate import EpisodeMetrics, evaluate_reference, run_episodes_jit, summarize
-from shwm_jax.run import runner
+from shwm_jax.run import row_fns
 
 KEYS = (
     "avg_reward",
@@ -203,7 +203,7 @@ def _old_greedy_act_fn(agent_params, wm_params, config):
 
 @pytest.mark.parametrize("latent", ["mean", "sample"])
 def test_greedy_evaluation_is_unchanged_by_the_sampled_argument(latent):
-    """Greedy numbers, computed beside the sampled ones in one program (as ``runner._eval_row``
+    """Greedy numbers, computed beside the sampled ones in one program (as ``row_fns.eval_row``
     does), are bit for bit those of the old greedy-only step compiled alone."""
     cfg = AGENT_CFG.replace(policy_latent=latent)
     ap, wm = _agent(cfg)
@@ -306,7 +306,7 @@ def test_pipeline_evaluates_greedy_with_the_phase_key_and_sampled_with_a_folded_
     state = types.SimpleNamespace(agent_params=ap, wm_params=wm)
     key = jax.random.PRNGKey(9)
     cfg = AGENT_CFG.replace(eval_episodes=16)
-    greedy, sampled = jax.device_get(jax.jit(lambda k: runner._eval_row(k, state, cfg))(key))
+    greedy, sampled = jax.device_get(jax.jit(lambda k: row_fns.eval_row(k, state, cfg))(key))
     # Two XLA programs may sum a diagnostic such as map_norm in another order (one ulp apart, seen
     # under load), so floats are compared to 1e-6; one episode of 16 more or less moves the success
     # rate by 0.0625, so another key cannot pass.

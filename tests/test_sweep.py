@@ -25,8 +25,8 @@ def test_sweep_of_two_values_and_two_seeds_compiles_once_and_gives_four_results(
     assert all(n == 1 for n in compiles.values()), compiles
     # JAX's own count: every phase program was compiled exactly once for the 2 points x 2 seeds
     log = (sweep_run / "stderr.txt").read_text()
-    fns = ("_collect_row", "_pretrain_init_row", "_pretrain_epochs_fn", "_pretrain_metrics_row", "_init_row")
-    for fn in (*fns, "_chunk_fn", "_eval_row"):
+    fns = ("collect_row", "pretrain_init_row", "_pretrain_epochs_fn", "pretrain_metrics_row", "init_row")
+    for fn in (*fns, "_chunk_fn", "eval_row"):
         assert log.count(f"Compiling jit({fn})") == 1, fn
     per_point = [load(sweep_run / p["dir"] / "metrics.json") for p in s["points"]]
     for m, lr in zip(per_point, (1e-4, 3e-4), strict=True):
