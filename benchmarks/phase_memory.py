@@ -42,7 +42,7 @@ def phase_of(program: str) -> int:
 
 
 def measure(args, variant: str) -> dict:
-    from shwm_jax.run.driver import build_config
+    from shwm_jax.run.plan import build_config
     from shwm_jax.run.preflight import check_dataset_memory
     from shwm_jax.run.runner import SeedRunner
 

@@ -47,7 +47,8 @@ sys.path.insert(0, str(ROOT))
 import jax  # noqa: E402
 
 from shwm_jax.core.config import get_preset  # noqa: E402
-from shwm_jax.run import driver, tblog  # noqa: E402
+from shwm_jax.run import tblog  # noqa: E402
+from shwm_jax.run.progress import chunk_rate  # noqa: E402
 from shwm_jax.run.runner import SeedRunner  # noqa: E402
 
 TARGET = 0.02  # <= 2% of phase-3 time (issue 24)
@@ -89,7 +90,7 @@ def one_run(runner: SeedRunner, log: TimedLog, pretrained: dict | None, box: dic
         log.phase_end(name, info)
 
     def on_chunk(done, metrics, state, history):
-        log.chunk(done, metrics, driver.chunk_rate(runner, metrics))
+        log.chunk(done, metrics, chunk_rate(runner, metrics))
 
     out = runner.run(
         on_phase=on_phase,

@@ -5,6 +5,7 @@ import pytest
 from train_runs import run_train
 
 from shwm_jax.run import cli, driver
+from shwm_jax.run.plan import make_plan
 
 CASES = [
     (["--preset", "nope"], ["--preset", "'nope'", "allowed: paper, full, rooms, rooms-obs, smoke"]),
@@ -46,7 +47,7 @@ def test_bad_value_exits_2_with_one_line_and_writes_nothing(tmp_path, monkeypatc
     monkeypatch.chdir(tmp_path)  # the default run directory would be tmp_path/runs/...
     out = tmp_path / "out"
     with pytest.raises(SystemExit) as e:
-        driver.make_plan(cli.parse_train_args(["--preset", "smoke", *argv, "--out", str(out)]))
+        make_plan(cli.parse_train_args(["--preset", "smoke", *argv, "--out", str(out)]))
     err = capsys.readouterr().err
     assert e.value.code == 2
     lines = err.strip().splitlines()
@@ -108,9 +109,7 @@ def test_a_policy_too_big_for_memory_exits_2_before_writing(tmp_path, monkeypatc
 
     monkeypatch.setattr(preflight, "available_memory", lambda: 10**6)  # 1 MB: less than the runtime
     out = tmp_path / "out"
-    plan = driver.make_plan(
-        cli.parse_train_args(["--preset", "smoke", "--variant", "ppo-mlp", "--out", str(out)])
-    )
+    plan = make_plan(cli.parse_train_args(["--preset", "smoke", "--variant", "ppo-mlp", "--out", str(out)]))
     with pytest.raises(SystemExit) as e:
         driver.execute(plan)
     lines = capsys.readouterr().err.strip().splitlines()
@@ -125,7 +124,7 @@ def test_datasets_too_big_for_memory_exit_2_before_writing(tmp_path, monkeypatch
 
     monkeypatch.setattr(preflight, "available_memory", lambda: 10**6)  # 1 MB: less than one smoke dataset
     out = tmp_path / "out"
-    plan = driver.make_plan(cli.parse_train_args(["--preset", "smoke", "--out", str(out)]))
+    plan = make_plan(cli.parse_train_args(["--preset", "smoke", "--out", str(out)]))
     with pytest.raises(SystemExit) as e:
         driver.execute(plan)
     lines = capsys.readouterr().err.strip().splitlines()

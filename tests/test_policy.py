@@ -26,7 +26,8 @@ from shwm_jax import load_policy, load_run
 from shwm_jax.analysis import replay
 from shwm_jax.core import agent, algorithm, evaluate
 from shwm_jax.core.config import Config
-from shwm_jax.run import cli, driver, saved_agent
+from shwm_jax.run import cli, saved_agent
+from shwm_jax.run import evaluate as run_evaluate
 
 ARGS = (*SMOKE, "--num-seeds", "4", "--devices", "1")
 
@@ -76,7 +77,7 @@ def test_loaded_parameters_reproduce_the_runs_evaluation_exactly(run_dir, saved)
     per-seed ``eval`` and ``eval_sampled`` (vmapped over seeds on one device, as the run was)."""
     metrics = load(run_dir / "metrics.json")
     for sampled, block in ((False, "eval"), (True, "eval_sampled")):
-        got = driver.evaluate_seeds(saved, saved.config, saved.seeds, 16, sampled)
+        got = run_evaluate.evaluate_seeds(saved, saved.config, saved.seeds, 16, sampled)
         for g, p in zip(got, metrics["per_seed"], strict=True):
             for k in (
                 "avg_reward",

@@ -132,10 +132,11 @@ def test_cap_devices_at_the_rows(capsys):
 
 
 def test_the_rows_of_a_plan_are_sweep_points_x_seeds_of_the_largest_group(tmp_path):
-    from shwm_jax.run import cli, driver
+    from shwm_jax.run import cli
+    from shwm_jax.run.plan import make_plan, plan_rows
 
     def rows(*argv):
-        return driver.plan_rows(driver.make_plan(cli.parse_train_args(["--preset", "smoke", *argv])))
+        return plan_rows(make_plan(cli.parse_train_args(["--preset", "smoke", *argv])))
 
     assert rows("--num-seeds", "3", "--out", str(tmp_path / "a")) == 3
     assert rows("--num-seeds", "3", "--sweep", "eta=0,0.1", "--out", str(tmp_path / "b")) == 6

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from shwm_jax.run import cli, driver, results
+from shwm_jax.run import cli, results, rundir
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -76,7 +76,7 @@ def test_default_is_the_full_preset_and_paper_is_one_flag_away():
     assert cli.TrainArgs().preset == "full" and cli.TrainArgs().num_seeds == 5
     assert cli.TrainArgs().env == "GridNav-Paper-8x8" and cli.TrainArgs().variant == "shwm-nm"
     assert cli.parse_train_args(["--preset", "paper"]).preset == "paper"
-    note = driver.PAPER_PRESET_NOTE
+    note = rundir.PAPER_PRESET_NOTE
     assert "paper's own budget" in note and "below the random policy" in note
 
 

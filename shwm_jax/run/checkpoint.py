@@ -23,6 +23,7 @@ import json
 import logging
 import os
 import pathlib
+import sys
 from collections.abc import Mapping
 from typing import Any
 
@@ -130,6 +131,19 @@ def quiet_orbax_logging(level: int = logging.ERROR) -> None:
     logger = logging.getLogger("absl")
     if logger.getEffectiveLevel() < level:
         logger.setLevel(level)
+
+
+def quiet_closed_loop_noise() -> None:
+    """Drop the "Event loop is closed" errors that tensorstore's reader threads raise after orbax has
+    given up on a corrupt checkpoint (``Checkpointer.restore``); the CheckpointError is what counts."""
+    default = sys.unraisablehook
+
+    def hook(u):
+        if isinstance(u.exc_value, RuntimeError) and "Event loop is closed" in str(u.exc_value):
+            return
+        default(u)
+
+    sys.unraisablehook = hook
 
 
 # --------------------------------------------------------------------------- leaves

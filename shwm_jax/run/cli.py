@@ -313,7 +313,7 @@ def check_train_args(args: TrainArgs) -> None:
 def setup_jax(args: TrainArgs, rows: int | None = None) -> None:
     """Device count and multi-host setup; must run before the first JAX operation.
 
-    ``--devices`` above ``rows`` (``driver.plan_rows``) is capped at it, with a notice
+    ``--devices`` above ``rows`` (``plan.plan_rows``) is capped at it, with a notice
     (``sharding.cap_devices``): more devices would only run padding rows.
     """
     from shwm_jax.run import sharding
@@ -330,13 +330,14 @@ def setup_jax(args: TrainArgs, rows: int | None = None) -> None:
 
 
 def run_train(args: TrainArgs, hooks=None) -> dict:
-    """Train checked ``args``: ``driver.make_plan``, ``setup_jax``, ``driver.execute``; returns the
+    """Train checked ``args``: ``plan.make_plan``, ``setup_jax``, ``driver.execute``; returns the
     metrics (or the sweep summary).  ``hooks``: ``hooks.TestHooks`` (default none)."""
     from shwm_jax.run import driver
     from shwm_jax.run.hooks import NO_HOOKS
+    from shwm_jax.run.plan import make_plan, plan_rows
 
-    plan = driver.make_plan(args)
-    setup_jax(args, driver.plan_rows(plan))
+    plan = make_plan(args)
+    setup_jax(args, plan_rows(plan))
     return driver.execute(plan, NO_HOOKS if hooks is None else hooks)
 
 
@@ -531,9 +532,9 @@ def evaluate_main(argv: Sequence[str] | None = None, prog: str | None = None) ->
         fail(f"--replay {args.replay!r} is invalid; allowed: a path ending in .gif (.mp4 with ffmpeg)")
     if args.replay is not None and args.out is not None:
         fail("--out and --replay exclude each other; allowed: one of them")
-    from shwm_jax.run import driver
+    from shwm_jax.run import evaluate
 
-    return driver.evaluate_run(
+    return evaluate.evaluate_run(
         args.run_dir,
         env=args.env,
         episodes=args.episodes,

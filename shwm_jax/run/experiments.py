@@ -6,7 +6,7 @@ Every trained row of the chosen tables is a variant of ``shwm_jax.core.config``;
 one after another (the variant is a static field of ``Config``), each with all its seeds vmapped
 inside one ``runner.SeedRunner``; variants with equal ``algorithm.pretrain_signature`` share the
 pre-training.  The reference policies (``random``, ``oracle``) use the same seeds and episode
-counts (``driver.reference_rows``).  ``--out`` gets ``experiment.json``, ``runs/<variant>/``
+counts (``references.reference_rows``).  ``--out`` gets ``experiment.json``, ``runs/<variant>/``
 (metrics.json, history.csv, config.json, ``tb/seed_<s>/``: TensorBoard events),
 ``runs/references.json``, ``artifacts/*.npz``, ``figures/*.png``, ``table{3,4,5}.md/.csv`` and
 ``report.md`` (``analysis.report``); they are written after every variant, so a partial sweep can
@@ -41,9 +41,11 @@ from shwm_jax.core import calibration
 from shwm_jax.core.algorithm import ppo_env_steps, pretrain_signature
 from shwm_jax.core.config import BASELINES, VARIANTS, Config
 from shwm_jax.run import checkpoint, preflight, results, sweep, tblog, world_model_store
-from shwm_jax.run.driver import build_config, chunk_rate, reference_rows
 from shwm_jax.run.errors import InsufficientMemoryError, NonFiniteError, fail
 from shwm_jax.run.hooks import NO_HOOKS, TestHooks
+from shwm_jax.run.plan import build_config
+from shwm_jax.run.progress import chunk_rate
+from shwm_jax.run.references import reference_rows
 from shwm_jax.run.runner import SeedRunner
 
 TABLE_VARIANTS = {
@@ -77,7 +79,7 @@ def variants_for(tables: Sequence[int], only: Sequence[str] | None = None) -> li
 
 
 def build_configs(args: Any, variants: Sequence[str]) -> dict:
-    """``{variant: Config}``: ``driver.build_config`` with the ``--set`` values applied to the preset
+    """``{variant: Config}``: ``plan.build_config`` with the ``--set`` values applied to the preset
     before each variant's switch."""
     try:
         overrides = sweep.parse_set(args.overrides)

@@ -17,7 +17,7 @@ class TestHooks:
     runs with kl_weight = NaN.  ``pause_at_step=k``: after saving checkpoint step ``k``, ``run``
     prints ``paused after checkpoint step k`` to stderr and waits until ``should_stop()`` (or a
     signal kills the process).  ``code_version`` replaces the code version in the checkpoint
-    fingerprint (``shwm_jax.run.driver.run_fingerprint``), so that tests running beside edits of the
+    fingerprint (``shwm_jax.run.plan.run_fingerprint``), so that tests running beside edits of the
     source tree can resume their own checkpoints.  The command-line front ends read these from
     environment variables (``shwm_jax.run.cli.hooks_from_env``, docs/testing.md)."""
 
