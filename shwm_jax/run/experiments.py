@@ -316,36 +316,7 @@ def make_figures(out_dir, variants: Sequence[str], main_variant: str = "shwm-nm"
                 lambda p: plots.fig10_success_vs_env_steps(shown, {v: steps[v] for v in shown}, p),
             )
     if (art / "episode.npz").exists():
-        ep = dict(np.load(art / "episode.npz"))
-        ms = ep["map_uncertainty"].shape[-1]
-        offset = np.array([ms // 2, ms // 2]) - ep["start"]
-        attempt(
-            "fig4_uncertainty_heatmap.png",
-            lambda p: plots.fig4_uncertainty_heatmap(
-                ep["map_uncertainty"][-1], ep["walls"], ep["start"], ep["goal"], ep["pos"], offset, p
-            ),
-        )
-        attempt(
-            "fig5_trajectory_uncertainty.png",
-            lambda p: plots.fig5_trajectory_uncertainty(
-                ep["walls"],
-                ep["pos"],
-                ep["u_total"],
-                p,
-                ep["start"],
-                ep["goal"],
-                {k: ep[k] for k in ("u_enc", "u_dyn", "u_map")},
-            ),
-        )
-        attempt(
-            "fig6_map_features.png",
-            lambda p: plots.fig6_map_features(ep["final_features"], ep["map_uncertainty"][-1], p),
-        )
-        names = _channel_names(out_dir)
-        attempt(
-            "fig7_reconstructions.png",
-            lambda p: plots.fig7_reconstructions(ep["obs"], ep["recon"], p, channel_names=names),
-        )
+        _episode_figures(attempt, dict(np.load(art / "episode.npz")), _channel_names(out_dir))
     if (art / "calibration.npz").exists():
         c = dict(np.load(art / "calibration.npz"))
         attempt("fig8_reliability.png", lambda p: plots.fig8_reliability(c["var"], c["err"], p))
@@ -355,6 +326,39 @@ def make_figures(out_dir, variants: Sequence[str], main_variant: str = "shwm-nm"
                 lambda p: plots.fig8_reliability(float(c["variance_scale"]) * c["var"], c["err"], p),
             )
     return errors
+
+
+def _episode_figures(attempt, ep: dict, names: tuple[str, ...]) -> None:
+    """Figs. 4-7 from seed 0's greedy episode (``artifacts/episode.npz``); ``attempt(name, draw)``
+    draws one figure, recording its failure (``make_figures``)."""
+    ms = ep["map_uncertainty"].shape[-1]
+    offset = np.array([ms // 2, ms // 2]) - ep["start"]
+    attempt(
+        "fig4_uncertainty_heatmap.png",
+        lambda p: plots.fig4_uncertainty_heatmap(
+            ep["map_uncertainty"][-1], ep["walls"], ep["start"], ep["goal"], ep["pos"], offset, p
+        ),
+    )
+    attempt(
+        "fig5_trajectory_uncertainty.png",
+        lambda p: plots.fig5_trajectory_uncertainty(
+            ep["walls"],
+            ep["pos"],
+            ep["u_total"],
+            p,
+            ep["start"],
+            ep["goal"],
+            {k: ep[k] for k in ("u_enc", "u_dyn", "u_map")},
+        ),
+    )
+    attempt(
+        "fig6_map_features.png",
+        lambda p: plots.fig6_map_features(ep["final_features"], ep["map_uncertainty"][-1], p),
+    )
+    attempt(
+        "fig7_reconstructions.png",
+        lambda p: plots.fig7_reconstructions(ep["obs"], ep["recon"], p, channel_names=names),
+    )
 
 
 # ----------------------------------------------------------------------------- the sweep
@@ -578,20 +582,7 @@ def _train_variants(
                 v,
                 {"wm_params": tout.wm_params, "wm_hist": tout.wm_history, "wm_metrics": tout.wm_metrics},
             )
-        d = out / "runs" / v
-        d.mkdir(parents=True, exist_ok=True)
-        per_seed = per_seed_rows(tout, seeds)
-        env_steps = ppo_env_steps(cfg, len(seeds))
-        mt = {**timing, "devices": _devices(), "total_s": wall, "env_steps": env_steps}
-        metrics = results.build_metrics(cfg, seeds, per_seed, mt, refs)
-        metrics["summary"].update(
-            results.to_jsonable(results.summarize_seeds(per_seed, EXTRA_CALIBRATION_KEYS))
-        )
-        results.validate_metrics(metrics)
-        results.write_json(d / "metrics.json", metrics)
-        results.write_json(d / "config.json", {"config": cfg.to_dict(), "seeds": seeds})
-        rows, cols = results.history_rows(seeds, _per_step(tout.wm_history), _per_step(tout.ppo_history))
-        results.write_history(d / "history.csv", rows, cols)
+        metrics, per_seed = write_variant_run(out / "runs" / v, cfg, seeds, tout, timing, wall, refs)
         save_history(out / "artifacts" / f"history-{v}.npz", tout)
         if v == main_variant and args.figures and cfg.uses_world_model:
             experiment["trajectory"] = save_episode_artifacts(
@@ -618,6 +609,23 @@ def _train_variants(
             f"{ss['success_rate']['std']:.3f}"
         )
         save_experiment()
+
+
+def write_variant_run(d: Path, cfg, seeds, tout, timing: dict, wall: float, refs: dict) -> tuple[dict, list]:
+    """A variant's run directory ``d``: ``metrics.json`` (with the scaled calibration numbers),
+    ``config.json`` and ``history.csv``; returns (metrics, ``per_seed_rows``)."""
+    d.mkdir(parents=True, exist_ok=True)
+    per_seed = per_seed_rows(tout, seeds)
+    env_steps = ppo_env_steps(cfg, len(seeds))
+    mt = {**timing, "devices": _devices(), "total_s": wall, "env_steps": env_steps}
+    metrics = results.build_metrics(cfg, seeds, per_seed, mt, refs)
+    metrics["summary"].update(results.to_jsonable(results.summarize_seeds(per_seed, EXTRA_CALIBRATION_KEYS)))
+    results.validate_metrics(metrics)
+    results.write_json(d / "metrics.json", metrics)
+    results.write_json(d / "config.json", {"config": cfg.to_dict(), "seeds": seeds})
+    rows, cols = results.history_rows(seeds, _per_step(tout.wm_history), _per_step(tout.ppo_history))
+    results.write_history(d / "history.csv", rows, cols)
+    return metrics, per_seed
 
 
 def _finish(args, out, experiment, variants, main_variant, save_experiment) -> Path:
