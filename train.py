@@ -1,4 +1,5 @@
-"""Train SHWM-NM: ``python train.py [--preset full|rooms|paper|smoke] ...`` (``--help`` lists the flags).
+"""Train SHWM-NM: ``python train.py [--preset full|paper|rooms|rooms-obs|smoke] ...`` (``--help``
+lists the flags).
 
 The same command as ``shwm-train`` and ``python -m shwm_jax train``; the front end is
 ``shwm_jax.run.cli`` (arguments) and the work ``shwm_jax.run.driver`` (docs/cli.md).

@@ -10,8 +10,10 @@ Algorithm 1 and the variant switches of docs/design.md §4, in one frozen datacl
   ``jax.jit(train)`` and can be stacked and ``vmap``ped.  Jitted code reads numeric
   hyperparameters from the config argument (never a closed-over Python float).
 
-Presets: ``paper`` (Algorithm 1 as written), ``full`` (more envs and updates), ``rooms``
-(``full``'s pre-training, phase 3 tuned for GridNav-Rooms-13x13), ``smoke`` (seconds, for tests).
+Presets (``PRESET_OVERRIDES``: preset -> the fields it sets): ``paper`` (Algorithm 1 as written),
+``full`` (more envs and updates), ``rooms`` (``full``'s pre-training, phase 3 tuned for
+GridNav-Rooms-13x13), ``rooms-obs`` (``rooms`` with the heads' observation embedding, not in the
+paper), ``smoke`` (seconds, for tests).
 ``Config.validate()`` rejects out-of-range values, naming the field, the value and the range.
 """
 
@@ -40,7 +42,6 @@ MAP_WRITE_UNCERTAINTY = ("local", "total")
 MAP_READ = ("pooled", "literal")
 POLICY_LATENT = ("mean", "sample")
 LR_SCHEDULES = ("constant", "linear", "cosine")
-PRESETS = ("paper", "full", "rooms", "rooms-obs", "smoke")
 # Static fields only the host-side driver reads (``runner.SeedRunner``'s checkpoint cadence): the
 # programs see them at their defaults (``Config.without_host_only``) and the resume fingerprint
 # (``train.run_fingerprint``) leaves them out.
@@ -337,51 +338,56 @@ def _num(v) -> float:
         return float(v.item())
 
 
+# ------------------------------------------------------------------------------- presets
+_FULL = {
+    "collect_episodes": 500,
+    "wm_epochs": 20,
+    "wm_batch_size": 256,
+    "num_envs": 64,
+    "rollout_steps": 50,
+    "num_updates": 150,
+    "num_minibatches": 2,
+    "updates_per_chunk": 25,
+    "policy_lr": 5e-4,
+}
+# full's pre-training, phase 3 tuned on GridNav-Rooms-13x13 (docs/rooms-tuning.md)
+_ROOMS = {
+    **_FULL,
+    "num_envs": 128,
+    "rollout_steps": 100,
+    "num_updates": 300,
+    "num_minibatches": 4,
+    "updates_per_chunk": 10,
+    "policy_lr": 1e-3,
+    "lr_schedule": "linear",
+    "ent_coef": 0.003,
+}
+# Every preset: the Config fields it sets (the others keep their defaults), in the order the
+# command lines list them.  ``get_preset`` reads it; ``PRESETS`` is its keys.
+PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
+    "paper": {},  # Algorithm 1 as written: the defaults
+    "full": _FULL,
+    "rooms": _ROOMS,
+    "rooms-obs": {**_ROOMS, "obs_embed_dim": 64},  # rooms + the heads' obs embedding (not in the paper)
+    "smoke": {
+        "collect_episodes": 20,
+        "wm_epochs": 2,
+        "wm_batch_size": 32,
+        "num_envs": 4,
+        "rollout_steps": 16,
+        "num_updates": 4,
+        "num_minibatches": 2,
+        "updates_per_chunk": 2,
+        "eval_episodes": 32,
+    },
+}
+PRESETS = tuple(PRESET_OVERRIDES)
+
+
 def get_preset(name: str, **overrides) -> Config:
     """``paper`` (Algorithm 1 as written), ``full``, ``rooms``, ``rooms-obs`` (``rooms`` with
-    ``obs_embed_dim=64``, not in the paper) or ``smoke``, with field overrides."""
-    if name == "paper":
-        cfg = Config(preset="paper")
-    elif name == "full":
-        cfg = Config(
-            preset="full",
-            collect_episodes=500,
-            wm_epochs=20,
-            wm_batch_size=256,
-            num_envs=64,
-            rollout_steps=50,
-            num_updates=150,
-            num_minibatches=2,
-            updates_per_chunk=25,
-            policy_lr=5e-4,
-        )
-    elif name == "rooms":  # full's pre-training, phase 3 tuned on GridNav-Rooms-13x13 (docs/rooms-tuning.md)
-        cfg = get_preset("full").replace(
-            preset="rooms",
-            num_envs=128,
-            rollout_steps=100,
-            num_updates=300,
-            num_minibatches=4,
-            updates_per_chunk=10,
-            policy_lr=1e-3,
-            lr_schedule="linear",
-            ent_coef=0.003,
-        )
-    elif name == "rooms-obs":  # rooms + the heads' observation embedding (not in the paper; rooms-tuning.md)
-        cfg = get_preset("rooms").replace(preset="rooms-obs", obs_embed_dim=64)
-    elif name == "smoke":
-        cfg = Config(
-            preset="smoke",
-            collect_episodes=20,
-            wm_epochs=2,
-            wm_batch_size=32,
-            num_envs=4,
-            rollout_steps=16,
-            num_updates=4,
-            num_minibatches=2,
-            updates_per_chunk=2,
-            eval_episodes=32,
-        )
-    else:
+    ``obs_embed_dim=64``, not in the paper) or ``smoke`` (``PRESET_OVERRIDES``), with field overrides."""
+    if name not in PRESET_OVERRIDES:
         raise ValueError(f"unknown preset {name!r}; allowed: {', '.join(PRESETS)}")
+    cfg = Config(preset=name, **PRESET_OVERRIDES[name])
     return cfg.replace(**overrides) if overrides else cfg
