@@ -7,7 +7,9 @@ rows ``[d*R'/D, (d+1)*R'/D)``, and every phase function runs as
 
     jax.jit(jax.shard_map(jax.vmap(fn), mesh=mesh, in_specs=P("seed"), out_specs=P("seed")))
 
-so no data crosses devices; one device is a 1-device mesh (one code path).  ``set_cpu_device_count``
+so no data crosses devices; one device is a 1-device mesh (one code path).  ``RowLayout`` is a
+runner's rows on the mesh: the padding, this process's rows and every move of row arrays between
+the host and the devices (``put``, ``host``, ``gather``, ``local_view``).  ``set_cpu_device_count``
 must run before JAX initialises its backends; ``cap_devices`` lowers a device count above the rows
 to the row count.  ``initialize_distributed`` wraps ``jax.distributed.initialize``: inputs are
 built with ``jax.make_array_from_callback``, and ``local_rows`` reads back each process's own rows,
