@@ -6,7 +6,7 @@ Every trained row of the chosen tables is a variant of ``shwm_jax.core.config``;
 one after another (the variant is a static field of ``Config``), each with all its seeds vmapped
 inside one ``runner.SeedRunner``; variants with equal ``algorithm.pretrain_signature`` share the
 pre-training.  The reference policies (``random``, ``oracle``) use the same seeds and episode
-counts (``driver.reference_rows``).  ``--out`` gets ``experiment.json``, ``runs/<variant>/``
+counts (``references.reference_rows``).  ``--out`` gets ``experiment.json``, ``runs/<variant>/``
 (metrics.json, history.csv, config.json, ``tb/seed_<s>/``: TensorBoard events),
 ``runs/references.json``, ``artifacts/*.npz``, ``figures/*.png``, ``table{3,4,5}.md/.csv`` and
 ``report.md`` (``analysis.report``); they are written after every variant, so a partial sweep can
@@ -40,17 +40,13 @@ from shwm_jax.analysis import plots, report, trajectory
 from shwm_jax.core import calibration
 from shwm_jax.core.algorithm import ppo_env_steps, pretrain_signature
 from shwm_jax.core.config import BASELINES, PAPER_VARIANTS, VARIANTS, Config
-from shwm_jax.run import checkpoint, results, sweep, tblog, world_model_store
-from shwm_jax.run.driver import build_config, chunk_rate, reference_rows
-from shwm_jax.run.errors import fail
-from shwm_jax.run.runner import (
-    NO_HOOKS,
-    InsufficientMemoryError,
-    NonFiniteError,
-    SeedRunner,
-    TestHooks,
-    check_dataset_memory,
-)
+from shwm_jax.run import checkpoint, preflight, results, sweep, tblog, world_model_store
+from shwm_jax.run.errors import InsufficientMemoryError, NonFiniteError, fail
+from shwm_jax.run.hooks import NO_HOOKS, TestHooks
+from shwm_jax.run.plan import build_config
+from shwm_jax.run.progress import chunk_rate
+from shwm_jax.run.references import reference_rows
+from shwm_jax.run.runner import SeedRunner
 
 TABLE_VARIANTS = {
     3: ("deterministic-latent", "no-ensemble", "no-map", "shwm-nm", "ppo-mlp", "ppo-gru"),
@@ -83,7 +79,7 @@ def variants_for(tables: Sequence[int], only: Sequence[str] | None = None) -> li
 
 
 def build_configs(args: Any, variants: Sequence[str]) -> dict:
-    """``{variant: Config}``: ``driver.build_config`` with the ``--set`` values applied to the preset
+    """``{variant: Config}``: ``plan.build_config`` with the ``--set`` values applied to the preset
     before each variant's switch."""
     try:
         overrides = sweep.parse_set(args.overrides)
@@ -320,36 +316,7 @@ def make_figures(out_dir, variants: Sequence[str], main_variant: str = "shwm-nm"
                 lambda p: plots.fig10_success_vs_env_steps(shown, {v: steps[v] for v in shown}, p),
             )
     if (art / "episode.npz").exists():
-        ep = dict(np.load(art / "episode.npz"))
-        ms = ep["map_uncertainty"].shape[-1]
-        offset = np.array([ms // 2, ms // 2]) - ep["start"]
-        attempt(
-            "fig4_uncertainty_heatmap.png",
-            lambda p: plots.fig4_uncertainty_heatmap(
-                ep["map_uncertainty"][-1], ep["walls"], ep["start"], ep["goal"], ep["pos"], offset, p
-            ),
-        )
-        attempt(
-            "fig5_trajectory_uncertainty.png",
-            lambda p: plots.fig5_trajectory_uncertainty(
-                ep["walls"],
-                ep["pos"],
-                ep["u_total"],
-                p,
-                ep["start"],
-                ep["goal"],
-                {k: ep[k] for k in ("u_enc", "u_dyn", "u_map")},
-            ),
-        )
-        attempt(
-            "fig6_map_features.png",
-            lambda p: plots.fig6_map_features(ep["final_features"], ep["map_uncertainty"][-1], p),
-        )
-        names = _channel_names(out_dir)
-        attempt(
-            "fig7_reconstructions.png",
-            lambda p: plots.fig7_reconstructions(ep["obs"], ep["recon"], p, channel_names=names),
-        )
+        _episode_figures(attempt, dict(np.load(art / "episode.npz")), _channel_names(out_dir))
     if (art / "calibration.npz").exists():
         c = dict(np.load(art / "calibration.npz"))
         attempt("fig8_reliability.png", lambda p: plots.fig8_reliability(c["var"], c["err"], p))
@@ -359,6 +326,39 @@ def make_figures(out_dir, variants: Sequence[str], main_variant: str = "shwm-nm"
                 lambda p: plots.fig8_reliability(float(c["variance_scale"]) * c["var"], c["err"], p),
             )
     return errors
+
+
+def _episode_figures(attempt, ep: dict, names: tuple[str, ...]) -> None:
+    """Figs. 4-7 from seed 0's greedy episode (``artifacts/episode.npz``); ``attempt(name, draw)``
+    draws one figure, recording its failure (``make_figures``)."""
+    ms = ep["map_uncertainty"].shape[-1]
+    offset = np.array([ms // 2, ms // 2]) - ep["start"]
+    attempt(
+        "fig4_uncertainty_heatmap.png",
+        lambda p: plots.fig4_uncertainty_heatmap(
+            ep["map_uncertainty"][-1], ep["walls"], ep["start"], ep["goal"], ep["pos"], offset, p
+        ),
+    )
+    attempt(
+        "fig5_trajectory_uncertainty.png",
+        lambda p: plots.fig5_trajectory_uncertainty(
+            ep["walls"],
+            ep["pos"],
+            ep["u_total"],
+            p,
+            ep["start"],
+            ep["goal"],
+            {k: ep[k] for k in ("u_enc", "u_dyn", "u_map")},
+        ),
+    )
+    attempt(
+        "fig6_map_features.png",
+        lambda p: plots.fig6_map_features(ep["final_features"], ep["map_uncertainty"][-1], p),
+    )
+    attempt(
+        "fig7_reconstructions.png",
+        lambda p: plots.fig7_reconstructions(ep["obs"], ep["recon"], p, channel_names=names),
+    )
 
 
 # ----------------------------------------------------------------------------- the sweep
@@ -432,6 +432,21 @@ def prepare_append(args: Any, seeds: Sequence[int], eval_episodes: int) -> tuple
     return experiment, present
 
 
+def check_datasets(configs: dict, num_seeds: int) -> None:
+    """The memory preflight of every variant's datasets (``preflight.check_dataset_memory``, at the
+    rows of one ``SeedRunner`` of ``num_seeds`` seeds on every local device), once, before ``--out``
+    is created or an ``--append`` is recorded; exit 2 naming the variant.  A variant's policy
+    programs are checked when it starts (``SeedRunner.preflight``): one that cannot fit is recorded
+    as failed."""
+    n_dev = jax.local_device_count()
+    available = preflight.available_memory()
+    for cfg in configs.values():
+        try:
+            preflight.check_dataset_memory(cfg, -(-num_seeds // n_dev) * n_dev, available)
+        except ValueError as e:
+            fail(f"{e} (variant {cfg.variant})")
+
+
 def run(args: Any, hooks: TestHooks = NO_HOOKS) -> Path:
     """Run the sweep described by ``args`` (checked ``cli.ExperimentsArgs``, ``cli.parse_experiments_args``);
     returns the report's path.  ``hooks``: the tests' ``TestHooks`` (default none)."""
@@ -442,12 +457,7 @@ def run(args: Any, hooks: TestHooks = NO_HOOKS) -> Path:
         fail("no variant to train; allowed: --tables and/or --variants naming at least one variant")
     seeds = list(range(args.seed, args.seed + args.num_seeds))
     first = next(iter(configs.values()))
-    n_dev = jax.local_device_count()
-    for cfg in configs.values():  # what SeedRunner checks too, but before the out dir is touched
-        try:
-            check_dataset_memory(cfg, -(-len(seeds) // n_dev) * n_dev)
-        except ValueError as e:
-            fail(f"{e} (variant {cfg.variant})")
+    check_datasets(configs, len(seeds))
     if args.append:
         return _run_append(args, t_start, configs, seeds, first, hooks)
     out = prepare_out(args)
@@ -572,20 +582,7 @@ def _train_variants(
                 v,
                 {"wm_params": tout.wm_params, "wm_hist": tout.wm_history, "wm_metrics": tout.wm_metrics},
             )
-        d = out / "runs" / v
-        d.mkdir(parents=True, exist_ok=True)
-        per_seed = per_seed_rows(tout, seeds)
-        env_steps = ppo_env_steps(cfg, len(seeds))
-        mt = {**timing, "devices": _devices(), "total_s": wall, "env_steps": env_steps}
-        metrics = results.build_metrics(cfg, seeds, per_seed, mt, refs)
-        metrics["summary"].update(
-            results.to_jsonable(results.summarize_seeds(per_seed, EXTRA_CALIBRATION_KEYS))
-        )
-        results.validate_metrics(metrics)
-        results.write_json(d / "metrics.json", metrics)
-        results.write_json(d / "config.json", {"config": cfg.to_dict(), "seeds": seeds})
-        rows, cols = results.history_rows(seeds, _per_step(tout.wm_history), _per_step(tout.ppo_history))
-        results.write_history(d / "history.csv", rows, cols)
+        metrics, per_seed = write_variant_run(out / "runs" / v, cfg, seeds, tout, timing, wall, refs)
         save_history(out / "artifacts" / f"history-{v}.npz", tout)
         if v == main_variant and args.figures and cfg.uses_world_model:
             experiment["trajectory"] = save_episode_artifacts(
@@ -612,6 +609,23 @@ def _train_variants(
             f"{ss['success_rate']['std']:.3f}"
         )
         save_experiment()
+
+
+def write_variant_run(d: Path, cfg, seeds, tout, timing: dict, wall: float, refs: dict) -> tuple[dict, list]:
+    """A variant's run directory ``d``: ``metrics.json`` (with the scaled calibration numbers),
+    ``config.json`` and ``history.csv``; returns (metrics, ``per_seed_rows``)."""
+    d.mkdir(parents=True, exist_ok=True)
+    per_seed = per_seed_rows(tout, seeds)
+    env_steps = ppo_env_steps(cfg, len(seeds))
+    mt = {**timing, "devices": _devices(), "total_s": wall, "env_steps": env_steps}
+    metrics = results.build_metrics(cfg, seeds, per_seed, mt, refs)
+    metrics["summary"].update(results.to_jsonable(results.summarize_seeds(per_seed, EXTRA_CALIBRATION_KEYS)))
+    results.validate_metrics(metrics)
+    results.write_json(d / "metrics.json", metrics)
+    results.write_json(d / "config.json", {"config": cfg.to_dict(), "seeds": seeds})
+    rows, cols = results.history_rows(seeds, _per_step(tout.wm_history), _per_step(tout.ppo_history))
+    results.write_history(d / "history.csv", rows, cols)
+    return metrics, per_seed
 
 
 def _finish(args, out, experiment, variants, main_variant, save_experiment) -> Path:

@@ -1,11 +1,13 @@
 """The chunked, sharded, checkpointed driver of Algorithm 1: ``SeedRunner`` (one per static group).
 
-Runs the phase functions of ``shwm_jax.core.algorithm`` (collect, pre-train in chunks, PPO in
-chunks of ``config.updates_per_chunk`` updates, greedy and sampled evaluation) as one
-``jit(shard_map(vmap(fn)))`` call each over rows = (sweep point, seed), point-major, sharded on
-the ``"seed"`` mesh (``sharding.SeedMesh``; padding rows repeat the last row and are dropped).
-Between calls: progress callbacks, checkpoints (``checkpoint.Checkpointer``), non-finite checks
-(``NonFiniteError``, raised before a bad carry is saved) and ``should_stop`` (``Interrupted``).
+Runs the phase functions of ``shwm_jax.core.algorithm`` (``row_fns``: collect, pre-train in chunks,
+PPO in chunks of ``config.updates_per_chunk`` updates, greedy and sampled evaluation) as one
+``jit(shard_map(vmap(fn)))`` program each (``programs.Programs``) over rows = (sweep point, seed),
+point-major, laid out on the ``"seed"`` mesh by ``sharding.RowLayout`` (padding rows repeat the
+last row and are dropped).  ``run`` is one method per phase; between calls: progress callbacks,
+checkpoints (``phase_checkpoints.PhaseCheckpoints``), non-finite checks (``nonfinite``:
+``NonFiniteError``, raised before a bad carry is saved) and ``should_stop`` (``Interrupted``).
+Before phase 1, the memory preflight (``preflight``, through ``SeedRunner.preflight``).
 
 Invariants: every row computes what ``algorithm.train_fn`` computes for its (config, seed), bit
 for bit on the same device count, whatever the chunk sizes, and so does a run resumed from any of
@@ -16,172 +18,54 @@ docs/design-choices.md, "The seed runner".
 
 from __future__ import annotations
 
-import dataclasses
-import sys
-import time
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import envs
-from shwm_jax.core import data, ppo, pretrain
-from shwm_jax.core.algorithm import (
-    PhaseKeys,
-    TrainOutput,
-    phase1,
-    phase2_metrics,
-    phase3_init,
-    phase4,
-    phase4_sampled,
-    phase_keys,
-    ppo_env_steps,
-    seed_keys,
-)
+from shwm_jax.core.algorithm import PhaseKeys, TrainOutput, phase_keys, ppo_env_steps, seed_keys
 from shwm_jax.core.config import Config
-from shwm_jax.run.sharding import SeedMesh, all_finite, pad_rows
-
-
-# ----------------------------------------------------------------------- per-row phase functions
-def _collect_row(key, cfg):
-    return phase1(key, cfg)
-
-
-def _pretrain_init_row(key, dataset, cfg):
-    return pretrain.pretrain_init(key, dataset, cfg)
-
-
-def _pretrain_epochs_row(n: int):
-    """Phase 2 as chunks: ``n`` epochs from epoch ``start`` (``pretrain.pretrain_epochs``)."""
-
-    def _pretrain_epochs_fn(key, dataset, params, opt_state, start, cfg):
-        params, opt_state, hist = pretrain.pretrain_epochs(key, dataset, params, opt_state, start, n, cfg)
-        return params, opt_state, hist, all_finite(params)
-
-    return _pretrain_epochs_fn
-
-
-def _pretrain_metrics_row(params, dataset, cfg):
-    return phase2_metrics(params, dataset, cfg)
-
-
-def _init_row(key, wm_params, cfg):
-    return phase3_init(key, wm_params, cfg)
-
-
-def _chunk_row(n: int):
-    def _chunk_fn(state, cfg, nan_at):
-        def body(s, _):
-            # The NaN test hook (TestHooks): eta is exactly cfg.eta unless updates_done == nan_at.
-            c = cfg.replace(eta=jnp.where(s.updates_done == nan_at, jnp.nan, cfg.eta))
-            return ppo.update(s, c)
-
-        state, metrics = jax.lax.scan(body, state, None, length=n)
-        return state, metrics, all_finite(state.agent_params)
-
-    return _chunk_fn
-
-
-def _eval_row(key, state, cfg):
-    """(greedy, sampled) evaluation: one program, both timed in ``eval_s``."""
-    return phase4(key, state, cfg), phase4_sampled(key, state, cfg)
-
-
-# ----------------------------------------------------------------------- failures
-PRETRAIN_LOSS_TERMS = (
-    "train_loss",
-    "recon",
-    "kl",
-    "dyn",
-    "reward",
-    "val_loss",
-    "val_recon",
-    "val_kl",
-    "val_dyn",
-    "val_reward",
-    "val_latent_mse",
+from shwm_jax.run import phase_checkpoints, preflight
+from shwm_jax.run.hooks import NO_HOOKS, TestHooks
+from shwm_jax.run.nonfinite import NonFiniteCheck
+from shwm_jax.run.phase_checkpoints import Phase, PhaseCheckpoints, Restored
+from shwm_jax.run.programs import Programs
+from shwm_jax.run.row_fns import (
+    chunk_row,
+    collect_row,
+    eval_row,
+    init_row,
+    pretrain_epochs_row,
+    pretrain_init_row,
+    pretrain_metrics_row,
 )
-POLICY_LOSS_TERMS = ("pg_loss", "value_loss", "entropy", "smooth_loss", "approx_kl", "grad_norm")
+from shwm_jax.run.sharding import RowLayout, SeedMesh
 
 
-class NonFiniteError(RuntimeError):
-    """A loss or the parameters became NaN/inf; the message names the phase, step, terms and seeds."""
+class _Events(NamedTuple):
+    """The callbacks of one ``run`` (see ``SeedRunner.run``)."""
 
-    def __init__(
-        self,
-        phase: str,
-        where: str,
-        terms: Sequence[str],
-        rows: Sequence[str],
-        last_step: int | None,
-        checkpoint_dir: str | None,
-    ):
-        self.phase, self.where, self.terms, self.rows = phase, where, list(terms), list(rows)
-        self.last_step = last_step
-        if checkpoint_dir is None:
-            saved = "no checkpoint was written (checkpointing is off)"
-        elif last_step is None:
-            saved = f"no good checkpoint exists yet in {checkpoint_dir}"
-        else:
-            saved = f"the last good checkpoint is step {last_step} in {checkpoint_dir}"
-        msg = (
-            f"non-finite {', '.join(self.terms)} in {phase} at {where} ({', '.join(self.rows)}); "
-            f"the run was stopped and {saved}"
-        )
-        super().__init__(msg)
+    phase: Callable[[str], None]
+    phase_end: Callable[[str, dict], None]
+    chunk: Callable | None
+    pretrained: Callable[[dict], None] | None
 
 
-class Interrupted(Exception):
-    """``should_stop()`` became true; ``step`` is the checkpoint just saved (None if none)."""
+class _WorldModel(NamedTuple):
+    """Phase 2's results: ``params`` (global arrays; None when the run resumes in phase 3, whose state
+    holds them), ``hist`` and ``metrics`` (host numpy of all real rows), ``trained``: here."""
 
-    def __init__(self, step: int | None, phase: str):
-        self.step, self.phase = step, phase
-        super().__init__(f"interrupted after {phase} (checkpoint step {step})")
-
-
-class Restored(NamedTuple):
-    step: int
-    phase: str  # one of CHECKPOINT_PHASES
-    updates_done: int
-    carry: dict  # host numpy, this process's real rows
-    epochs_done: int = 0  # phase "pretrain_epochs": pre-training epochs done
-
-
-# The phases a checkpoint can end, in run order ("pretrain_epochs": pre-training partly done).
-CHECKPOINT_PHASES = ("collect", "pretrain_epochs", "pretrain", "policy")
+    params: Any
+    hist: dict
+    metrics: dict
+    trained: bool
 
 
 def _extend_history(hist: dict, chunk: dict) -> dict:
     """The per-row histories [rows, steps] of the chunks so far, with ``chunk`` appended along steps."""
     return {k: np.concatenate([hist[k], chunk[k]], axis=1) for k in hist} if hist else chunk
-
-
-def _first_nonfinite(hist: dict[str, np.ndarray], order: Sequence[str]):
-    """(index along axis 1, keys non-finite there, row positions) of the first non-finite entry, or None."""
-    bad = {
-        k: ~np.isfinite(np.asarray(v, np.float64))
-        for k, v in hist.items()
-        if np.issubdtype(np.asarray(v).dtype, np.floating)
-    }
-    if not bad or not any(b.any() for b in bad.values()):
-        return None
-    n = next(iter(bad.values())).shape[1]
-    for t in range(n):
-        keys = [k for k, b in bad.items() if b[:, t].any()]
-        if keys:
-            keys.sort(key=lambda k: (order.index(k) if k in order else len(order), k))
-            rows = sorted({int(r) for k in keys for r in np.nonzero(bad[k][:, t])[0]})
-            return t, keys, rows
-    return None
-
-
-# ----------------------------------------------------------------------- the driver
-def _timed(fn, *args):
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    return out, time.perf_counter() - t0
 
 
 def _canon_row_leaf(x):
@@ -193,118 +77,8 @@ def _canon_row_leaf(x):
     return x
 
 
-@dataclasses.dataclass(frozen=True)
-class TestHooks:
-    """Fault and pause injection for the tests; the default injects nothing.
-
-    ``nan_at_policy_update=u``: PPO update ``u`` (1-based) runs with eta = NaN (a NaN reward bonus,
-    so that update's value and policy losses are NaN); the selection ``where(updates_done == u - 1,
-    nan, eta)`` is compiled in always, so the hook changes no program.  ``nan_in_pretrain``: phase 2
-    runs with kl_weight = NaN.  ``pause_at_step=k``: after saving checkpoint step ``k``, ``run``
-    prints ``paused after checkpoint step k`` to stderr and waits until ``should_stop()`` (or a
-    signal kills the process).  ``code_version`` replaces the code version in the checkpoint
-    fingerprint (``shwm_jax.run.driver.run_fingerprint``), so that tests running beside edits of the
-    source tree can resume their own checkpoints.  The command-line front ends read these from
-    environment variables (``shwm_jax.run.cli.hooks_from_env``, docs/testing.md)."""
-
-    __test__ = False  # not a pytest test class
-
-    nan_at_policy_update: int | None = None
-    nan_in_pretrain: bool = False
-    pause_at_step: int | None = None
-    code_version: str | None = None
-
-
-NO_HOOKS = TestHooks()
-
-
-# Peak host memory of phases 1-2 over the datasets' bytes (they live until phase 2 ends), measured
-# with ru_maxrss on CPU by ``benchmarks/dataset_memory.py`` (MiniGrid-DoorKey-8x8, ``rooms`` preset,
-# 2 devices, through ``SeedRunner``): from 20 to 60 episodes x 2 rows and from 2 to 4 rows x 60
-# episodes, phase 1's peak grows 1.46-1.65x the added bytes and phase 2's 1.94-2.17x, above 1.42 GB
-# that does not grow (the runtime and compiled programs).  A full run (150 episodes x 10 rows, 6.42 GB
-# of datasets, 20 epochs) peaked at 16.0 GB, 2.49x.  Phase 2 holds the datasets, the train split's
-# shuffled copy and the losses' buffers.
-DATASET_PEAK = 2.5
-
-
-def available_memory() -> int | None:
-    """Bytes that phases 1-2 may fill: the local devices' memory limit on an accelerator, the host's
-    ``MemAvailable`` (``/proc/meminfo``) on CPU; None where neither can be read."""
-    devs = jax.local_devices()
-    if devs[0].platform != "cpu":
-        try:
-            return sum(int(d.memory_stats()["bytes_limit"]) for d in devs)
-        except Exception:  # noqa: BLE001 - no memory_stats on this backend: nothing to check against
-            return None
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
-
-
-def check_dataset_memory(config: Config, rows: int, available: int | None = None) -> None:
-    """Raise ``ValueError`` if ``rows`` datasets of ``config`` (``data.dataset_nbytes``, times
-    ``DATASET_PEAK``, the peak of phases 1-2) cannot fit in ``available`` bytes (default
-    ``available_memory()``): a clear error before anything runs, instead of the kernel killing the
-    run mid-collect or mid-pre-training.  Baselines collect nothing.  Phase 3 is not counted."""
-    if not config.uses_world_model:
-        return
-    available = available_memory() if available is None else available
-    if available is None:
-        return
-    one = data.dataset_nbytes(config)
-    need = DATASET_PEAK * rows * one
-    if need <= available:
-        return
-    _, params = envs.make(config.env_id)
-    fits = int(available // (need / config.collect_episodes))
-    shape = "x".join(str(int(d)) for d in params.obs_shape)
-    raise ValueError(
-        f"collect_episodes={config.collect_episodes} needs at least {_size(need)} for the datasets of "
-        f"phases 1-2 ({rows} rows (seeds x sweep points) x {config.collect_episodes} episodes x "
-        f"{params.max_steps} steps of {config.env_id}, obs and next_obs float32 {shape}; "
-        f"x{DATASET_PEAK} at phase 2's peak), more than the {_size(available)} available; allowed: "
-        f"collect_episodes <= {fits} at {rows} rows, or fewer seeds or sweep points"
-    )
-
-
-# Host memory a CPU run holds besides its programs' buffers (the Python process, jax's runtime, the
-# compiled programs): ``/usr/bin/time -v``'s peak of full 10-seed MiniGrid runs minus their largest
-# program's peak (``SeedRunner.compiled_memory``): 1.48 GiB (DoorKey-8x8 ``shwm-nm``, phases 3-4
-# only) and 1.93 GiB (DoorKey-8x8 ``no-map``, phase 2), docs/benchmarks.md "Phase memory".
-RUNTIME_BYTES = 2 * 2**30
-
-
-class InsufficientMemoryError(ValueError):
-    """A program of a run needs more memory than there is (``SeedRunner.check_policy_memory``)."""
-
-
-def check_program_memory(
-    label: str, programs: dict[str, dict[str, int]], what: dict[str, str], available: int | None, runtime: int
-) -> None:
-    """Raise ``InsufficientMemoryError`` if a program of ``programs`` (``SeedRunner.compiled_memory``'s
-    stats) holds more than ``available`` bytes with ``runtime`` bytes added; the error starts with
-    ``label`` (what runs) and ``what[name]`` says what to lower.  ``available`` None: nothing to
-    check against."""
-    if available is None:
-        return
-    for name, m in programs.items():
-        need = m["peak"] + runtime
-        if need > available:
-            raise InsufficientMemoryError(
-                f"{label}: the program {name!r} needs about {_size(need)} ({_size(m['peak'])} of buffers "
-                f"by XLA's memory analysis + {_size(runtime)} for the runtime), more than the "
-                f"{_size(available)} available; allowed: {what[name]}"
-            )
-
-
-def _size(n: float) -> str:
-    return f"{n / 2**30:.1f} GiB" if n >= 2**28 else f"{n / 2**20:.1f} MiB"
+def _max_steps(cfg: Config) -> int:
+    return int(envs.PRESETS[cfg.env_id].max_steps)
 
 
 class SeedRunner:
@@ -330,85 +104,65 @@ class SeedRunner:
         mesh: SeedMesh | None = None,
         hooks: TestHooks = NO_HOOKS,
     ):
-        configs = [config] if isinstance(config, Config) else list(config)
-        if not configs:
-            raise ValueError("SeedRunner needs at least one config")
-        for c in configs:
-            c.validate()
-        treedef = jax.tree.structure(configs[0])
-        for c in configs[1:]:
-            if jax.tree.structure(c) != treedef:
-                raise ValueError("SeedRunner configs must share their static fields; one runner per group")
-        self.configs = configs
-        self.config = configs[0]
+        self.configs = _check_configs(config)
+        self.config = self.configs[0]
         self.seeds = [int(s) for s in seeds]
         if not self.seeds:
             raise ValueError("SeedRunner needs at least one seed")
-        self.rows = [(p, s) for p in range(len(configs)) for s in self.seeds]
+        self.rows = [(p, s) for p in range(len(self.configs)) for s in self.seeds]
         self.num_rows = len(self.rows)
         self.mesh = mesh if mesh is not None else SeedMesh(devices)
-        self.padded_rows = self.mesh.padded(self.num_rows)
-        self.local_ids = self.mesh.local_row_ids(self.padded_rows)
-        self.local_real = [i for i in self.local_ids if i < self.num_rows]
-        self._real_pos = np.array([i for i, g in enumerate(self.local_ids) if g < self.num_rows], dtype=int)
-        check_dataset_memory(self.config, len(self.local_ids))
+        self.row_layout = RowLayout(self.mesh, self.num_rows)
+        self.padded_rows = self.row_layout.padded_rows
+        self.local_ids = self.row_layout.local_ids
+        self.local_real = self.row_layout.local_real
 
         keys = np.asarray(jax.vmap(phase_keys)(seed_keys([s for _, s in self.rows])))  # [4, R, 2]
-        self.keys = PhaseKeys(*[self.mesh.put(self._pad(k)) for k in keys])
+        self.keys = PhaseKeys(*[self.put_rows(k) for k in keys])
         # The programs see the host-only fields (config.HOST_ONLY_FIELDS) at their defaults, so those
         # change no compiled program (and share the persistent compilation cache).
-        traced = [c.without_host_only() for c in configs]
+        traced = [c.without_host_only() for c in self.configs]
         cfg_rows = jax.tree.map(
             lambda *xs: np.stack([_canon_row_leaf(x) for x in xs]), *[traced[p] for p, _ in self.rows]
         )
-        self.cfg_rows = self.mesh.put(self._pad(cfg_rows))
+        self.cfg_rows = self.put_rows(cfg_rows)
 
         self.hooks = hooks
         nan_at = np.full((self.num_rows,), -1, np.int32)
         if hooks.nan_at_policy_update is not None:
             nan_at[:] = int(hooks.nan_at_policy_update) - 1
-        self._nan_at = self.mesh.put(self._pad(nan_at))
+        self._nan_at = self.put_rows(nan_at)
         self._pretrain_cfg = self.cfg_rows
         if hooks.nan_in_pretrain:
             bad = cfg_rows.replace(kl_weight=np.full_like(cfg_rows.kl_weight, np.nan))
-            self._pretrain_cfg = self.mesh.put(self._pad(bad))
-        self._pause_at = hooks.pause_at_step
+            self._pretrain_cfg = self.put_rows(bad)
 
-        self.timing = {"compile_s": 0.0, "collect_s": 0.0, "pretrain_s": 0.0, "policy_s": 0.0, "eval_s": 0.0}
-        self.compiles: dict[str, int] = {}
+        self.programs = Programs(self.row_layout)
+        self.timing = self.programs.timing
+        self.compiles = self.programs.compiles
         self.last_chunk_s = 0.0
         # After ``run``: {"agent_params", "wm_params"} of the final PPO state, host numpy of *all* real
         # rows (leading axis = row, on every process); train.py saves them to <run>/agent/.
         self.final_params: dict | None = None
-        self._programs: dict[str, Any] = {}
-        self._shapes: dict[str, Any] = {}
+        self._nonfinite = NonFiniteCheck(self.row_labels(range(self.num_rows)))
+        self._preflighted: set[str] = set()  # the parts of ``preflight`` done
 
     # ------------------------------------------------------------------ rows and host views
-    def _pad(self, tree):
-        """Host arrays of the real rows -> of the padded rows (repeat the last row)."""
-        return pad_rows(tree, self.padded_rows)
-
     def host(self, tree):
         """Numpy copies of this process's real rows (padding dropped)."""
-        return jax.tree.map(lambda x: x[self._real_pos], self.mesh.local_rows(tree))
+        return self.row_layout.host(tree)
 
     def gather(self, tree):
         """Numpy copies of all real rows, on every process (a collective with several processes)."""
-        block = self.mesh.local_rows(tree)
-        if self.mesh.process_count > 1:
-            from jax.experimental import multihost_utils
-
-            block = jax.tree.map(np.asarray, multihost_utils.process_allgather(block, tiled=True))
-        return jax.tree.map(lambda x: x[: self.num_rows], block)
+        return self.row_layout.gather(tree)
 
     def put_rows(self, tree):
         """Global row-sharded arrays from host arrays of all real rows (as returned by ``gather``)."""
-        return self.mesh.put(self._pad(tree))
+        return self.row_layout.put(tree)
 
     def local_view(self, tree):
         """This process's rows of host arrays of all real rows."""
-        idx = np.asarray(self.local_real, dtype=int)
-        return jax.tree.map(lambda x: np.asarray(x)[idx], tree)
+        return self.row_layout.local_view(tree)
 
     def row_labels(self, rows: Sequence[int]) -> list[str]:
         """Human labels of real rows (global row indices)."""
@@ -418,74 +172,35 @@ class SeedRunner:
             out.append(f"seed {s}" + (f", point {p}" if len(self.configs) > 1 else ""))
         return out
 
-    def _any(self, flag: bool) -> bool:
-        """``flag`` or-ed over processes (so every process takes the same decision)."""
-        if self.mesh.process_count == 1:
-            return bool(flag)
-        from jax.experimental import multihost_utils
-
-        return bool(np.any(multihost_utils.process_allgather(np.array([bool(flag)]))))
-
-    # ------------------------------------------------------------------ programs
-    def _fn(self, name: str, row_fn, num_args: int):
-        if name not in self._programs:
-            self._programs[name] = {"mapped": self.mesh.map(row_fn, num_args), "compiled": None}
-        return self._programs[name]
-
-    def _compiled(self, name: str, row_fn, args):
-        """The compiled program ``name`` for ``args`` (arrays or row-sharded shapes), compiled once."""
-        prog = self._fn(name, row_fn, len(args))
-        if prog["compiled"] is None:
-            t0 = time.perf_counter()
-            prog["compiled"] = prog["mapped"].lower(*args).compile()
-            self.timing["compile_s"] += time.perf_counter() - t0
-            self.compiles[name] = self.compiles.get(name, 0) + 1
-        return prog["compiled"]
-
-    def _call(self, name: str, timing_key: str | None, row_fn, *args):
-        out, dt = _timed(self._compiled(name, row_fn, args), *args)
-        if timing_key is not None:
-            self.timing[timing_key] += dt
-        return out, dt
-
-    def _shape(self, name: str, row_fn, *args):
-        if name not in self._shapes:
-            self._shapes[name] = jax.eval_shape(self._fn(name, row_fn, len(args))["mapped"], *args)
-        return self._shapes[name]
-
     # ------------------------------------------------------------------ phases (global arrays)
     def collect(self):
-        return self._call("collect", "collect_s", _collect_row, self.keys.collect, self.cfg_rows)[0]
+        return self.programs.call("collect", "collect_s", collect_row, self.keys.collect, self.cfg_rows)[0]
 
     def pretrain_init(self, dataset):
         """(wm_params, opt_state) before the first pre-training epoch."""
-        return self._call(
-            "pretrain_init", "pretrain_s", _pretrain_init_row, self.keys.pretrain, dataset, self._pretrain_cfg
-        )[0]
+        args = (self.keys.pretrain, dataset, self._pretrain_cfg)
+        return self.programs.call("pretrain_init", "pretrain_s", pretrain_init_row, *args)[0]
 
     def _epoch_rows(self, start: int):
-        return self.mesh.put(self._pad(np.full((self.num_rows,), start, np.int32)))
+        return self.put_rows(np.full((self.num_rows,), start, np.int32))
 
     def pretrain_epochs(self, dataset, wm_params, opt_state, start: int, n: int):
         """Pre-training epochs ``start + 1 .. start + n``; returns (wm_params, opt_state, history
         [R', n], params_finite [R'])."""
-        return self._call(
-            f"pretrain{n}",
-            "pretrain_s",
-            _pretrain_epochs_row(n),
+        args = (
             self.keys.pretrain,
             dataset,
             wm_params,
             opt_state,
             self._epoch_rows(start),
             self._pretrain_cfg,
-        )[0]
+        )
+        return self.programs.call(f"pretrain{n}", "pretrain_s", pretrain_epochs_row(n), *args)[0]
 
     def pretrain_metrics(self, wm_params, dataset):
         """The test-split metrics and calibration inputs (``TrainOutput.wm_metrics``)."""
-        return self._call(
-            "pretrain_metrics", "pretrain_s", _pretrain_metrics_row, wm_params, dataset, self._pretrain_cfg
-        )[0]
+        args = (wm_params, dataset, self._pretrain_cfg)
+        return self.programs.call("pretrain_metrics", "pretrain_s", pretrain_metrics_row, *args)[0]
 
     def pretrain(self, dataset):
         """All of phase 2 in one chunk; returns (wm_params, history, metrics, params_finite [R'])."""
@@ -494,143 +209,123 @@ class SeedRunner:
         return params, hist, self.pretrain_metrics(params, dataset), finite
 
     def init_policy(self, wm_params):
-        return self._call("init_policy", "policy_s", _init_row, self.keys.ppo, wm_params, self.cfg_rows)[0]
+        args = (self.keys.ppo, wm_params, self.cfg_rows)
+        return self.programs.call("init_policy", "policy_s", init_row, *args)[0]
 
     def chunk(self, state, n: int):
         """``n`` PPO updates; returns (state, metrics [R', n], params_finite [R'])."""
-        out, dt = self._call(f"chunk{n}", "policy_s", _chunk_row(n), state, self.cfg_rows, self._nan_at)
+        out, dt = self.programs.call(
+            f"chunk{n}", "policy_s", chunk_row(n), state, self.cfg_rows, self._nan_at
+        )
         self.last_chunk_s = dt
         return out
 
     def evaluate(self, state):
         """(greedy, sampled) evaluation dicts of every row (``TrainOutput.eval``, ``eval_sampled``)."""
-        return self._call("eval", "eval_s", _eval_row, self.keys.eval, state, self.cfg_rows)[0]
+        return self.programs.call("eval", "eval_s", eval_row, self.keys.eval, state, self.cfg_rows)[0]
 
-    def _abstract(self, tree):
-        """Row-sharded ``ShapeDtypeStruct``s of a shape tree (what ``lower`` needs, nothing allocated)."""
-        sharding = self.mesh.sharding
-        return jax.tree.map(
-            lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sharding, weak_type=s.weak_type), tree
-        )
-
+    # ------------------------------------------------------------------ memory
     def compiled_memory(self) -> dict[str, dict[str, int]]:
         """XLA's memory analysis of each program ``run`` calls, compiled from shapes alone.
 
         Nothing runs.  Each compiled program is kept, so a later ``run`` does not compile it again
         (``compiles`` counts it once).  Per program name (``collect``, ``pretrain_init``,
         ``pretrain<k>``, ``pretrain_metrics``, ``init_policy``, ``chunk<n>``, ``eval``; a baseline
-        has the last three): ``argument``, ``output``, ``temp`` and ``alias`` bytes summed over this
-        process's devices, and ``peak`` = argument + output + temp - alias, the bytes the program
-        holds while it runs.  What ``check_dataset_memory`` does not count (phases 3-4) is here;
+        has the last three): ``preflight.program_memory``'s ``argument``, ``output``, ``temp``,
+        ``alias`` and ``peak`` bytes over this process's devices.  What
+        ``preflight.check_dataset_memory`` does not count (phases 3-4) is here;
         ``benchmarks/phase_memory.py`` compares it with a run's resident memory.
         """
         cfg = self.config
-        self.carry_like("policy")  # fills self._shapes with the padded-row output shapes
-        s = self._shapes
+        self.carry_like(Phase.POLICY)  # keeps the padded-row output shapes of every program
+        shapes, abstract = self.programs.shapes, self.row_layout.abstract
         progs = []
         if cfg.uses_world_model:
             k = min(cfg.pretrain_checkpoint_every, cfg.wm_epochs)
-            ds = self._abstract(s["collect"])
-            wm_params, opt_state = self._abstract(s["pretrain_init"])
+            ds = abstract(shapes("collect"))
+            wm_params, opt_state = abstract(shapes("pretrain_init"))
+            epochs_args = (
+                self.keys.pretrain,
+                ds,
+                wm_params,
+                opt_state,
+                self._epoch_rows(0),
+                self._pretrain_cfg,
+            )
             progs += [
-                ("collect", _collect_row, (self.keys.collect, self.cfg_rows)),
-                ("pretrain_init", _pretrain_init_row, (self.keys.pretrain, ds, self._pretrain_cfg)),
-                (
-                    f"pretrain{k}",
-                    _pretrain_epochs_row(k),
-                    (self.keys.pretrain, ds, wm_params, opt_state, self._epoch_rows(0), self._pretrain_cfg),
-                ),
-                ("pretrain_metrics", _pretrain_metrics_row, (wm_params, ds, self._pretrain_cfg)),
+                ("collect", collect_row, (self.keys.collect, self.cfg_rows)),
+                ("pretrain_init", pretrain_init_row, (self.keys.pretrain, ds, self._pretrain_cfg)),
+                (f"pretrain{k}", pretrain_epochs_row(k), epochs_args),
+                ("pretrain_metrics", pretrain_metrics_row, (wm_params, ds, self._pretrain_cfg)),
             ]
         else:
             wm_params = {}
-        progs.append(("init_policy", _init_row, (self.keys.ppo, wm_params, self.cfg_rows)))
+        progs.append(("init_policy", init_row, (self.keys.ppo, wm_params, self.cfg_rows)))
         progs += self._policy_programs()
-        return {name: self._memory_of(name, row_fn, args) for name, row_fn, args in progs}
+        return {name: self.programs.memory(name, row_fn, args) for name, row_fn, args in progs}
 
     def _policy_programs(self) -> list[tuple[str, Any, tuple]]:
         """(name, row function, abstract arguments) of phase 3's first PPO chunk and phase 4's
         evaluation, from ``init_policy``'s shapes (what ``compiled_memory`` and
         ``check_policy_memory`` compile)."""
-        self.carry_like("policy")  # fills self._shapes with the padded-row output shapes
-        state = self._abstract(self._shapes["init_policy"])
+        self.carry_like(Phase.POLICY)  # keeps the padded-row output shapes of every program
+        state = self.row_layout.abstract(self.programs.shapes("init_policy"))
         n = min(self.config.updates_per_chunk, self.config.num_updates)
         return [
-            (f"chunk{n}", _chunk_row(n), (state, self.cfg_rows, self._nan_at)),
-            ("eval", _eval_row, (self.keys.eval, state, self.cfg_rows)),
+            (f"chunk{n}", chunk_row(n), (state, self.cfg_rows, self._nan_at)),
+            ("eval", eval_row, (self.keys.eval, state, self.cfg_rows)),
         ]
 
-    def _memory_of(self, name: str, row_fn, args) -> dict[str, int] | None:
-        """The stats of ``compiled_memory`` for one program (compiled here if not yet); None where the
-        backend has no memory analysis."""
-        m = self._compiled(name, row_fn, args).memory_analysis()
-        if m is None:
-            return None
-        stats = {
-            "argument": int(m.argument_size_in_bytes),
-            "output": int(m.output_size_in_bytes),
-            "temp": int(m.temp_size_in_bytes),
-            "alias": int(m.alias_size_in_bytes),
-        }
-        # memory_analysis is per device on a sharded program: every device holds its block of rows
-        local = sum(1 for d in self.mesh.devices if d.process_index == self.mesh.process_index)
-        stats = {key: v * local for key, v in stats.items()}
-        stats["peak"] = stats["argument"] + stats["output"] + stats["temp"] - stats["alias"]
-        return stats
+    def preflight(self, start: str | None = None) -> None:
+        """The memory preflight (``shwm_jax.run.preflight``) of a run that starts after checkpoint
+        phase ``start`` (None: from the beginning): the datasets of phases 1-2
+        (``preflight.check_dataset_memory``, this process's rows, padding included), then, unless
+        the run resumes inside phase 3, which passed it when it started, ``check_policy_memory``.
+        ``run`` calls it before phase 1; a caller that must refuse before it writes anything (the
+        train driver) calls it first.  Each part is done once per runner, so the later call has
+        nothing left to do."""
+        available = preflight.available_memory()
+        if "datasets" not in self._preflighted:
+            preflight.check_dataset_memory(self.config, len(self.local_ids), available)
+            self._preflighted.add("datasets")
+        if start != Phase.POLICY and "policy" not in self._preflighted:
+            self.check_policy_memory(available)
+            self._preflighted.add("policy")
 
     def check_policy_memory(self, available: int | None = None) -> None:
         """Raise ``InsufficientMemoryError`` if phase 3's PPO chunk or phase 4's evaluation cannot
         fit: its compiled program's peak (``compiled_memory``'s stats) plus, on CPU,
-        ``RUNTIME_BYTES``, against ``available`` bytes (default ``available_memory()``).  Phases 1-2
-        are ``check_dataset_memory``'s.  The programs are compiled from ``init_policy``'s shapes and
-        kept, so ``run``, which calls this before phase 1 (unless it resumes in phase 3), compiles
-        nothing for it that it would not compile anyway."""
-        available = available_memory() if available is None else available
+        ``preflight.RUNTIME_BYTES``, against ``available`` bytes (default
+        ``preflight.available_memory()``; ``preflight.check_policy_memory``).  The programs are
+        compiled from ``init_policy``'s shapes and kept, so ``run`` compiles nothing for this that
+        it would not compile anyway."""
+        available = preflight.available_memory() if available is None else available
         if available is None:
             return
-        cfg = self.config
-        n = min(cfg.updates_per_chunk, cfg.num_updates)
-        rows = f"fewer rows (now {self.num_rows}: seeds x sweep points)"
-        what = {
-            f"chunk{n}": f"{rows}, or a smaller num_envs (now {cfg.num_envs}) or rollout_steps "
-            f"(now {cfg.rollout_steps}) for phase 3's PPO updates",
-            "eval": f"{rows}, or fewer eval_episodes (now {cfg.eval_episodes}) for phase 4's evaluation",
-        }
-        progs = {name: self._memory_of(name, fn, args) for name, fn, args in self._policy_programs()}
-        progs = {k: v for k, v in progs.items() if v is not None}
-        runtime = RUNTIME_BYTES if jax.local_devices()[0].platform == "cpu" else 0
-        label = f"{cfg.variant} on {cfg.env_id} ({self.num_rows} rows on {len(self.mesh.devices)} devices)"
-        check_program_memory(label, progs, what, available, runtime)
+        progs = {name: self.programs.memory(name, fn, args) for name, fn, args in self._policy_programs()}
+        preflight.check_policy_memory(
+            self.config, progs, rows=self.num_rows, devices=len(self.mesh.devices), available=available
+        )
 
     # ------------------------------------------------------------------ checkpoints
-    def layout(self) -> dict:
+    def checkpoint_layout(self) -> dict:
         """What a checkpoint's arrays depend on besides the fingerprint: the row count (not the devices)."""
         return {"rows": self.num_rows}
 
-    def _rows_like(self, tree):
-        return jax.tree.map(lambda s: jax.ShapeDtypeStruct((self.num_rows, *s.shape[1:]), s.dtype), tree)
-
     def carry_like(self, phase: str, updates_done: int = 0, epochs_done: int = 0) -> dict:
         """The ``like`` tree of a checkpointed carry (``jax.eval_shape``: nothing is computed)."""
+        like, shape = self.row_layout.like, self.programs.shape
         if not self.config.uses_world_model:  # a baseline: only policy checkpoints, no world model
             return self._policy_like({"wm_hist": {}, "wm_metrics": {}}, {}, updates_done)
-        ds = self._shape("collect", _collect_row, self.keys.collect, self.cfg_rows)
-        if phase == "collect":
-            return {"dataset": self._rows_like(ds)}
-        wm_params, opt_state = self._shape(
-            "pretrain_init", _pretrain_init_row, self.keys.pretrain, ds, self.cfg_rows
+        ds = shape("collect", collect_row, self.keys.collect, self.cfg_rows)
+        if phase == Phase.COLLECT:
+            return {"dataset": like(ds)}
+        wm_params, opt_state = shape(
+            "pretrain_init", pretrain_init_row, self.keys.pretrain, ds, self.cfg_rows
         )
         k = min(self.config.pretrain_checkpoint_every, self.config.wm_epochs)
-        _, _, epoch_hist, _ = self._shape(
-            f"pretrain{k}",
-            _pretrain_epochs_row(k),
-            self.keys.pretrain,
-            ds,
-            wm_params,
-            opt_state,
-            self._epoch_rows(0),
-            self.cfg_rows,
-        )
+        epochs_args = (self.keys.pretrain, ds, wm_params, opt_state, self._epoch_rows(0), self.cfg_rows)
+        _, _, epoch_hist, _ = shape(f"pretrain{k}", pretrain_epochs_row(k), *epochs_args)
 
         def wm_hist(epochs):
             return {
@@ -638,43 +333,28 @@ class SeedRunner:
                 for name, v in epoch_hist.items()
             }
 
-        if phase == "pretrain_epochs":
+        if phase == Phase.PRETRAIN_EPOCHS:
             return {
-                "wm_params": self._rows_like(wm_params),
-                "opt_state": self._rows_like(opt_state),
+                "wm_params": like(wm_params),
+                "opt_state": like(opt_state),
                 "wm_hist": wm_hist(epochs_done),
             }
-        wm_metrics = self._shape("pretrain_metrics", _pretrain_metrics_row, wm_params, ds, self.cfg_rows)
-        pre = {"wm_hist": wm_hist(self.config.wm_epochs), "wm_metrics": self._rows_like(wm_metrics)}
-        if phase == "pretrain":
-            return {"wm_params": self._rows_like(wm_params), **pre}
+        wm_metrics = shape("pretrain_metrics", pretrain_metrics_row, wm_params, ds, self.cfg_rows)
+        pre = {"wm_hist": wm_hist(self.config.wm_epochs), "wm_metrics": like(wm_metrics)}
+        if phase == Phase.PRETRAIN:
+            return {"wm_params": like(wm_params), **pre}
         return self._policy_like(pre, wm_params, updates_done)
 
     def _policy_like(self, pre: dict, wm_params, updates_done: int) -> dict:
-        state = self._shape("init_policy", _init_row, self.keys.ppo, wm_params, self.cfg_rows)
+        state = self.programs.shape("init_policy", init_row, self.keys.ppo, wm_params, self.cfg_rows)
         n = min(self.config.updates_per_chunk, self.config.num_updates)
-        _, metrics, _ = self._shape(f"chunk{n}", _chunk_row(n), state, self.cfg_rows, self._nan_at)
+        _, metrics, _ = self.programs.shape(f"chunk{n}", chunk_row(n), state, self.cfg_rows, self._nan_at)
         hist = {k: jax.ShapeDtypeStruct((self.num_rows, updates_done), v.dtype) for k, v in metrics.items()}
-        return {**pre, "state": self._rows_like(state), "ppo_history": hist}
+        return {**pre, "state": self.row_layout.like(state), "ppo_history": hist}
 
     def restore(self, checkpointer) -> Restored:
         """Read the latest checkpoint (``CheckpointError`` if absent, mismatching or corrupt)."""
-        from shwm_jax.run.checkpoint import CheckpointError
-
-        step = checkpointer.latest_step()
-        if step is None:
-            raise CheckpointError(f"no checkpoint found in {checkpointer.directory}; nothing to resume")
-        meta = checkpointer.read_meta(step)
-        if meta.get("layout") != self.layout() or meta.get("phase") not in CHECKPOINT_PHASES:
-            raise CheckpointError(
-                f"checkpoint step {step} in {checkpointer.directory} holds {meta.get('layout')}, this run "
-                f"has {self.layout()}; resume with the arguments the run was started with"
-            )
-        updates, epochs = int(meta.get("updates_done", 0)), int(meta.get("epochs_done", 0))
-        like = self.carry_like(meta["phase"], updates, epochs)
-        carry, meta = checkpointer.restore(like, step)
-        carry = jax.tree.map(np.asarray, carry)
-        return Restored(step, meta["phase"], updates, carry, epochs)
+        return phase_checkpoints.restore(checkpointer, self.checkpoint_layout(), self.carry_like)
 
     # ------------------------------------------------------------------ the whole run
     def run(
@@ -704,204 +384,157 @@ class SeedRunner:
         arrays of this process's real rows.  With several processes every process calls ``run``;
         checkpoints hold all rows and are written by process 0 (``checkpointer`` may be None elsewhere).
         """
-        cfg = self.config
+        start = self._start(restored, pretrained)
+        self.preflight(None if start is None else start.phase)
+        ckpts = PhaseCheckpoints(
+            checkpointer,
+            self.checkpoint_layout(),
+            last_step=None if start is None else start.step,
+            writer=self.mesh.process_index == 0,
+            pause_at=self.hooks.pause_at_step,
+            should_stop=should_stop,
+        )
+        ev = _Events(on_phase or (lambda _: None), on_phase_end or (lambda *_: None), on_chunk, on_pretrained)
+        dataset = self._collect_phase(start, ckpts, ev)
+        wm = self._pretrain_phase(start, dataset, ckpts, ev)
+        del dataset  # phases 3-4 need no dataset: freed before phase 2's results are saved
+        self._end_pretrain(wm, ckpts, ev)
+        state, hist = self._policy_phase(start, wm, ckpts, ev)
+        return self._eval_phase(state, wm, hist, ev)
+
+    def _start(self, restored: Restored | None, pretrained: dict | None) -> Restored | None:
+        """Where ``run`` starts: ``restored``; or after phase 2 with a world model passed in, or with
+        none (a baseline: phases 1-2 are skipped); None: from the beginning."""
         if pretrained is not None:
             if restored is not None:
                 raise ValueError("pass either restored or pretrained, not both")
-            if not cfg.uses_world_model:
-                raise ValueError(f"the baseline {cfg.variant!r} has no world model; pass no pretrained")
-            restored = Restored(None, "pretrain", 0, dict(pretrained))
-        elif restored is None and not cfg.uses_world_model:  # a baseline: phases 1-2 are skipped
-            restored = Restored(None, "pretrain", 0, {"wm_params": {}, "wm_hist": {}, "wm_metrics": {}})
-        note = on_phase or (lambda _: None)
-        done_cb = on_phase_end or (lambda *_: None)
-        stop = should_stop or (lambda: False)
-        ckdir = None if checkpointer is None else str(checkpointer.directory)
-        writer = checkpointer is not None and self.mesh.process_index == 0
-        box = {"step": None if restored is None else restored.step}
-        # -1: nothing restored, else the restored phase's index in CHECKPOINT_PHASES:
-        # 0 collect, 1 pretrain_epochs (partial pre-training), 2 pretrain, 3 policy
-        at = -1 if restored is None else CHECKPOINT_PHASES.index(restored.phase)
-        n_local = len(self.local_real)
-        if at < 3:  # a run resumed in phase 3 passed this check when it started, with the same rows
-            self.check_policy_memory()
-
-        def save(phase, carry, updates_done=0, epochs_done=None, label=None):
-            if checkpointer is not None:
-                step = 0 if box["step"] is None else box["step"] + 1
-                if writer:
-                    meta = {"phase": phase, "updates_done": int(updates_done), "layout": self.layout()}
-                    if epochs_done is not None:
-                        meta["epochs_done"] = int(epochs_done)
-                    checkpointer.save(step, carry, meta=meta)
-                box["step"] = step
-                if self._pause_at is not None and step == self._pause_at:
-                    print(f"paused after checkpoint step {step}", file=sys.stderr, flush=True)
-                    while not stop():
-                        time.sleep(0.05)
-            if self._any(stop()):
-                raise Interrupted(box["step"], label or phase)
-
-        # ---- phase 1 (recomputed when resuming partial pre-training: its checkpoints hold no
-        # dataset, and phase 1 is a deterministic function of the seeds)
-        if at < 0 or at == 1:
-            note("collect")
-            dataset = self.collect()
-            done_cb(
-                "collect",
-                {
-                    "seconds": self.timing["collect_s"],
-                    "env_steps": n_local * cfg.collect_episodes * _max_steps(cfg),
-                },
-            )
-            if at < 0:
-                save("collect", {"dataset": self.gather(dataset)})
-        elif at == 0:
-            dataset = self.put_rows(restored.carry["dataset"])
-        # ---- phase 2, in chunks of pretrain_checkpoint_every epochs (a checkpoint after each but the last)
-        if at < 2:
-            note("pretrain")
-            epochs_total = cfg.wm_epochs
-            if at == 1:
-                wm_params = self.put_rows(restored.carry["wm_params"])
-                opt_state = self.put_rows(restored.carry["opt_state"])
-                wm_hist_f, epochs = dict(restored.carry["wm_hist"]), restored.epochs_done
-            else:
-                wm_params, opt_state = self.pretrain_init(dataset)
-                wm_hist_f, epochs = {}, 0
-            while epochs < epochs_total:
-                n = min(cfg.pretrain_checkpoint_every, epochs_total - epochs)
-                wm_params, opt_state, wm_hist, finite = self.pretrain_epochs(
-                    dataset, wm_params, opt_state, epochs, n
+            if not self.config.uses_world_model:
+                raise ValueError(
+                    f"the baseline {self.config.variant!r} has no world model; pass no pretrained"
                 )
-                wm_hist, finite_f = self.gather((wm_hist, finite))
-                self._check_pretrain(wm_hist, finite_f, epochs, ckdir, box["step"])
-                wm_hist_f = _extend_history(wm_hist_f, wm_hist)
-                epochs += n
-                if epochs < epochs_total:
-                    save(
-                        "pretrain_epochs",
-                        {
-                            "wm_params": self.gather(wm_params),
-                            "opt_state": self.gather(opt_state),
-                            "wm_hist": wm_hist_f,
-                        },
-                        epochs_done=epochs,
-                        label=f"pretrain epoch {epochs} of {epochs_total}",
-                    )
-            del opt_state
-            wm_metrics_f = self.gather(self.pretrain_metrics(wm_params, dataset))
-            del dataset
-            done_cb(
-                "pretrain",
-                {
-                    "seconds": self.timing["pretrain_s"],
-                    "epochs": cfg.wm_epochs,
-                    "val_loss": float(np.mean(wm_hist_f["val_loss"][:, -1])),
-                    "history": self.local_view(wm_hist_f),
-                },
+            return Restored(None, Phase.PRETRAIN, 0, dict(pretrained))
+        if restored is None and not self.config.uses_world_model:
+            return Restored(None, Phase.PRETRAIN, 0, {"wm_params": {}, "wm_hist": {}, "wm_metrics": {}})
+        return restored
+
+    def _collect_phase(self, start: Restored | None, ckpts: PhaseCheckpoints, ev: _Events):
+        """Phase 1: the datasets (global arrays), collected or restored; None where phase 2 does not
+        run here.  Recomputed when resuming partial pre-training: its checkpoints hold no dataset,
+        and phase 1 is a deterministic function of the seeds."""
+        at = None if start is None else start.phase
+        if at == Phase.COLLECT:
+            return self.put_rows(start.carry["dataset"])
+        if at not in (None, Phase.PRETRAIN_EPOCHS):
+            return None
+        cfg = self.config
+        ev.phase("collect")
+        dataset = self.collect()
+        steps = len(self.local_real) * cfg.collect_episodes * _max_steps(cfg)
+        ev.phase_end("collect", {"seconds": self.timing["collect_s"], "env_steps": steps})
+        if at is None:
+            ckpts.save(Phase.COLLECT, {"dataset": self.gather(dataset)})
+        return dataset
+
+    def _pretrain_phase(
+        self, start: Restored | None, dataset, ckpts: PhaseCheckpoints, ev: _Events
+    ) -> _WorldModel:
+        """Phase 2 in chunks of ``pretrain_checkpoint_every`` epochs (a checkpoint after each but the
+        last), from the start or from a partial checkpoint; or its results, restored or passed in."""
+        at = None if start is None else start.phase
+        if at in (Phase.PRETRAIN, Phase.POLICY):
+            c = start.carry
+            params = self.put_rows(c["wm_params"]) if at == Phase.PRETRAIN else None
+            return _WorldModel(params, c["wm_hist"], c["wm_metrics"], trained=False)
+        cfg = self.config
+        ev.phase("pretrain")
+        if at == Phase.PRETRAIN_EPOCHS:
+            wm_params, opt_state = (
+                self.put_rows(start.carry["wm_params"]),
+                self.put_rows(start.carry["opt_state"]),
             )
-            trained = {"wm_params": self.gather(wm_params), "wm_hist": wm_hist_f, "wm_metrics": wm_metrics_f}
-            if on_pretrained is not None:
-                on_pretrained(trained)
-            save("pretrain", trained)
+            hist, epochs = dict(start.carry["wm_hist"]), start.epochs_done
         else:
-            wm_hist_f, wm_metrics_f = restored.carry["wm_hist"], restored.carry["wm_metrics"]
-            if at == 2:
-                wm_params = self.put_rows(restored.carry["wm_params"])
-        # ---- phase 3
-        note("policy")
-        if at < 3:
-            state = self.init_policy(wm_params)
-            done, hist = 0, {}
+            (wm_params, opt_state), hist, epochs = self.pretrain_init(dataset), {}, 0
+        while epochs < cfg.wm_epochs:
+            n = min(cfg.pretrain_checkpoint_every, cfg.wm_epochs - epochs)
+            wm_params, opt_state, chunk_hist, finite = self.pretrain_epochs(
+                dataset, wm_params, opt_state, epochs, n
+            )
+            chunk_hist, finite = self.gather((chunk_hist, finite))
+            self._nonfinite.pretrain(chunk_hist, finite, epochs, cfg.wm_epochs, ckpts)
+            hist = _extend_history(hist, chunk_hist)
+            epochs += n
+            if epochs < cfg.wm_epochs:
+                carry = {
+                    "wm_params": self.gather(wm_params),
+                    "opt_state": self.gather(opt_state),
+                    "wm_hist": hist,
+                }
+                label = f"pretrain epoch {epochs} of {cfg.wm_epochs}"
+                ckpts.save(Phase.PRETRAIN_EPOCHS, carry, epochs_done=epochs, label=label)
+        del opt_state
+        metrics = self.gather(self.pretrain_metrics(wm_params, dataset))
+        return _WorldModel(wm_params, hist, metrics, trained=True)
+
+    def _end_pretrain(self, wm: _WorldModel, ckpts: PhaseCheckpoints, ev: _Events) -> None:
+        """The end of a phase 2 run here: ``on_phase_end``, ``on_pretrained`` and its checkpoint."""
+        if not wm.trained:
+            return
+        val_loss = float(np.mean(wm.hist["val_loss"][:, -1]))
+        info = {"seconds": self.timing["pretrain_s"], "epochs": self.config.wm_epochs, "val_loss": val_loss}
+        ev.phase_end("pretrain", {**info, "history": self.local_view(wm.hist)})
+        trained = {"wm_params": self.gather(wm.params), "wm_hist": wm.hist, "wm_metrics": wm.metrics}
+        if ev.pretrained is not None:
+            ev.pretrained(trained)
+        ckpts.save(Phase.PRETRAIN, trained)
+
+    def _policy_phase(self, start: Restored | None, wm: _WorldModel, ckpts: PhaseCheckpoints, ev: _Events):
+        """Phase 3 in chunks of ``updates_per_chunk`` PPO updates, a checkpoint after each; returns the
+        final state (global arrays) and the PPO history (host numpy of all real rows)."""
+        cfg = self.config
+        ev.phase("policy")
+        if start is None or start.phase != Phase.POLICY:
+            state, done, hist = self.init_policy(wm.params), 0, {}
         else:
-            state = self.put_rows(restored.carry["state"])
-            done, hist = restored.updates_done, dict(restored.carry["ppo_history"])
-            if done and on_chunk is not None:
-                on_chunk(
-                    done,
-                    self.local_view({k: v[:, -1:] for k, v in hist.items()}),
-                    state,
-                    self.local_view(hist),
-                )
+            state = self.put_rows(start.carry["state"])
+            done, hist = start.updates_done, dict(start.carry["ppo_history"])
+            if done and ev.chunk is not None:
+                last = self.local_view({k: v[:, -1:] for k, v in hist.items()})
+                ev.chunk(done, last, state, self.local_view(hist))
         while done < cfg.num_updates:
             n = min(cfg.updates_per_chunk, cfg.num_updates - done)
             state, metrics, finite = self.chunk(state, n)
-            metrics_f, finite_f = self.gather((metrics, finite))
-            self._check_chunk(metrics_f, finite_f, done, ckdir, box["step"])
-            hist = _extend_history(hist, metrics_f)
+            metrics, finite = self.gather((metrics, finite))
+            self._nonfinite.chunk(metrics, finite, done, cfg.num_updates, ckpts)
+            hist = _extend_history(hist, metrics)
             done += n
-            if on_chunk is not None:
-                on_chunk(done, self.local_view(metrics_f), state, self.local_view(hist))
-            save(
-                "policy",
-                {
-                    "wm_hist": wm_hist_f,
-                    "wm_metrics": wm_metrics_f,
-                    "state": self.gather(state),
-                    "ppo_history": hist,
-                },
-                done,
-            )
-        done_cb("policy", {"seconds": self.timing["policy_s"]})
+            if ev.chunk is not None:
+                ev.chunk(done, self.local_view(metrics), state, self.local_view(hist))
+            carry = {
+                "wm_hist": wm.hist,
+                "wm_metrics": wm.metrics,
+                "state": self.gather(state),
+                "ppo_history": hist,
+            }
+            ckpts.save(Phase.POLICY, carry, updates_done=done)
+        ev.phase_end("policy", {"seconds": self.timing["policy_s"]})
         self.final_params = self.gather({"agent_params": state.agent_params, "wm_params": state.wm_params})
-        # ---- evaluation
-        note("eval")
-        ev, ev_sampled = self.evaluate(state)
-        # greedy + sampled: two sets of eval_episodes episodes per row
-        done_cb("eval", {"seconds": self.timing["eval_s"], "episodes": 2 * n_local * cfg.eval_episodes})
+        return state, hist
+
+    def _eval_phase(self, state, wm: _WorldModel, hist: dict, ev: _Events) -> TrainOutput:
+        """Phase 4: greedy + sampled, two sets of ``eval_episodes`` episodes per row; the run's output."""
+        ev.phase("eval")
+        ev_greedy, ev_sampled = self.evaluate(state)
+        episodes = 2 * len(self.local_real) * self.config.eval_episodes
+        ev.phase_end("eval", {"seconds": self.timing["eval_s"], "episodes": episodes})
         return TrainOutput(
             self.host(state.wm_params),
             self.host(state.agent_params),
-            self.local_view(wm_hist_f),
+            self.local_view(wm.hist),
             self.local_view(hist),
-            self.local_view(wm_metrics_f),
-            self.host(ev),
+            self.local_view(wm.metrics),
+            self.host(ev_greedy),
             self.host(ev_sampled),
-        )
-
-    # ------------------------------------------------------------------ non-finite checks
-    def _raise_nonfinite(self, phase, hist, terms, at, finite, at_end, params_name, ckdir, last_step):
-        """``NonFiniteError`` for the first non-finite loss term of ``hist`` (its step t is ``at(t)``),
-        else for non-finite parameters (``finite`` False for a row) at ``at_end``; else nothing."""
-        found = _first_nonfinite(hist, terms)
-        if found is not None:
-            t, keys, rows = found
-            where = at(t)
-        elif not np.all(finite):
-            keys, rows, where = [params_name], [int(i) for i in np.nonzero(~np.asarray(finite))[0]], at_end
-        else:
-            return
-        raise NonFiniteError(phase, where, keys, self.row_labels(rows), last_step, ckdir)
-
-    def _check_pretrain(self, hist, finite, done_before, ckdir, last_step):
-        epochs = self.config.wm_epochs
-        n = next(iter(hist.values())).shape[1]
-        self._raise_nonfinite(
-            "phase 2 (pretrain)",
-            {k: hist[k] for k in PRETRAIN_LOSS_TERMS if k in hist},
-            PRETRAIN_LOSS_TERMS,
-            lambda t: f"epoch {done_before + t + 1} of {epochs}",
-            finite,
-            f"the end of epoch {done_before + n}",
-            "world-model parameters",
-            ckdir,
-            last_step,
-        )
-
-    def _check_chunk(self, metrics, finite, done_before, ckdir, last_step):
-        total = self.config.num_updates
-        n = next(iter(metrics.values())).shape[1]
-        self._raise_nonfinite(
-            "phase 3 (policy)",
-            metrics,
-            POLICY_LOSS_TERMS,
-            lambda t: f"update {done_before + t + 1} of {total}",
-            finite,
-            f"update {done_before + n} of {total}",
-            "agent parameters",
-            ckdir,
-            last_step,
         )
 
     # ------------------------------------------------------------------ accounting
@@ -910,7 +543,15 @@ class SeedRunner:
         return ppo_env_steps(self.config, len(self.local_real), updates)
 
 
-def _max_steps(cfg: Config) -> int:
-    import envs
-
-    return int(envs.PRESETS[cfg.env_id].max_steps)
+def _check_configs(config: Config | Sequence[Config]) -> list[Config]:
+    """The runner's configs, validated, sharing their static fields (else ``ValueError``)."""
+    configs = [config] if isinstance(config, Config) else list(config)
+    if not configs:
+        raise ValueError("SeedRunner needs at least one config")
+    for c in configs:
+        c.validate()
+    treedef = jax.tree.structure(configs[0])
+    for c in configs[1:]:
+        if jax.tree.structure(c) != treedef:
+            raise ValueError("SeedRunner configs must share their static fields; one runner per group")
+    return configs
