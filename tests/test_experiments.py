@@ -478,3 +478,15 @@ def test_a_variant_whose_policy_cannot_fit_is_recorded_as_failed(tmp_path, monke
     assert not (out / "runs" / "ppo-mlp" / "metrics.json").exists()
     by = {r["row"]: r for r in csv.DictReader(open(out / "table4.csv"))}
     assert by["ppo-mlp"]["status"].startswith("failed"), by["ppo-mlp"]
+
+
+def test_a_baseline_beside_a_world_model_variant_gets_no_world_model(tmp_path):
+    """A baseline's pre-training signature can equal a world-model variant's; in one command it must
+    still run without that variant's world model (it has none to take) and write its row."""
+    out = tmp_path / "mixed"
+    argv = ("--preset", "smoke", "--num-seeds", "1", "--eval-episodes", "4", "--tables", "4", "--no-figures")
+    proc = _run_experiments(*argv, "--variants", "no-bonus", "ppo-mlp", "--quiet", "--out", str(out))
+    assert proc.returncode == 0, f"experiments failed ({proc.returncode}):\n{proc.stderr[-3000:]}"
+    assert load(out / "experiment.json")["failed"] == {}
+    for v in ("no-bonus", "ppo-mlp"):
+        assert load(out / "runs" / v / "metrics.json")["variant"] == v

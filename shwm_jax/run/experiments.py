@@ -551,7 +551,7 @@ def _train_variants(
         shared_from, pretrained = world_models.get(sig, (None, None))
         store_path, covers = world_model_store.entry(out, cfg, seeds)
         if not cfg.uses_world_model:  # a baseline: no phases 1-2, nothing to share or keep
-            pass
+            shared_from, pretrained = None, None  # (its signature may equal a world-model variant's)
         elif shared_from is not None:
             log(f"{label}: phases 1-2 are those of {shared_from} (same data and world-model config)")
         else:
