@@ -15,3 +15,17 @@ import jax  # noqa: E402
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture
+def tiny_env(monkeypatch):
+    """The learning tests' 5x5 env (tests/tiny_env.py), in ``envs.PRESETS`` for one test."""
+    from tiny_env import TINY, TINY_PARAMS
+
+    import envs
+
+    monkeypatch.setitem(envs.PRESETS, TINY, TINY_PARAMS)
+    return TINY

@@ -13,9 +13,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from tiny_env import learn, tiny_config
 
 import envs
-from envs.grid_nav import EnvParams
 from shwm_jax.core import algorithm, evaluate, ppo, world_model
 from shwm_jax.core.config import NO_MAP_VARIANTS, PAPER_VARIANTS, REPAIRED_VARIANTS, VARIANTS, get_preset
 from shwm_jax.run import experiments
@@ -132,34 +132,18 @@ def test_a_non_episodic_agent_is_saved_loaded_evaluated_and_replayed(tmp_path):
     assert Path(out).stat().st_size > 0
 
 
-TINY = "GridNav-Tiny-5x5"
-
-
-@pytest.fixture
-def tiny_env(monkeypatch):
-    monkeypatch.setitem(envs.PRESETS, TINY, EnvParams(size=5, max_steps=6, view_radius=None, layout="empty"))
-    return TINY
-
-
 def test_shwm_obs_beats_a_random_policy_on_a_tiny_env(tiny_env):
     """tests/test_learning.py's env and budget (30 updates of 32 envs x 6 steps) with ``shwm-obs``.
     Measured on a 2-core CPU: greedy success 1.00, 0.945, 1.00 for seeds 0, 1, 2 (the training
     success rose from 0.35-0.46 over the first 5 updates to 0.93-0.96 over the last 5); the random
     policy succeeds in 0.34 of 2,000 episodes.  An agent that learned nothing acts greedily like one
     fixed action and sits far below the thresholds."""
-    cfg = get_preset(
-        "smoke", env_id=tiny_env, collect_episodes=50, wm_epochs=3, wm_batch_size=64, num_envs=32,
-        rollout_steps=6, num_updates=30, num_minibatches=2, policy_lr=3e-3, eval_episodes=200,
-    ).for_variant("shwm-obs").validate()  # fmt: skip
+    cfg = tiny_config(tiny_env, "shwm-obs")
     assert cfg.bonus == "potential" and cfg.obs_embed_dim == 64 and cfg.use_map
-    out = jax.jit(algorithm.make_train(cfg))(jax.random.PRNGKey(0))
-    greedy = float(out.eval["success_rate"])
-    sampled = float(out.eval_sampled["success_rate"])
-    random = evaluate.evaluate_reference(jax.random.PRNGKey(0), tiny_env, "random", 2000)["success_rate"]
+    greedy, sampled, random, train_success = learn(cfg)
     assert 0.2 < random < 0.5, random
     assert greedy >= 0.80 and greedy >= random + 0.40, (greedy, random)
     assert sampled >= 0.80, sampled
-    train_success = np.asarray(out.ppo_history["success_rate"])
     assert train_success[-5:].mean() > train_success[:5].mean() + 0.2, train_success
 
 
