@@ -7,7 +7,9 @@ It reads only what each directory records about itself.  An experiment directory
 command's ``git_commit``, ``started``/``finished``, ``environment``, the load averages of
 ``timing``, and one ``appended`` record per ``--append``) and ``runs/<variant>/metrics.json``
 (which rows ran, ``timing.env_steps``).  A ``train.py`` run directory: ``config.json`` (its
-arguments and ``environment``) and ``metrics.json``; ``train.py`` records no commit or date.
+arguments and ``environment``) and ``metrics.json``; ``train.py`` records no commit or date, so
+a ``provenance.json`` beside them (``command``, ``git_commit``, ``started``, ``finished``; written
+by hand from the run's log) supplies them when present.
 Other directories are skipped.
 
 A row was made by the last command that listed it (the first command or an ``--append``): an
@@ -174,14 +176,18 @@ def _experiment_row(d: Path, e: dict) -> dict:
 def _train_run_row(d: Path, config: dict, metrics: dict) -> dict:
     args = config.get("args") or {}
     variant = metrics.get("variant") or args.get("variant")
-    made = f"{_code([variant])}: one `train.py` run, commit {NOT_RECORDED}"
+    prov = _read_json(d / "provenance.json") or {}  # written by hand for a run made before train.py kept it
+    commit = prov.get("git_commit")
+    made = f"{_code([variant])}: one `train.py` run, commit {commit[:7] if commit else NOT_RECORDED}"
+    started, finished = prov.get("started"), prov.get("finished")
+    when = f"{started} – {finished}" if started and finished else NOT_RECORDED
     return {
         "env": f"`{metrics.get('env') or args.get('env')}`",
         "preset (overrides)": _budget(args.get("preset"), args.get("overrides")),
         "PPO env steps / seed": _steps([metrics]),
         "seeds": _seeds(metrics.get("seeds") or config.get("seeds")),
         "rows, by the commit that made them": made,
-        "UTC, first start – last finish": NOT_RECORDED,
+        "UTC, first start – last finish": when,
         "machine (1-minute load)": _machine(config.get("environment"), []),
     }
 
