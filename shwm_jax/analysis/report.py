@@ -583,7 +583,8 @@ def table5_variants(run: dict) -> tuple[str, list[dict], list[str]]:
     names = {k: lbl for k, lbl, _ in TABLE4_ROWS + REPAIRED_ROWS}
     order = [k for k, _, _ in TABLE4_ROWS + REPAIRED_ROWS] + sorted(run["metrics"])
     for variant in dict.fromkeys(v for v in order if v in run["metrics"] and v not in BASELINE_ROWS):
-        md = {"Variant": f"{names.get(variant, variant)} (`{variant}`)"}
+        label = names.get(variant, variant)
+        md = {"Variant": label if f"`{variant}`" in label else f"{label} (`{variant}`)"}
         row = {"variant": variant}
         for k in CALIBRATION_KEYS:
             s = _summary(run, variant, k)
