@@ -119,10 +119,10 @@ def test_synthetic_results_index(tmp_path):
         == "`ppo-mlp`: one `train.py` run, commit not recorded"
     )
     assert run[cols["machine (1-minute load)"]] == "cpu, 2 cores, 2 devices; load not recorded"
-    # a provenance.json beside the run supplies its commit and dates
-    prov = {"command": "python train.py", "git_commit": "f" * 40, "started": "2026-03-01 10:00",
-            "finished": "2026-03-01 11:00"}  # fmt: skip
-    _write(res / "c-train-run" / "provenance.json", prov)
+    # an experiment.json of kind "train.py run" beside the run supplies its commit and dates
+    prov = {"kind": index.TRAIN_RUN, "command": "python train.py", "git_commit": "f" * 40,
+            "started": "2026-03-01 10:00", "finished": "2026-03-01 11:00"}  # fmt: skip
+    _write(res / "c-train-run" / "experiment.json", prov)
     run = _rows(index.build_index(res))["c-train-run"]
     assert run[cols["rows, by the commit that made them"]] == "`ppo-mlp`: one `train.py` run, commit fffffff"
     assert run[cols["UTC, first start – last finish"]] == "2026-03-01 10:00 – 2026-03-01 11:00"

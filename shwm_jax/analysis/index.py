@@ -8,8 +8,8 @@ command's ``git_commit``, ``started``/``finished``, ``environment``, the load av
 ``timing``, and one ``appended`` record per ``--append``) and ``runs/<variant>/metrics.json``
 (which rows ran, ``timing.env_steps``).  A ``train.py`` run directory: ``config.json`` (its
 arguments and ``environment``) and ``metrics.json``; ``train.py`` records no commit or date, so
-a ``provenance.json`` beside them (``command``, ``git_commit``, ``started``, ``finished``; written
-by hand from the run's log) supplies them when present.
+an ``experiment.json`` beside them with ``"kind": "train.py run"`` (``command``, ``git_commit``,
+``started``, ``finished``; written from the run's log) supplies them when present.
 Other directories are skipped.
 
 A row was made by the last command that listed it (the first command or an ``--append``): an
@@ -173,10 +173,9 @@ def _experiment_row(d: Path, e: dict) -> dict:
     }
 
 
-def _train_run_row(d: Path, config: dict, metrics: dict) -> dict:
+def _train_run_row(config: dict, metrics: dict, prov: dict) -> dict:
     args = config.get("args") or {}
     variant = metrics.get("variant") or args.get("variant")
-    prov = _read_json(d / "provenance.json") or {}  # written by hand for a run made before train.py kept it
     commit = prov.get("git_commit")
     made = f"{_code([variant])}: one `train.py` run, commit {commit[:7] if commit else NOT_RECORDED}"
     started, finished = prov.get("started"), prov.get("finished")
@@ -192,18 +191,21 @@ def _train_run_row(d: Path, config: dict, metrics: dict) -> dict:
     }
 
 
+TRAIN_RUN = "train.py run"  # experiment.json's "kind" for the provenance of one train.py run directory
+
+
 def describe(d: Path) -> dict | None:
     """The index row of results directory ``d`` (column -> Markdown cell), or None if ``d`` is not
     one (neither an experiment directory nor a ``train.py`` run directory)."""
     d = Path(d)
     e = _read_json(d / "experiment.json")
-    if e is not None:
+    if e is not None and e.get("kind") != TRAIN_RUN:
         row = _experiment_row(d, e)
     else:
         config, metrics = _read_json(d / "config.json"), _read_json(d / "metrics.json")
         if config is None or metrics is None:
             return None
-        row = _train_run_row(d, config, metrics)
+        row = _train_run_row(config, metrics, e or {})
     return {"directory": f"[{d.name}]({d.name}/)", **row}
 
 
