@@ -661,8 +661,7 @@ def test_repaired_agent_rows_appear_in_table4_only_for_the_variants_that_ran(tmp
     assert rows["shwm-obs-no-map"]["status"].startswith("failed")
     md = (ran / "table4.md").read_text()
     assert "`shwm-obs`; not in the paper" in md and "shwm-obs-no-bonus" not in md
-    calib = [r["variant"] for r in report.table5_variants(report.load_run(ran))[1]]
-    assert calib[-1] == "shwm-obs"  # its world model's calibration, after the paper's rows
-    calib_md = report.table5_variants(report.load_run(ran))[0]
+    calib_md, calib_rows, _ = report.table5_variants(report.load_run(ran))
+    assert calib_rows[-1]["variant"] == "shwm-obs"  # its world model's calibration, after the paper's rows
     assert calib_md.count("`shwm-obs`") == 1  # the label names the variant once
     assert "w/o Neural Map (`no-map`)" in calib_md  # a paper row's label gets its variant added
