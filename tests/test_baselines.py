@@ -11,6 +11,7 @@ object and the gymnasium loop, and a resumed run.
 
 from __future__ import annotations
 
+import dataclasses
 import signal
 import subprocess
 import sys
@@ -28,6 +29,7 @@ from envs.grid_nav import EnvParams
 from shwm_jax import load_policy, load_run
 from shwm_jax.core import algorithm, baselines, evaluate, ppo
 from shwm_jax.core.config import BASELINES, VARIANTS, get_preset
+from shwm_jax.run import experiments
 from shwm_jax.run.runner import SeedRunner
 
 TINY = "GridNav-Tiny-5x5"
@@ -96,10 +98,17 @@ def test_loss_replay_of_each_segment_reproduces_the_rollout(variant):
 
 @pytest.mark.parametrize("variant", BASELINES)
 def test_train_is_deterministic_and_the_driver_computes_the_same(variant):
+    """Two trainings give the same bits, and so does one with other values of the fields that only
+    phase 1's data reads (``experiments.DATA_ONLY_FIELDS``: a baseline has no phases 1-2, so
+    ``--append`` does not compare them for a baseline's row)."""
     cfg = get_preset("smoke").for_variant(variant).validate()
-    train = jax.jit(jax.vmap(algorithm.make_train(cfg)))
     keys = algorithm.seed_keys([0, 1])
-    a, b = train(keys), train(keys)
+    a = jax.jit(jax.vmap(algorithm.make_train(cfg)))(keys)
+    other = {"collect_episodes": cfg.collect_episodes + 7, "train_frac": 0.6, "val_frac": 0.2}
+    assert set(other) == set(experiments.DATA_ONLY_FIELDS)
+    other_cfg = dataclasses.replace(cfg, **other).validate()
+    assert other_cfg != cfg
+    b = jax.jit(jax.vmap(algorithm.make_train(other_cfg)))(keys)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert a.wm_params == {} and a.wm_history == {} and a.wm_metrics == {}  # phases 1-2 skipped

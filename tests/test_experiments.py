@@ -259,8 +259,11 @@ def test_canonical_command_round_trips():
     assert vars(again) == vars(args) and args.tables == [3, 4] and not again.keep_world_models
     assert not again.tensorboard and cli.parse_experiments_args([]).tensorboard
     assert cli.parse_experiments_args([]).keep_world_models
-    assert cli.parse_experiments_args([]).out == "results/paper"
-    assert cli.parse_experiments_args(["--env", "GridNav-PO-8x8"]).out == "results/paper-GridNav-PO-8x8"
+    assert cli.parse_experiments_args([]).out == "results/gridnav-paper-8x8-5k"
+    po = ["--preset", "full", "--env", "GridNav-PO-8x8"]
+    assert cli.parse_experiments_args(po).out == "results/gridnav-po-8x8-480k"
+    mem = ["--preset", "rooms", "--env", "MiniGrid-Memory-S8", "--set", "num_updates=100"]
+    assert cli.parse_experiments_args(mem).out == "results/minigrid-memory-s8-1.28m"
 
 
 @pytest.mark.parametrize(
@@ -380,7 +383,6 @@ def test_append_pretrains_again_when_the_kept_world_models_are_corrupt(sweep, tm
     "change, msg",
     [
         (("--num-seeds", "3"), "--append: seeds"),
-        (("--set", "eta=0.5"), "--append: overrides"),
         (("--env", "GridNav-PO-8x8"), "--append: env"),
     ],
 )
@@ -398,6 +400,72 @@ def test_append_refuses_a_different_run_and_writes_nothing(sweep, tmp_path, chan
     assert proc.returncode == 2 and msg in proc.stderr, proc.stderr
     assert "Traceback" not in proc.stderr
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == snapshot
+
+
+def test_append_with_overrides_of_its_own_makes_a_row_named_by_them(sweep, tmp_path):
+    """``--set`` beyond the directory's own overrides: a row ``shwm-nm@eta=0`` beside ``shwm-nm``
+    (its own run directory, listed once it has run, labelled in the tables), sharing the kept
+    pre-training; the rows already there are untouched."""
+    src, _ = sweep
+    out = tmp_path / "appended"
+    shutil.copytree(src, out)
+    before = {p: p.read_bytes() for p in (out / "runs" / "shwm-nm").rglob("*") if p.is_file()}
+    argv = (*_with_variants("shwm-nm"), "--set", "eta=0", "--out", str(out), "--append", "--no-tensorboard")
+    proc = _run_experiments(*argv)
+    assert proc.returncode == 0, proc.stderr
+    assert "shwm-nm@eta=0 (1/1): phases 1-2 from pretrained/" in proc.stderr
+    assert {p: p.read_bytes() for p in (out / "runs" / "shwm-nm").rglob("*") if p.is_file()} == before
+    row = out / "runs" / "shwm-nm@eta=0"
+    m = load(row / "metrics.json")
+    results.validate_metrics(m)
+    assert m["variant"] == "shwm-nm" and load(row / "config.json")["config"]["eta"] == 0
+    exp = load(out / "experiment.json")
+    assert exp["overrides"] == [] and exp["variants"] == ["shwm-nm", "shwm-nm@eta=0", "no-map"]
+    assert exp["appended"][-1]["variants"] == ["shwm-nm@eta=0"]
+    for table, label in (
+        ("table3.md", "SHWM-NM (`shwm-nm`), with `eta=0`"),
+        ("table4.md", "Full SHWM-NM, with `eta=0`"),
+    ):
+        line = next(x for x in (out / table).read_text().splitlines() if x.startswith(f"| {label} |"))
+        assert line.split("|")[2].strip() == "4", line  # its seeds
+    by = {r["row"]: r for r in csv.DictReader(open(out / "table4.csv"))}
+    assert by["shwm-nm@eta=0"]["status"] == "ok" and by["shwm-nm"]["status"] == "ok"
+    # the same command again finds the row and trains nothing
+    again = _run_experiments(*argv)
+    assert again.returncode == 0 and "shwm-nm@eta=0: already in" in again.stderr, again.stderr
+
+
+def test_append_needs_the_directory_s_own_overrides(sweep, tmp_path):
+    src, _ = sweep
+    out = tmp_path / "appended"
+    shutil.copytree(src, out)
+    exp = load(out / "experiment.json")
+    exp["overrides"] = ["wm_epochs=2"]
+    (out / "experiment.json").write_text(json.dumps(exp))
+    snapshot = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    proc = _run_experiments(*_with_variants("no-bonus"), "--out", str(out), "--append", timeout=300)
+    assert proc.returncode == 2 and "--set lacks wm_epochs" in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == snapshot
+
+
+def test_a_stopped_append_lists_only_the_rows_that_ran(sweep, tmp_path, monkeypatch):
+    """experiment.json's ``variants``: the rows with a run; the stopped command's own record says
+    what it was asked for."""
+    src, _ = sweep
+    out = tmp_path / "appended"
+    shutil.copytree(src, out)
+
+    def stop(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(experiments, "_train_variants", stop)
+    args = cli.parse_experiments_args([*_with_variants("no-bonus"), "--out", str(out), "--append"])
+    with pytest.raises(KeyboardInterrupt):
+        experiments.run(args)
+    exp = load(out / "experiment.json")
+    assert exp["variants"] == ["shwm-nm", "no-map"]
+    assert exp["appended"][-1]["variants"] == ["no-bonus"] and exp["appended"][-1]["finished"] is None
 
 
 def test_append_refuses_a_changed_config(sweep, tmp_path, capsys):

@@ -420,7 +420,16 @@ def test_runs_without_the_sampled_evaluation_still_render(tmp_path):
     )
 
 
-@pytest.mark.parametrize("name", ["full-paper", "full-po", "paper", "rooms", "minigrid-memory-s8"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "gridnav-paper-8x8-480k",
+        "gridnav-po-8x8-480k",
+        "gridnav-paper-8x8-5k",
+        "gridnav-rooms-13x13-3.84m",
+        "minigrid-memory-s8-1.28m",
+    ],
+)
 def test_committed_results_render_with_their_numbers(tmp_path, name):
     """Every committed table re-renders with the current report, its greedy numbers unchanged and
     its sampled-evaluation column filled (tables without one, "–", are covered by

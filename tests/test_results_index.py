@@ -150,3 +150,29 @@ def test_report_index_refuses_a_directory_without_results(tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.startswith("error: --index") and match in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "empty" / "README.md").exists()
+
+
+def test_every_committed_directory_is_named_by_the_scheme():
+    """One directory per (env, budget): each committed results directory is ``<env>-<budget>``, so
+    no two hold rows of the same table and none holds two budgets."""
+    results = ROOT / "results"
+    dirs = [d for d in sorted(results.iterdir()) if d.is_dir()] if results.is_dir() else []
+    if not dirs:
+        pytest.skip("results/ is not in this checkout")
+    assert {d.name: index.scheme_name(d) for d in dirs} == {d.name: d.name for d in dirs}
+
+
+@pytest.mark.parametrize(
+    "steps, name", [(5_000, "5k"), (480_000, "480k"), (1_280_000, "1.28m"), (3_840_000, "3.84m"), (2e6, "2m")]
+)
+def test_budget_name(steps, name):
+    assert index.budget_name(steps) == name
+
+
+def test_a_directory_of_two_budgets_has_no_scheme_name(tmp_path):
+    d = tmp_path / "mixed"
+    _write(d / "experiment.json", {"env": "GridNav-PO-8x8", "preset": "full", "seeds": [0, 1]})
+    _write(d / "runs" / "shwm-nm" / "metrics.json", _metrics("shwm-nm", 960_000))
+    assert index.scheme_name(d) == "gridnav-po-8x8-480k"
+    _write(d / "runs" / "ppo-gru" / "metrics.json", _metrics("ppo-gru", 2 * 960_000))
+    assert index.scheme_name(d) is None

@@ -5,7 +5,7 @@
 It reads only what each directory records about itself.  An experiment directory of
 ``shwm-experiments``: ``experiment.json`` (env, preset, ``--set`` overrides, seeds, the first
 command's ``git_commit``, ``started``/``finished``, ``environment``, the load averages of
-``timing``, and one ``appended`` record per ``--append``) and ``runs/<variant>/metrics.json``
+``timing``, and one ``appended`` record per ``--append``) and ``runs/<row>/metrics.json``
 (which rows ran, ``timing.env_steps``).  A ``train.py`` run directory: ``config.json`` (its
 arguments and ``environment``) and ``metrics.json``; ``train.py`` records no commit or date, so
 an ``experiment.json`` beside them with ``"kind": "train.py run"`` (``command``, ``git_commit``,
@@ -24,10 +24,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from shwm_jax.analysis import rows
 from shwm_jax.analysis.report import atomic_write_text
 from shwm_jax.core.config import VARIANTS
 
-__all__ = ["INDEX_NAME", "describe", "build_index", "write_index"]
+__all__ = ["INDEX_NAME", "describe", "build_index", "write_index", "budget_name", "scheme_name"]
 
 INDEX_NAME = "README.md"
 COLUMNS = (
@@ -43,6 +44,11 @@ COLUMNS = (
 NOT_RECORDED = "not recorded"
 
 HEADER = """# Results
+
+One directory per (env, budget), named `<env>-<budget>` (the PPO env steps per seed: `5k`, `480k`,
+`1.28m`, `3.84m`); a row run with settings of its own beyond the directory's `--set` overrides is
+named `<variant>@<key>=<value>` in `runs/` and labelled with them in the tables.  TensorBoard event
+files are not committed: each row's `history.csv` holds the same scalars.
 
 One row per directory of committed results, written by `python -m shwm_jax report --index results`
 from the files each directory holds (`experiment.json` and `runs/*/metrics.json`, or a `train.py`
@@ -69,9 +75,8 @@ def _read_json(path: Path) -> dict | None:
         return None
 
 
-def _order(variants) -> list[str]:
-    rank = {v: i for i, v in enumerate(VARIANTS)}
-    return sorted(set(variants), key=lambda v: (rank.get(v, len(rank)), v))
+def _order(rows_) -> list[str]:
+    return rows.order(rows_, VARIANTS)
 
 
 def _code(variants) -> str:
@@ -106,6 +111,34 @@ def _steps(metrics: list[dict]) -> str:
             per_seed.add(steps / len(seeds))
     text = " / ".join(f"{s / 1e6:.2f} M" if s >= 1e5 else f"{s:,.0f}" for s in sorted(per_seed))
     return text or NOT_RECORDED
+
+
+def budget_name(steps_per_seed: float) -> str:
+    """A budget in a directory name: PPO env steps per seed, ``5k``, ``480k``, ``1.28m``."""
+    if steps_per_seed < 1e6:
+        return f"{round(steps_per_seed / 1e3, 1):g}k"
+    return f"{round(steps_per_seed / 1e6, 2):g}m"
+
+
+def scheme_name(d: Path) -> str | None:
+    """The name results directory ``d`` has under the one naming scheme, ``<env>-<budget>``: its
+    env in lower case and ``budget_name`` of its rows' PPO env steps per seed (the directory's
+    ``--set`` overrides and a row's own are in the index and the row labels, not in the name); None
+    when ``d`` is not a results directory or its rows do not share one budget (then it is two
+    tables and needs two directories)."""
+    d = Path(d)
+    e = _read_json(d / "experiment.json")
+    if e is not None and e.get("kind") != TRAIN_RUN:
+        env, found = e.get("env"), [_read_json(p) for p in sorted((d / "runs").glob("*/metrics.json"))]
+    else:
+        m = _read_json(d / "metrics.json")
+        env, found = (m or {}).get("env"), [m]
+    per_seed = {
+        (m.get("timing") or {}).get("env_steps", 0) / len(m["seeds"]) for m in found if m and m.get("seeds")
+    }
+    if not env or len(per_seed) != 1 or not min(per_seed):
+        return None
+    return f"{env.lower()}-{budget_name(per_seed.pop())}"
 
 
 def _time(stamp: str | None) -> str | None:
@@ -161,7 +194,8 @@ def _experiment_row(d: Path, e: dict) -> dict:
     loads += [r.get("loadavg_end") for _, r in sorted((t.get("variants") or {}).items())]
     loads += [a.get("loadavg_start") for a in e.get("appended") or []]
     finishes = [s for s in [e.get("finished")] + [a.get("finished") for a in e.get("appended") or []] if s]
-    start, end = _time(e.get("started")), _time(max(finishes)) if finishes else None
+    starts = [s for s in [e.get("started")] + [a.get("started") for a in e.get("appended") or []] if s]
+    start, end = _time(min(starts)) if starts else None, _time(max(finishes)) if finishes else None
     return {
         "env": f"`{e.get('env')}`" if e.get("env") else NOT_RECORDED,
         "preset (overrides)": _budget(e.get("preset"), e.get("overrides")),

@@ -1,9 +1,9 @@
 """Tables 3-5 of the paper, measured, and the results report of an experiment directory.
 
-    shwm-report results/paper                       # (re)write table{3,4,5}.md/.csv and report.md
+    shwm-report results/gridnav-paper-8x8-5k     # (re)write table{3,4,5}.md/.csv and report.md
 
 Input: an experiment directory of ``shwm_jax.run.experiments`` (experiment.json,
-runs/<variant>/metrics.json, runs/references.json, figures/).  Output: ``table3.md/.csv`` (+ an
+runs/<row>/metrics.json, runs/references.json, figures/).  Output: ``table3.md/.csv`` (+ an
 oracle row), ``table4.md/.csv`` (ablations), ``table5.md/.csv`` (+ ``table5_variants.csv``),
 ``headline.md`` and ``report.md``.  Measured columns are the greedy evaluation except "Sampled
 success %" and "U_total clipped %" (from history.csv).  Statistics across seeds (one value per
@@ -28,6 +28,7 @@ import numpy as np
 
 import envs
 from shwm_jax.analysis import stats
+from shwm_jax.analysis.rows import overrides_text, variant_of
 from shwm_jax.core.config import BASELINES
 
 __all__ = [
@@ -187,8 +188,9 @@ def clip_fractions(history_csv) -> dict[int, float]:
 
 
 def load_run(run_dir) -> dict:
-    """``{"dir", "experiment", "metrics": {variant: metrics.json}, "references": {name: {...}},
-    "clip": {variant: {seed: U_total clip fraction}}}`` (``clip``: variants with a history.csv)."""
+    """``{"dir", "experiment", "metrics": {row: metrics.json}, "references": {name: {...}},
+    "clip": {row: {seed: U_total clip fraction}}}`` (``clip``: rows with a history.csv); a row is
+    named by its ``runs/`` directory (``analysis.rows``)."""
     run_dir = Path(run_dir)
     exp_path = run_dir / "experiment.json"
     experiment = _read_json(exp_path) if exp_path.exists() else {}
@@ -198,9 +200,9 @@ def load_run(run_dir) -> dict:
         for d in sorted(runs.iterdir()):
             if (d / "metrics.json").exists():
                 m = _read_json(d / "metrics.json")
-                metrics[m.get("variant", d.name)] = m
+                metrics[d.name] = m
                 if (d / "history.csv").exists():
-                    clip[m.get("variant", d.name)] = clip_fractions(d / "history.csv")
+                    clip[d.name] = clip_fractions(d / "history.csv")
     refs_path = runs / "references.json"
     if refs_path.exists():
         references = _read_json(refs_path)
@@ -408,7 +410,7 @@ def budget_per_seed(run: dict, row: str) -> tuple[int | None, float | None]:
     steps = timing.get("env_steps")
     if steps is not None:
         steps = int(steps) // n
-        if row not in BASELINE_ROWS and cfg.get("env_id") in envs.PRESETS:
+        if variant_of(row) not in BASELINE_ROWS and cfg.get("env_id") in envs.PRESETS:
             steps += int(cfg.get("collect_episodes", 0)) * int(envs.PRESETS[cfg["env_id"]].max_steps)
     wall = timing.get("total_s")
     return steps, None if wall is None else float(wall) / n
@@ -512,11 +514,23 @@ def _legend_nav() -> str:
     )
 
 
+def with_own_overrides(run: dict, spec) -> tuple[tuple[str, str, dict], ...]:
+    """``spec`` with, after each variant's row, the rows of that variant run with overrides of their
+    own (``analysis.rows``; trained or failed), labelled with them and without the paper's values."""
+    failed = run["experiment"].get("failed") or {}
+    extra = sorted(r for r in set(run["metrics"]) | set(failed) if r != variant_of(r))
+    out = []
+    for key, label, paper in spec:
+        out.append((key, label, paper))
+        out += [(r, f"{label}, with {overrides_text(r)}", {}) for r in extra if variant_of(r) == key]
+    return tuple(out)
+
+
 def table3(run: dict) -> tuple[str, list[dict], list[str]]:
-    """Table 3 (+ oracle): markdown, csv rows, csv columns."""
+    """Table 3 (+ oracle, + rows with overrides of their own): markdown, csv rows, csv columns."""
     md, rows, cols = _nav_table(
         run,
-        TABLE3_ROWS,
+        with_own_overrides(run, TABLE3_ROWS),
         T3_METRICS,
         [
             ("avg_reward", "Avg reward"),
@@ -530,9 +544,11 @@ def table3(run: dict) -> tuple[str, list[dict], list[str]]:
 
 
 def table4_rows(run: dict) -> tuple[tuple[str, str, dict], ...]:
-    """``TABLE4_ROWS``, then the ``REPAIRED_ROWS`` of the variants that ran (or failed) in ``run``."""
+    """``TABLE4_ROWS``, then the ``REPAIRED_ROWS`` of the variants that ran (or failed) in ``run``,
+    each followed by its rows with overrides of their own (``with_own_overrides``)."""
     failed = run["experiment"].get("failed") or {}
-    return TABLE4_ROWS + tuple(r for r in REPAIRED_ROWS if r[0] in run["metrics"] or r[0] in failed)
+    ran = {variant_of(r) for r in set(run["metrics"]) | set(failed)}
+    return with_own_overrides(run, TABLE4_ROWS + tuple(r for r in REPAIRED_ROWS if r[0] in ran))
 
 
 def table4(run: dict) -> tuple[str, list[dict], list[str]]:
@@ -581,10 +597,16 @@ def table5_variants(run: dict) -> tuple[str, list[dict], list[str]]:
     baselines (``BASELINE_ROWS``) have no world model and no row."""
     md_rows, csv_rows = [], []
     names = {k: lbl for k, lbl, _ in TABLE4_ROWS + REPAIRED_ROWS}
-    order = [k for k, _, _ in TABLE4_ROWS + REPAIRED_ROWS] + sorted(run["metrics"])
-    for variant in dict.fromkeys(v for v in order if v in run["metrics"] and v not in BASELINE_ROWS):
-        label = names.get(variant, variant)
-        md = {"Variant": label if f"`{variant}`" in label else f"{label} (`{variant}`)"}
+    order = [k for k, _, _ in with_own_overrides(run, TABLE4_ROWS + REPAIRED_ROWS)] + sorted(run["metrics"])
+    for variant in dict.fromkeys(
+        v for v in order if v in run["metrics"] and variant_of(v) not in BASELINE_ROWS
+    ):
+        label = names.get(variant_of(variant), variant_of(variant))
+        if f"`{variant_of(variant)}`" not in label:
+            label = f"{label} (`{variant_of(variant)}`)"
+        if variant != variant_of(variant):
+            label += f", with {overrides_text(variant)}"
+        md = {"Variant": label}
         row = {"variant": variant}
         for k in CALIBRATION_KEYS:
             s = _summary(run, variant, k)
@@ -1016,7 +1038,7 @@ def figure_variant(variants: Sequence[str]) -> str:
     with a world model (a PPO baseline has no map or uncertainty to draw), else the first."""
     if BASELINE in variants:
         return BASELINE
-    return next((v for v in variants if v not in BASELINES), variants[0])
+    return next((v for v in variants if variant_of(v) not in BASELINES), variants[0])
 
 
 def _figures_section(run: dict) -> str:
@@ -1038,7 +1060,7 @@ def _figures_section(run: dict) -> str:
         )
     for name, fig, caption in FIGURES:
         if (fig_dir / name).exists():
-            if agent in BASELINES:
+            if variant_of(agent) in BASELINES:
                 caption = caption.replace(EPS_CLAUSE, "")
             caption = caption.replace("{agent}", agent)
             parts.append(f"**{fig}.** {caption}\n\n![{fig}](figures/{name})")

@@ -182,7 +182,7 @@ sweep writes ``points/<NNN-key=value...>/`` with one ``metrics.json``/``history.
 ``config.json``/``agent/`` per point, plus ``sweep.json`` and ``summary.md`` (the summary table).
 
 Presets: ``full`` (the default) trains an agent that solves the paper's env (0.999 greedy success
-over 10 seeds, results/full-paper); ``paper`` is Algorithm 1 at the paper's own budget (100 PPO
+over 10 seeds, results/gridnav-paper-8x8-480k); ``paper`` is Algorithm 1 at the paper's own budget (100 PPO
 updates of one env, one episode each), whose greedy policy is still near uniform and scores below
 the random policy (docs/experiments/results.md, "Algorithm 1 at the paper's own budget");
 ``smoke`` is for tests.
@@ -379,7 +379,8 @@ class ExperimentsArgs:
     overrides: Annotated[tuple[str, ...], tyro.conf.arg(name="set")] = ()
     """Config overrides KEY=VALUE ... applied to the preset before each variant's switch."""
     out: str | None = None
-    """Output directory (default: results/<preset>[-<env>])."""
+    """Output directory (default: results/<env>-<budget>, the results index's naming scheme: the env in
+    lower case and the PPO env steps per seed after --set, e.g. results/gridnav-po-8x8-480k)."""
     overwrite: bool = False
     """Allow writing into an existing directory."""
     append: bool = False
@@ -399,7 +400,7 @@ class ExperimentsArgs:
     CPU device per core, at most --num-seeds, unless JAX_NUM_CPU_DEVICES is set; on accelerators all
     devices)."""
     tensorboard: bool = True
-    """Write each variant's history.csv scalars as TensorBoard events to OUT/runs/<variant>/tb/seed_<s>/
+    """Write each row's history.csv scalars as TensorBoard events to OUT/runs/<row>/tb/seed_<s>/
     (--no-tensorboard: don't)."""
 
     def canonical_command(self) -> str:
@@ -459,9 +460,23 @@ def parse_experiments_args(argv: Sequence[str] | None = None, prog: str | None =
             )
     args.tables = sorted(set(args.tables))
     if args.out is None:
-        name = args.preset if args.env == "GridNav-Paper-8x8" else f"{args.preset}-{args.env}"
-        args.out = str(Path("results") / name)
+        args.out = str(Path("results") / default_out_name(args))
     return args
+
+
+def default_out_name(args: ExperimentsArgs) -> str:
+    """``<env>-<budget>``: the directory name the results index's scheme gives these rows
+    (``shwm_jax.analysis.index.scheme_name``), from the preset, env and ``--set`` overrides."""
+    from shwm_jax.analysis.index import budget_name
+    from shwm_jax.run import sweep
+    from shwm_jax.run.plan import build_config
+
+    try:
+        base = sweep.parse_set(args.overrides)
+        cfg = build_config(args.preset, "shwm-nm", args.env, base=base)
+    except ValueError as e:
+        fail(str(e))
+    return f"{args.env.lower()}-{budget_name(cfg.num_envs * cfg.rollout_steps * cfg.num_updates)}"
 
 
 def experiments_main(argv: Sequence[str] | None = None, prog: str | None = None) -> int:

@@ -6,19 +6,22 @@ Every trained row of the chosen tables is a variant of ``shwm_jax.core.config``;
 one after another (the variant is a static field of ``Config``), each with all its seeds vmapped
 inside one ``runner.SeedRunner``; variants with equal ``algorithm.pretrain_signature`` share the
 pre-training.  The reference policies (``random``, ``oracle``) use the same seeds and episode
-counts (``references.reference_rows``).  ``--out`` gets ``experiment.json``, ``runs/<variant>/``
+counts (``references.reference_rows``).  ``--out`` gets ``experiment.json``, ``runs/<row>/``
 (metrics.json, history.csv, config.json, ``tb/seed_<s>/``: TensorBoard events),
 ``runs/references.json``, ``artifacts/*.npz``, ``figures/*.png``, ``table{3,4,5}.md/.csv`` and
 ``report.md`` (``analysis.report``); they are written after every variant, so a partial sweep can
 be reported.  ``--append`` adds missing
-variants to a matching ``--out``, reusing the world models kept in ``pretrained/``
-(``world_model_store``) when the code and pre-training match.  A non-finite variant is recorded
+rows to a matching ``--out``, reusing the world models kept in ``pretrained/``
+(``world_model_store``) when the code and pre-training match; ``--set`` values beyond the
+directory's own overrides make rows of their own, ``runs/<variant>@<key>=<value>/``
+(``analysis.rows``), so one directory holds one table per (env, budget).  A non-finite variant is recorded
 as failed and the sweep goes on.
 Details: docs/design-choices.md, "shwm_jax.run.experiments"; flags: docs/cli.md.
 """
 
 from __future__ import annotations
 
+import copy
 import datetime
 import json
 import os
@@ -37,6 +40,8 @@ import numpy as np
 import envs
 from envs import grid_nav
 from shwm_jax.analysis import plots, report, trajectory
+from shwm_jax.analysis.rows import order as order_rows
+from shwm_jax.analysis.rows import row_id, split_row, variant_of
 from shwm_jax.core import calibration
 from shwm_jax.core.algorithm import ppo_env_steps, pretrain_signature
 from shwm_jax.core.config import BASELINES, PAPER_VARIANTS, VARIANTS, Config
@@ -56,6 +61,9 @@ TABLE_VARIANTS = {
 RUN_ORDER = VARIANTS  # shwm-nm first: the variants sharing its pre-training reuse it
 PACKAGES = ("jax", "jaxlib", "flax", "optax", "distrax", "chex", "numpy", "scipy", "matplotlib", "gymnasium")
 EXTRA_CALIBRATION_KEYS = ("ece_scaled", "nll_scaled", "variance_scale")
+# Fields that only phase 1's data reads: a PPO baseline (no phases 1-2) is the same agent whatever
+# they are, so --append does not compare them for a baseline's row (tests/test_baselines.py).
+DATA_ONLY_FIELDS = ("collect_episodes", "train_frac", "val_frac")
 OUTPUT_FILES = (
     "experiment.json",
     "report.md",
@@ -289,7 +297,7 @@ def make_figures(out_dir, variants: Sequence[str], main_variant: str = "shwm-nm"
     }
     # Figs. 2 and 9 show the world model's uncertainty: a PPO baseline (a sweep of baselines only)
     # has none, and no ε schedule for Fig. 3's second axis.
-    if main_variant in hist and main_variant not in BASELINES:
+    if main_variant in hist and variant_of(main_variant) not in BASELINES:
         h = hist[main_variant]
         fig2 = {"wm_u_enc": h.get("wm_u_enc"), "wm_u_dyn": h.get("wm_u_dyn")}
         fig2.update({k: h.get(f"ppo_{k}") for k in ("u_enc", "u_dyn", "u_map", "u_total")})
@@ -385,9 +393,32 @@ def _jsonable_config(cfg) -> dict:
     return json.loads(json.dumps(results.to_jsonable(cfg.to_dict())))
 
 
-def prepare_append(args: Any, seeds: Sequence[int], eval_episodes: int) -> tuple[dict, list]:
+def own_overrides(entries: Sequence[str], base: Sequence[str], where: Path) -> dict[str, str]:
+    """The ``--set`` entries of an ``--append`` beyond the directory's own overrides ``base``
+    ({field: value as typed}): they name the command's rows (``analysis.rows``).  Every one of
+    ``base`` must be among ``entries`` (a value of its own is an override of the row's own); exit 2
+    naming the missing one."""
+    try:
+        have, want = sweep.parse_set(entries), sweep.parse_set(base)
+    except sweep.SweepError as e:
+        fail(str(e))
+    raw = {}
+    for tok in (t for e in entries for t in str(e).split()):
+        key, _, value = tok.partition("=")
+        raw[sweep.resolve_key(key, "--set")] = value
+    missing = [k for k in want if k not in have]
+    if missing:
+        fail(
+            f"--append: {where} was made with --set {' '.join(base)}, and this command's --set lacks "
+            f"{missing[0]}; allowed: the directory's --set entries, plus entries of the new rows' own"
+        )
+    return {k: raw[k] for k in have if want.get(k, object()) != have[k]}
+
+
+def prepare_append(args: Any, seeds: Sequence[int], eval_episodes: int) -> tuple[dict, list, dict]:
     """Check that ``--out`` holds an experiment this command may extend; returns (its experiment.json,
-    the trained variants it already has).  Nothing is written; every mismatch exits 2 naming the field."""
+    the trained rows it already has, this command's overrides beyond the directory's own:
+    ``own_overrides``).  Nothing is written; every mismatch exits 2 naming the field."""
     out = Path(args.out)
     exp_path = out / "experiment.json"
     if not exp_path.is_file() or not (out / "runs" / "references.json").is_file():
@@ -404,7 +435,6 @@ def prepare_append(args: Any, seeds: Sequence[int], eval_episodes: int) -> tuple
         "preset": args.preset,
         "seeds": list(seeds),
         "eval_episodes": eval_episodes,
-        "overrides": list(args.overrides),
     }
     for k, v in want.items():
         if experiment.get(k) != v:
@@ -412,24 +442,46 @@ def prepare_append(args: Any, seeds: Sequence[int], eval_episodes: int) -> tuple
                 f"--append: {k} {v!r} differs from {experiment.get(k)!r} recorded in {exp_path}; "
                 f"allowed: the same {k} as the run being extended"
             )
-    present = [v for v in VARIANTS if (out / "runs" / v / "metrics.json").is_file()]
-    # A present variant's stored config must be what this code builds for it now: otherwise the rows
+    base = list(experiment.get("overrides") or [])
+    own = own_overrides(args.overrides, base, out)
+    present = []
+    for d in sorted((out / "runs").iterdir()):
+        if (d / "metrics.json").is_file():
+            try:
+                if split_row(d.name)[0] in VARIANTS:
+                    present.append(d.name)
+            except ValueError:
+                pass  # not a row directory of this module
+    present = order_rows(present, RUN_ORDER)
+    # A present row's stored config must be what this code builds for it now: otherwise the rows
     # would come from two different configurations (a changed preset or default).  A field the stored
     # config lacks is a field added since; at its default it reproduces the code that had none.
     defaults = _jsonable_config(Config())
-    for v, cfg in build_configs(args, present).items():
-        stored = json.loads((out / "runs" / v / "config.json").read_text())["config"]
+    for r in present:
+        v, ov = split_row(r)
+        row_args = argparse_like(args, base + [f"{k}={x}" for k, x in ov.items()])
+        cfg = build_configs(row_args, [v])[v]
+        stored = json.loads((out / "runs" / r / "config.json").read_text())["config"]
         now = _jsonable_config(cfg)
         now = {k: x for k, x in now.items() if k in stored or x != defaults.get(k)}
         diff = sorted(k for k in set(stored) | set(now) if stored.get(k) != now.get(k))
+        if not cfg.uses_world_model:
+            diff = [k for k in diff if k not in DATA_ONLY_FIELDS]
         if diff:
             k = diff[0]
             fail(
-                f"--append: variant {v}'s config field {k} is {stored.get(k)!r} in {out / 'runs' / v} but "
+                f"--append: row {r}'s config field {k} is {stored.get(k)!r} in {out / 'runs' / r} but "
                 f"{now.get(k)!r} now ({len(diff)} field(s) differ: {', '.join(diff[:5])}); allowed: the "
                 "configuration the run was made with (use a new --out to start afresh)"
             )
-    return experiment, present
+    return experiment, present, own
+
+
+def argparse_like(args: Any, overrides: Sequence[str]) -> Any:
+    """``args`` with ``overrides`` as its ``--set`` entries (for ``build_configs``)."""
+    a = copy.copy(args)
+    a.overrides = list(overrides)
+    return a
 
 
 def check_datasets(configs: dict, num_seeds: int) -> None:
@@ -465,7 +517,7 @@ def run(args: Any, hooks: TestHooks = NO_HOOKS) -> Path:
     (out / "artifacts").mkdir(exist_ok=True)
     experiment = {
         "command": args.canonical_command(),
-        "preset": args.preset, "env": args.env, "seeds": seeds, "tables": args.tables, "variants": variants,
+        "preset": args.preset, "env": args.env, "seeds": seeds, "tables": args.tables, "variants": [],
         "eval_episodes": first.eval_episodes, "overrides": list(args.overrides),
         "versions": versions(), "environment": results.environment_info(), "code_version": _code_version(),
         "git_commit": git_commit(), "started": _now(), "finished": None,
@@ -501,11 +553,12 @@ def run(args: Any, hooks: TestHooks = NO_HOOKS) -> Path:
 def _run_append(args, t_start, configs, seeds, first, hooks: TestHooks = NO_HOOKS) -> Path:
     """``--append``: train the requested variants that ``--out`` lacks, keep the rest, rebuild the report."""
     out = Path(args.out)
-    experiment, present = prepare_append(args, seeds, first.eval_episodes)
-    todo = {v: c for v, c in configs.items() if v not in present}
-    for v in configs:
-        if v in present:
-            log(f"{v}: already in {out} (kept; delete {out / 'runs' / v} to train it again)")
+    experiment, present, own = prepare_append(args, seeds, first.eval_episodes)
+    configs = {row_id(v, own): c for v, c in configs.items()}
+    todo = {r: c for r, c in configs.items() if r not in present}
+    for r in configs:
+        if r in present:
+            log(f"{r}: already in {out} (kept; delete {out / 'runs' / r} to train it again)")
     refs = json.loads((out / "runs" / "references.json").read_text())
     previous_total = float(experiment["timing"].get("total_s") or 0.0)
     record = {
@@ -520,9 +573,9 @@ def _run_append(args, t_start, configs, seeds, first, hooks: TestHooks = NO_HOOK
     }
     experiment.setdefault("appended", []).append(record)
     experiment["tables"] = sorted(set(experiment.get("tables") or []) | set(args.tables))
-    trained = set(experiment.get("variants") or []) | set(present) | set(configs)
-    experiment["variants"] = [v for v in RUN_ORDER if v in trained]
+    # the rows that ran (or failed); a requested one is listed once it has
     experiment["failed"] = {k: e for k, e in (experiment.get("failed") or {}).items() if k not in todo}
+    experiment["variants"] = order_rows(set(present) | set(experiment["failed"]), RUN_ORDER)
     was_finished, experiment["finished"] = experiment.get("finished"), None
 
     def save_experiment():
@@ -532,7 +585,7 @@ def _run_append(args, t_start, configs, seeds, first, hooks: TestHooks = NO_HOOK
     save_experiment()
     log(f"{args.env}, preset {args.preset}: appending {', '.join(todo) or 'nothing'} to {out}")
     # of the variants that will have a run: an earlier append that stopped lists one without
-    main_variant = report.figure_variant([v for v in RUN_ORDER if v in present or v in todo])
+    main_variant = report.figure_variant(order_rows(set(present) | set(todo), RUN_ORDER))
     _train_variants(args, out, experiment, todo, seeds, refs, main_variant, save_experiment, hooks)
     record["finished"] = _now()
     if not todo:
@@ -573,6 +626,7 @@ def _train_variants(
             tout, timing, wall = run_variant(cfg, seeds, label, args.quiet, pretrained, hooks, keep, tb_base)
         except (NonFiniteError, InsufficientMemoryError) as e:
             experiment["failed"][v] = str(e)
+            _list_row(experiment, v)
             log(f"{label}: FAILED: {e}")
             save_experiment()
             continue
@@ -583,6 +637,7 @@ def _train_variants(
                 {"wm_params": tout.wm_params, "wm_hist": tout.wm_history, "wm_metrics": tout.wm_metrics},
             )
         metrics, per_seed = write_variant_run(out / "runs" / v, cfg, seeds, tout, timing, wall, refs)
+        _list_row(experiment, v)
         save_history(out / "artifacts" / f"history-{v}.npz", tout)
         if v == main_variant and args.figures and cfg.uses_world_model:
             experiment["trajectory"] = save_episode_artifacts(
@@ -609,6 +664,11 @@ def _train_variants(
             f"{ss['success_rate']['std']:.3f}"
         )
         save_experiment()
+
+
+def _list_row(experiment: dict, row: str) -> None:
+    """List ``row`` in ``experiment["variants"]`` (the rows that ran or failed, in run order)."""
+    experiment["variants"] = order_rows(set(experiment.get("variants") or []) | {row}, RUN_ORDER)
 
 
 def write_variant_run(d: Path, cfg, seeds, tout, timing: dict, wall: float, refs: dict) -> tuple[dict, list]:

@@ -2,7 +2,7 @@
 
 ``TBLog(base_dirs)`` writes, for every row (sweep point x seed) of a ``runner.SeedRunner``, the
 scalars of ``history.csv`` to ``<base>/tb/seed_<s>/`` (``base``: the run directory, a sweep point's
-directory or an experiments variant's ``runs/<variant>``), so ``tensorboard --logdir runs/``
+directory or an experiments variant's ``runs/<row>``), so ``tensorboard --logdir runs/``
 compares seeds and variants:
 
 * ``policy/<column>`` at step = the PPO update number (1, 2, ...): every per-update column of
