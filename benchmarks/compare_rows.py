@@ -1,10 +1,10 @@
 """Rows of one or more experiment directories against a reference row: per-seed values, two-sided
 Welch and permutation tests, Holm over the compared rows (``shwm_jax.analysis.stats``).
 
-    python benchmarks/compare_rows.py --against results/minigrid-memory-s8:ppo-mlp \
-        --rows results/minigrid-memory-s8:ppo-gru results/minigrid-memory-s8:shwm-nm \
-               results/minigrid-memory-s8:no-map results/minigrid-memory-s8:no-bonus \
-               results/minigrid-memory-s8-eta0:no-map \
+    python benchmarks/compare_rows.py --against results/minigrid-memory-s8-1.28m:ppo-mlp \
+        --rows results/minigrid-memory-s8-1.28m:ppo-gru results/minigrid-memory-s8-1.28m:shwm-nm \
+               results/minigrid-memory-s8-1.28m:no-map results/minigrid-memory-s8-1.28m:no-bonus \
+               results/minigrid-memory-s8-1.28m:no-map@eta=0 \
         --out benchmarks/results/minigrid_memory_s8_compare.json
 
 ``experiments``' report compares every row with ``shwm-nm`` inside one directory; this compares
@@ -29,7 +29,9 @@ BLOCKS = ("eval", "eval_sampled")
 def _spec(text: str) -> tuple[str, str]:
     d, sep, row = text.rpartition(":")
     if not sep or not d or not row:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected DIR:ROW, e.g. results/rooms:ppo-mlp")
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected DIR:ROW, e.g. results/gridnav-rooms-13x13-3.84m:ppo-mlp"
+        )
     return d, row
 
 
