@@ -1,6 +1,6 @@
 """TensorBoard overhead: phase-3 wall time with the per-seed event files on, against off, in one process.
 
-Issue 24's target: writing the TensorBoard scalars (``shwm_jax.run.tblog``) costs <= 2% of
+Target: writing the TensorBoard scalars (``shwm_jax.run.tblog``) costs <= 2% of
 phase-3 time (median of 5).  One ``runner.SeedRunner`` (its programs compile once; the first
 run, which also pre-trains, is the warm-up and is not timed) runs phase 3 ``--repeats`` times
 with the TensorBoard log on and as many times off, in alternating order (on/off, off/on, ...) so
@@ -51,7 +51,7 @@ from shwm_jax.run import tblog  # noqa: E402
 from shwm_jax.run.progress import chunk_rate  # noqa: E402
 from shwm_jax.run.runner import SeedRunner  # noqa: E402
 
-TARGET = 0.02  # <= 2% of phase-3 time (issue 24)
+TARGET = 0.02  # <= 2% of phase-3 time
 
 
 class TimedLog:

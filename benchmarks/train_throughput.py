@@ -15,7 +15,7 @@ Compile time is excluded from steps/s (one warm-up call first); the figure is th
 ``ppo_epochs x num_minibatches`` gradient steps' (one compiled minibatch gradient) / (T x E); the
 per-update plan and bootstrap are left out.  ``bound`` = the 2048^3 matmul's FLOP/s on one
 device / FLOPs per env step: an upper bound for a one-device run, whose small matmuls run slower
-than a large one.  Target (issue 12, 2-core CPU, default devices): >= 40,000 env steps/s for
+than a large one.  Target (2-core CPU, default devices): >= 40,000 env steps/s for
 ``shwm-nm`` at the Rooms budget's batch.  Writes JSON to ``benchmarks/results/train_throughput.json``.
 """
 
@@ -41,7 +41,7 @@ import envs  # noqa: E402
 from shwm_jax.core import ppo, world_model  # noqa: E402
 from shwm_jax.core.config import get_preset  # noqa: E402
 
-TARGET = 40_000  # env steps/s of shwm-nm at the Rooms budget's batch (issue 12)
+TARGET = 40_000  # env steps/s of shwm-nm at the Rooms budget's batch
 
 
 def median_time(fn, *args, repeats):

@@ -5,7 +5,7 @@ segment from its stored first hidden state reproduces the rollout's log-probabil
 (so the PPO ratio starts at 1, and the hidden state carried across segments is the one the loss
 sees); determinism; the chunked, sharded driver computes what ``train_fn`` computes; a baseline
 learns on a tiny env; a run of many updates per compiled chunk finishes (PureJaxRL's ppo_rnn hangs
-there under XLA:CPU, issue 23); ``train.py --variant`` end to end with its saved agent, the policy
+there under XLA:CPU); ``train.py --variant`` end to end with its saved agent, the policy
 object and the gymnasium loop, and a resumed run.
 """
 
@@ -176,7 +176,7 @@ def test_vmapped_gru_init_of_ten_seeds_does_not_deadlock():
 
 def test_gru_runs_many_updates_per_compiled_chunk():
     """PureJaxRL's ppo_rnn.py ported to flax >= 0.8 hangs under XLA:CPU once its update scan runs
-    >= 10 iterations (issue 23).  Here: 30 updates in chunks of 15 on 2 CPU devices (shard_map), in a
+    >= 10 iterations.  Here: 30 updates in chunks of 15 on 2 CPU devices (shard_map), in a
     subprocess with a time limit, so a hang fails the test instead of stalling the suite."""
     script = textwrap.dedent(
         """

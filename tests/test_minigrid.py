@@ -429,7 +429,7 @@ def test_oracle_follows_optimal_steps():
 # ------------------------------------------------------------------------ end to end
 @pytest.mark.parametrize("name", ["MiniGrid-DoorKey-8x8", "MiniGrid-FourRooms", "MiniGrid-Memory-S13"])
 def test_train_smoke_runs_end_to_end_on_each_task(tmp_path, name):
-    """Issue 25's target: every task of its tables runs from ``train.py --env``."""
+    """Every MiniGrid task of the tables runs from ``train.py --env``."""
     out = tmp_path / "run"
     env = {**os.environ, "SHWM_CODE_VERSION": "tests"}
     args = ["--preset", "smoke", "--env", name, "--num-seeds", "1", "--eval-episodes", "8"]

@@ -37,7 +37,7 @@ def orthogonal(scale: float = 1.0):
 
     Why not flax's: under XLA:CPU (jax 0.10) the vmapped initialisation of the GRU's three QR-based
     recurrent kernels deadlocked in 3 of 4 tries (every thread waiting on a futex in
-    ``block_until_ready``; issue 23 saw the same hang in PureJaxRL's ppo_rnn.py), while the same
+    ``block_until_ready``; PureJaxRL's ppo_rnn.py hangs the same way there), while the same
     program without LAPACK calls never did."""
 
     def init(key, shape, dtype=jnp.float32):

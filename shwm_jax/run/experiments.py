@@ -251,7 +251,7 @@ def save_episode_artifacts(art: Path, tout, cfg, seed: int, candidates: int, var
 
 
 # ----------------------------------------------------------------------------- figures
-SAMPLE_EFFICIENCY_ROWS = ("shwm-nm", "no-map", "ppo-gru", "ppo-mlp")  # Fig. 10's curves (issue 23)
+SAMPLE_EFFICIENCY_ROWS = ("shwm-nm", "no-map", "ppo-gru", "ppo-mlp")  # Fig. 10's curves
 
 
 def _env_steps_axis(run_dir: Path) -> tuple[int, int] | None:
