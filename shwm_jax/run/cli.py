@@ -468,6 +468,7 @@ def default_out_name(args: ExperimentsArgs) -> str:
     """``<env>-<budget>``: the directory name the results index's scheme gives these rows
     (``shwm_jax.analysis.index.scheme_name``), from the preset, env and ``--set`` overrides."""
     from shwm_jax.analysis.index import budget_name
+    from shwm_jax.core.algorithm import ppo_env_steps
     from shwm_jax.run import sweep
     from shwm_jax.run.plan import build_config
 
@@ -476,7 +477,7 @@ def default_out_name(args: ExperimentsArgs) -> str:
         cfg = build_config(args.preset, "shwm-nm", args.env, base=base)
     except ValueError as e:
         fail(str(e))
-    return f"{args.env.lower()}-{budget_name(cfg.num_envs * cfg.rollout_steps * cfg.num_updates)}"
+    return f"{args.env.lower()}-{budget_name(ppo_env_steps(cfg))}"
 
 
 def experiments_main(argv: Sequence[str] | None = None, prog: str | None = None) -> int:
