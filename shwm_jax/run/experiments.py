@@ -402,7 +402,7 @@ def own_overrides(entries: Sequence[str], base: Sequence[str], where: Path) -> d
         have, want = sweep.parse_set(entries), sweep.parse_set(base)
     except sweep.SweepError as e:
         fail(str(e))
-    raw = {sweep.resolve_key(k, "--set"): v for k, _, v in (t.partition("=") for t in sweep._tokens(entries))}
+    raw = {sweep.resolve_key(k, "--set"): v for k, _, v in (t.partition("=") for t in sweep.tokens(entries))}
     missing = [k for k in want if k not in have]
     if missing:
         fail(

@@ -104,7 +104,7 @@ def parse_value(name: str, raw: str, flag: str = "--sweep") -> Any:
     return s
 
 
-def _tokens(entries) -> list[str]:
+def tokens(entries) -> list[str]:
     out = []
     for e in entries:
         out += str(e).split()
@@ -114,7 +114,7 @@ def _tokens(entries) -> list[str]:
 def parse_set(entries) -> dict[str, Any]:
     """``["policy_lr=3e-4", "eta=0"]`` (or one space-separated string) -> {field: value}."""
     out: dict[str, Any] = {}
-    for tok in _tokens(entries):
+    for tok in tokens(entries):
         if "=" not in tok:
             raise SweepError(f"--set entry {tok!r} is invalid; allowed: KEY=VALUE (e.g. policy_lr=3e-4)")
         key, raw = tok.split("=", 1)
@@ -134,7 +134,7 @@ class Axis(NamedTuple):
 def parse_sweep(entries) -> list[Axis]:
     """``["policy_lr=1e-4,3e-4", "eta=0,0.01"]`` (or one space-separated string) -> axes."""
     axes: list[Axis] = []
-    for tok in _tokens(entries):
+    for tok in tokens(entries):
         if "=" not in tok:
             raise SweepError(f"--sweep entry {tok!r} is invalid; allowed: KEY=V1,V2,... (e.g. eta=0,0.01)")
         key, raw = tok.split("=", 1)
