@@ -65,7 +65,7 @@ SETTINGS = {
     # the heads also see a trainable embedding of the observation (Config.obs_embed_dim; not in the paper)
     "rooms-obs64": dict(preset="rooms", obs_embed_dim=64),
     "rooms-obs64-eps0": dict(preset="rooms", obs_embed_dim=64, eps_max=0.0, eps_min=0.0),
-    # the repaired agent (shwm-obs: obs embedding + potential-based bonus, eta = 0.1), smaller etas and eta = 0
+    # the repaired agent (shwm-obs: obs embedding + potential-based bonus, eta = 0.1), smaller etas, eta = 0
     "obs-rooms": dict(preset="rooms", variant="shwm-obs"),
     "obs-rooms-eta0": dict(preset="rooms", variant="shwm-obs-no-bonus"),
     "obs-rooms-eta003": dict(preset="rooms", variant="shwm-obs", eta=0.03),
