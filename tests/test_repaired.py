@@ -52,6 +52,29 @@ def test_the_variants_switch_the_same_settings_on_every_env(preset):
     assert experiments.variants_for([4], ["shwm-obs-no-map", "shwm-obs"]) == ["shwm-obs", "shwm-obs-no-map"]
 
 
+def test_the_eta_probe_settings_are_the_repaired_agent_with_only_eta_changed():
+    """benchmarks/rooms_tuning.py's ``obs-rooms*`` settings (the η probes of
+    docs/experiments/minigrid.md) are ``shwm-obs`` at the ``rooms`` preset, η set and nothing else."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("rooms_tuning", ROOT / "benchmarks" / "rooms_tuning.py")
+    tuning = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tuning)
+    for env_id in ("MiniGrid-FourRooms", "MiniGrid-DoorKey-8x8"):
+        ref = get_preset("rooms", env_id=env_id).for_variant("shwm-obs").replace(collect_episodes=150)
+        for name, eta in [
+            ("obs-rooms", 0.1),
+            ("obs-rooms-eta003", 0.03),
+            ("obs-rooms-eta001", 0.01),
+            ("obs-rooms-eta0", 0.0),
+        ]:
+            cfg = tuning.setting_config(name, env_id, {"collect_episodes": 150})
+            assert cfg.eta == eta, name
+            diff = {k for k, x in cfg.to_dict().items() if ref.to_dict()[k] != x}
+            assert diff <= {"eta", "variant"}, (name, diff)
+            assert algorithm.pretrain_signature(cfg) == algorithm.pretrain_signature(ref)
+
+
 @pytest.mark.parametrize("variant", ["shwm-obs", "shwm-obs-no-map"])
 def test_the_update_traces_on_every_env_preset(variant):
     """One PPO update of the repaired agent traces on every env preset (``jax.eval_shape``: no
