@@ -402,6 +402,21 @@ def test_append_refuses_a_different_run_and_writes_nothing(sweep, tmp_path, chan
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == snapshot
 
 
+def test_append_refuses_an_own_override_that_the_variant_replaces_and_writes_nothing(sweep, tmp_path):
+    """``shwm-obs`` sets ``eta`` itself, so ``--set eta=0.03`` would train a row named
+    ``shwm-obs@eta=0.03`` at the variant's η = 0.1: refused before anything is written."""
+    src, _ = sweep
+    out = tmp_path / "appended"
+    shutil.copytree(src, out)
+    snapshot = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    argv = (*_with_variants("shwm-obs"), "--set", "eta=0.03", "--out", str(out), "--append")
+    proc = _run_experiments(*argv, timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    assert "--set eta=0.03: variant shwm-obs sets eta = 0.1 itself" in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == snapshot
+
+
 def test_append_with_overrides_of_its_own_makes_a_row_named_by_them(sweep, tmp_path):
     """``--set`` beyond the directory's own overrides: a row ``shwm-nm@eta=0`` beside ``shwm-nm``
     (its own run directory, listed once it has run, labelled in the tables), sharing the kept

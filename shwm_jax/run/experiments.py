@@ -474,6 +474,22 @@ def prepare_append(args: Any, seeds: Sequence[int], eval_episodes: int) -> tuple
     return experiment, present, own
 
 
+def check_own_overrides(configs: dict, own: dict[str, str]) -> None:
+    """A row named for its own ``--set`` value (``<variant>@<key>=<value>``) must be trained at it:
+    the ``--set`` values are applied before each variant's switch, so a field the variant sets itself
+    (``eta`` of ``shwm-obs`` or ``no-bonus``) would carry the variant's value under the row's name.
+    Exit 2 naming the field, the variant and its value, before anything is written."""
+    wanted = sweep.parse_set([f"{k}={x}" for k, x in own.items()])
+    for v, cfg in configs.items():
+        for k, x in wanted.items():
+            if getattr(cfg, k) != x:
+                fail(
+                    f"--set {k}={own[k]}: variant {v} sets {k} = {getattr(cfg, k)!r} itself, so its row "
+                    f"{row_id(v, own)} would not be trained at {own[k]}; allowed: a field the variant "
+                    "does not set (train.py --variant V --set applies it after the variant)"
+                )
+
+
 def argparse_like(args: Any, overrides: Sequence[str]) -> Any:
     """``args`` with ``overrides`` as its ``--set`` entries (for ``build_configs``)."""
     a = copy.copy(args)
@@ -551,6 +567,7 @@ def _run_append(args, t_start, configs, seeds, first, hooks: TestHooks = NO_HOOK
     """``--append``: train the requested variants that ``--out`` lacks, keep the rest, rebuild the report."""
     out = Path(args.out)
     experiment, present, own = prepare_append(args, seeds, first.eval_episodes)
+    check_own_overrides(configs, own)
     configs = {row_id(v, own): c for v, c in configs.items()}
     todo = {r: c for r, c in configs.items() if r not in present}
     for r in configs:
