@@ -60,7 +60,7 @@ def make_config(preset: str, env_id: str, num_envs: int | None, variant: str = "
 
 
 def init_state(cfg):
-    _, params = envs.make(cfg.env_id)
+    _, params = cfg.make_env()
     wm = world_model.init_world_model(jax.random.PRNGKey(0), cfg, params.obs_shape)
     return wm, ppo.init_ppo(jax.random.PRNGKey(1), wm, cfg)
 

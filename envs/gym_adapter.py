@@ -11,11 +11,18 @@ tasks): a single ``gymnasium.Env`` and a JAX ``VectorEnv``.
 ``SyncVectorEnv``'s ``final_obs`` / ``final_info`` conventions, rewards, info keys and dtypes.
 The env of a preset is ``envs.make``'s (``GridNav`` or ``envs.minigrid.MiniGrid``; the class names
 stay).  Observation space ``Box(0, params.obs_high, params.obs_shape, float32)`` (GridNav:
-``max(1, noise_scale)``); action space ``Discrete(params.num_actions)``; an action outside it raises
-``ValueError``; info always has ``optimal_steps``, ``episode_return`` and
-``episode_length``.  ``register_all()`` registers every ``envs.PRESETS`` entry as
-``shwm/<preset>-v0`` (no ``TimeLimit``).  Every choice in full: docs/design-choices.md,
-"envs.gym_adapter".
+``max(1, noise_scale)``; MiniGrid with ``observation="grid"``), except for the MiniGrid tasks with
+their default egocentric view: MiniGrid's own ``Dict({"image": Box(0, 255, (view, view, 3), uint8),
+"direction": Discrete(4)})`` (``MiniGrid.minigrid_obs``: Farama ``gen_obs()`` without
+``"mission"``; batched ``image`` uint8[B, view, view, 3], ``direction`` int64[B]), so code written
+for Farama MiniGrid's image and direction (``minigrid.wrappers.ImgObsWrapper`` included) runs on it
+unchanged, and
+``envs.minigrid.planes_from_minigrid`` turns it into the float planes the agent is trained on.
+Action space ``Discrete(params.num_actions)``; an action outside it raises ``ValueError``; info
+always has ``optimal_steps``, ``episode_return``, ``episode_length`` and ``agent_pos`` (int32
+(row, col) of the agent's cell, which the egocentric view does not show and the neural map writes
+at).  ``register_all()`` registers every ``envs.PRESETS`` entry as ``shwm/<preset>-v0`` (no
+``TimeLimit``).  Every choice in full: docs/design-choices.md, "envs.gym_adapter".
 """
 
 from __future__ import annotations
@@ -34,6 +41,7 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
 from envs.grid_nav import EnvParams, EnvState
+from envs.minigrid import MiniGridParams
 
 NAMESPACE = "shwm"
 VERSION = 0
@@ -57,16 +65,51 @@ def _make(preset: str, overrides: dict[str, Any]):
     return make(preset, **overrides)
 
 
-def _observation_space(params) -> spaces.Box:
+def _minigrid_dict(params) -> bool:
+    """Whether the observation handed out is MiniGrid's own Dict (egocentric MiniGrid params)."""
+    return isinstance(params, MiniGridParams) and params.observation == "egocentric"
+
+
+def _observation_space(params) -> spaces.Space:
+    if _minigrid_dict(params):  # MiniGrid's own (minigrid.minigrid_env.MiniGridEnv), without "mission"
+        v = params.view_size
+        return spaces.Dict(
+            {"image": spaces.Box(0, 255, (v, v, 3), np.uint8), "direction": spaces.Discrete(4)}
+        )
     return spaces.Box(low=0.0, high=params.obs_high, shape=params.obs_shape, dtype=np.float32)
 
 
+def _handout(env, obs: jax.Array, state, params):
+    """The observation to hand out (traced, one state): ``env.minigrid_obs`` for egocentric MiniGrid
+    params, else ``obs`` (the float planes)."""
+    return env.minigrid_obs(state, params) if _minigrid_dict(params) else obs
+
+
+def _host_obs(obs, params):
+    """One observation on the host: MiniGrid's ``{"image": uint8, "direction": int}`` or float32."""
+    if _minigrid_dict(params):
+        return {"image": np.array(obs["image"], dtype=np.uint8), "direction": int(obs["direction"])}
+    return np.array(obs, dtype=np.float32)
+
+
+def _host_obs_batch(obs, params):
+    """A batch on the host: ``{"image": uint8[B, v, v, 3], "direction": int64[B]}`` or float32[B, ...]
+    (the layout ``batch_space`` / ``SyncVectorEnv`` give)."""
+    if _minigrid_dict(params):
+        return {
+            "image": np.array(obs["image"], dtype=np.uint8),
+            "direction": np.array(obs["direction"], np.int64),
+        }
+    return np.array(obs, dtype=np.float32)
+
+
 def _info(state: EnvState) -> dict[str, Any]:
-    """Host-side info of the current episode (plain Python numbers)."""
+    """Host-side info of the current episode (plain Python numbers; ``agent_pos`` int32 (row, col))."""
     return {
         "optimal_steps": int(state.episode_optimal_steps),
         "episode_return": float(state.episode_return),
         "episode_length": int(state.time),
+        "agent_pos": np.array(state.agent_pos, dtype=np.int32),
     }
 
 
@@ -75,14 +118,14 @@ def _info(state: EnvState) -> dict[str, Any]:
 def _reset(env, key: jax.Array, params: EnvParams):
     key, sub = jax.random.split(key)
     obs, state = env.reset(sub, params)
-    return key, obs, state
+    return key, _handout(env, obs, state, params), state
 
 
 @functools.partial(jax.jit, static_argnums=0)
 def _step_env(env, key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams):
     key, sub = jax.random.split(key)
     obs, state, reward, terminated, truncated, _ = env.step_env(sub, state, action, params)
-    return key, obs, state, reward, terminated, truncated
+    return key, _handout(env, obs, state, params), state, reward, terminated, truncated
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -94,16 +137,36 @@ def _render(env, state: EnvState, params: EnvParams):
 def _reset_batch_jit(env, key: jax.Array, params: EnvParams, num_envs: int):
     key, sub = jax.random.split(key)
     obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(sub, num_envs), params)
-    return key, obs, state
+    return key, jax.vmap(lambda o, s: _handout(env, o, s, params))(obs, state), state
+
+
+def _step_one(env, key: jax.Array, state, action: jax.Array, params):
+    """``env.step`` (same-step auto-reset) with the observations handed out (``_handout``), and
+    ``info["agent_pos"]``: ``info["final_obs"]`` and ``info["agent_pos"]`` describe the state the step
+    reached before the reset.  ``env.step`` returns only the selected state, so the cell is read off
+    the agent channel (0) of the float ``final_obs`` (GridNav, MiniGrid's grid frame); the egocentric
+    MiniGrid view has none, so that state is recomputed by ``env.transition`` with ``MiniGrid.step``'s
+    move key (its dynamics are deterministic; the repeated transition is cheap next to the reset)."""
+    obs, new_state, reward, terminated, truncated, info = env.step(key, state, action, params)
+    info = dict(info)
+    if _minigrid_dict(params):
+        stepped = env.transition(jax.random.split(key)[0], state, action, params)[0]
+        info["final_obs"] = env.minigrid_obs(stepped, params)
+        info["agent_pos"] = stepped.agent_pos
+    else:
+        agent = info["final_obs"][..., 0]
+        flat = jnp.argmax(agent.reshape(-1))
+        info["agent_pos"] = jnp.stack([flat // agent.shape[1], flat % agent.shape[1]]).astype(jnp.int32)
+    return _handout(env, obs, new_state, params), new_state, reward, terminated, truncated, info
 
 
 @functools.partial(jax.jit, static_argnums=0)
 def _step_batch_jit(env, key: jax.Array, state: EnvState, actions: jax.Array, params: EnvParams):
     key, sub = jax.random.split(key)
     keys = jax.random.split(sub, actions.shape[0])
-    obs, new_state, reward, terminated, truncated, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
-        keys, state, actions, params
-    )
+    obs, new_state, reward, terminated, truncated, info = jax.vmap(
+        lambda k, s, a: _step_one(env, k, s, a, params)
+    )(keys, state, actions)
     return key, obs, new_state, reward, terminated, truncated, info
 
 
@@ -205,7 +268,7 @@ class GridNavEnv(gymnasium.Env):
         key, obs, state = _reset(self.env, _seed_key(self.np_random), self.params)
         self._key, self._state = key, state
         obs, state = jax.device_get((obs, state))
-        return np.array(obs, dtype=np.float32), _info(state)
+        return _host_obs(obs, self.params), _info(state)
 
     def step(self, action):
         a = _as_action(action, self.params.num_actions)
@@ -216,7 +279,7 @@ class GridNavEnv(gymnasium.Env):
         )
         self._key, self._state = key, state
         obs, state, reward, term, trunc = jax.device_get((obs, state, reward, terminated, truncated))
-        return np.array(obs, dtype=np.float32), float(reward), bool(term), bool(trunc), _info(state)
+        return _host_obs(obs, self.params), float(reward), bool(term), bool(trunc), _info(state)
 
     def render(self):
         if self.render_mode is None:
@@ -281,6 +344,8 @@ class GridNavVectorEnv(gymnasium.vector.VectorEnv):
             "_episode_return": ones.copy(),
             "episode_length": np.asarray(state.time, dtype=np.int64),
             "_episode_length": ones.copy(),
+            "agent_pos": np.array(state.agent_pos, dtype=np.int32),
+            "_agent_pos": ones.copy(),
         }
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -288,7 +353,7 @@ class GridNavVectorEnv(gymnasium.vector.VectorEnv):
         key, obs, state = _reset_batch_jit(self.env, _seed_key(self.np_random), self.params, self.num_envs)
         self._key, self._state = key, state
         obs, state = jax.device_get((obs, state))
-        return np.array(obs, dtype=np.float32), self._batch_info(state)
+        return _host_obs_batch(obs, self.params), self._batch_info(state)
 
     def step(self, actions):
         acts = _as_actions(actions, self.num_envs, self.params.num_actions)
@@ -306,10 +371,17 @@ class GridNavVectorEnv(gymnasium.vector.VectorEnv):
         infos = self._batch_info(host_state)
         done = terminated | truncated
         if np.any(done):
+            # SyncVectorEnv's final_obs: an object array holding each ended env's own observation
             final_obs = np.full(self.num_envs, fill_value=None, dtype=object)
-            final_np = np.asarray(info["final_obs"], dtype=np.float32)
+            final_np = _host_obs_batch(info["final_obs"], self.params)
             for i in np.flatnonzero(done):
-                final_obs[i] = np.array(final_np[i])
+                if isinstance(final_np, dict):  # as GridNavEnv hands it out
+                    final_obs[i] = {
+                        "image": np.array(final_np["image"][i]),
+                        "direction": int(final_np["direction"][i]),
+                    }
+                else:
+                    final_obs[i] = np.array(final_np[i])
             final_info = {}
             fields = (
                 ("optimal_steps", np.int64),
@@ -319,11 +391,14 @@ class GridNavVectorEnv(gymnasium.vector.VectorEnv):
             for name, dtype in fields:
                 final_info[name] = np.where(done, np.asarray(info[name], dtype=dtype), dtype(0))
                 final_info[f"_{name}"] = done.copy()
+            pos = np.asarray(info["agent_pos"], dtype=np.int32)
+            final_info["agent_pos"] = np.where(done[:, None], pos, np.int32(0))
+            final_info["_agent_pos"] = done.copy()
             infos.update(
                 final_obs=final_obs, _final_obs=done.copy(), final_info=final_info, _final_info=done.copy()
             )
         return (
-            np.array(obs, dtype=np.float32),
+            _host_obs_batch(obs, self.params),
             np.asarray(reward, dtype=np.float64),  # SyncVectorEnv's reward dtype
             terminated,
             truncated,

@@ -12,14 +12,22 @@ are xminigrid's.  What the adapter adds:
   3 pickup, 4 drop, 5 toggle (MiniGrid's 6 ``done`` is a no-op there and xminigrid has none), sent
   to xminigrid as ``XM_ACTION[a]`` (its 0 forward, 1 turn right, 2 turn left, 3 pick up, 4 put
   down, 5 toggle).  An action outside 0..5 is a no-op that takes a step (as GridNav's).
-* **Observation** float32 ``[H, W, C]`` in the *grid* frame, so the neural map writes at the true
-  cell: channel 0 the agent's cell (one-hot, as GridNav's channel 0), 1-4 its heading (up, right,
-  down, left; one-hot on the agent's cell), 5 whether it carries an object (on its cell; xminigrid's
-  egocentric view does not show the pocket), then one plane per tile type of ``params.tiles`` that
-  is 1 where a cell of the agent's current ``view_size`` x ``view_size`` view holds that tile, 0
-  outside the view.  The view is xminigrid's (``transparent_field_of_view``: the square ahead of
-  the agent, the agent on its back row's middle, no occlusion), placed at the cells it covers.
-  Colours are left out: in these tasks each tile type has one colour (tests/test_minigrid.py).
+* **Observation** (``MiniGridParams.observation``): ``"egocentric"`` (default) is MiniGrid's own
+  view, what a MiniGrid agent sees: the ``view_size`` x ``view_size`` square ahead of the agent,
+  rotated so that the agent stands on its bottom row's middle facing up; transparent by default
+  (xminigrid's ``transparent_field_of_view``; ``see_through_walls=False`` hides what walls and
+  closed doors occlude, as Farama MiniGrid does).  ``minigrid_obs`` gives it in MiniGrid's own
+  encoding (``image`` uint8[view, view, 3] indexed [x, y] with (object, colour, state) as
+  ``minigrid.core.constants``, and ``direction``); the networks get float32 ``[view, view, C]``
+  planes made from that image (``planes_from_minigrid``, the same function a saved policy applies
+  to a gymnasium observation): one plane per tile type of ``params.tiles`` (the agent's own cell
+  shows what it carries, as in MiniGrid), then its heading (4 planes: up, right, down, left) and
+  whether it carries an object, each broadcast over the view.  ``"grid"`` is the earlier
+  grid-frame observation ``[H, W, C]``: channel 0 the agent's cell, 1-4 its heading (one-hot on
+  its cell), 5 carrying, then one plane per tile type that is 1 where a cell of the current view
+  holds that tile, 0 outside the view.  Colours are left out of the planes: in these tasks each
+  tile type has one colour (tests/test_minigrid.py).  The neural map writes at the env state's
+  ``agent_pos`` whichever observation the encoder sees.
 * **Reward / end**: xminigrid's (``1 - 0.9 t / max_steps`` on success, else 0); ``terminated`` is
   xminigrid's, ``truncated`` = xminigrid's and not terminated (docs/design.md §2's convention; on the
   last step a success counts as terminated only).  Memory also terminates at the wrong object
@@ -58,6 +66,24 @@ NUM_ACTIONS = len(ACTION_NAMES)
 XM_ACTION = np.array([2, 1, 0, 3, 4, 5], dtype=np.int32)  # MiniGrid action -> xminigrid action
 FIXED_CHANNELS = 6  # agent, 4 headings, carrying
 UNREACHABLE = 1 << 20  # optimal_steps when success cannot be reached
+OBSERVATIONS = ("egocentric", "grid")  # MiniGridParams.observation
+EGO_FIXED_CHANNELS = 5  # the egocentric planes after the tiles: 4 headings, carrying
+
+# MiniGrid's (Farama) encoding, minigrid.core.constants: OBJECT_TO_IDX, COLOR_TO_IDX, STATE_TO_IDX
+MG_UNSEEN, MG_EMPTY, MG_WALL, MG_DOOR, MG_KEY, MG_BALL, MG_BOX, MG_GOAL = 0, 1, 2, 4, 5, 6, 7, 8
+# xminigrid tile -> MiniGrid object (-1: no MiniGrid object: pyramid, hex, star) and door state
+MG_OBJECT = np.array([MG_UNSEEN, MG_EMPTY, MG_WALL, MG_BALL, MG_BOX, -1, MG_GOAL, MG_KEY,
+                      MG_DOOR, MG_DOOR, MG_DOOR, -1, -1], np.int32)  # fmt: skip
+MG_STATE = np.zeros(13, np.int32)
+MG_STATE[[DOOR_OPEN, DOOR_CLOSED, DOOR_LOCKED]] = (0, 1, 2)
+# xminigrid colour -> MiniGrid colour (red 0, green 1, blue 2, purple 3, yellow 4, grey 5); xminigrid's
+# empty, black (its floor), orange, white, brown and pink have none and encode as 0
+MG_COLOR = np.array([0, 0, 1, 2, 3, 4, 5, 0, 0, 0, 0, 0], np.int32)
+# MiniGrid (object, state) -> xminigrid tile (EMPTY: unseen or no tile of these tasks)
+XM_TILE = np.zeros((11, 3), np.int32)
+XM_TILE[MG_EMPTY], XM_TILE[MG_WALL], XM_TILE[MG_BALL], XM_TILE[MG_BOX] = FLOOR, WALL, BALL, SQUARE
+XM_TILE[MG_GOAL], XM_TILE[MG_KEY] = GOAL, KEY
+XM_TILE[MG_DOOR] = (DOOR_OPEN, DOOR_CLOSED, DOOR_LOCKED)
 
 # task -> (xminigrid module, class)
 TASKS = {
@@ -78,6 +104,9 @@ class MiniGridParams:
     ``task`` picks xminigrid's environment class; ``height``, ``width``, ``view_size`` and
     ``max_steps`` are passed to it; ``tiles`` lists the tile types the observation has a plane
     for (a tile type not listed is invisible, so a preset lists every type its task can show).
+    ``observation``: ``"egocentric"`` (MiniGrid's view, the default) or ``"grid"`` (the grid frame;
+    module docstring); ``see_through_walls``: whether the egocentric view shows cells behind walls
+    and closed doors (True: xminigrid's transparent view; False: MiniGrid's occlusion).
     ``optimal_steps_at_reset``: whether ``reset_env`` computes the episode's ``optimal_steps``
     (a breadth-first search over the grid); False leaves ``episode_optimal_steps`` at -1 (not
     computed).  ``step`` resets every episode of a batch at every step and selects, so the search
@@ -92,6 +121,8 @@ class MiniGridParams:
     max_steps: int = struct.field(pytree_node=False, default=100)
     tiles: tuple = struct.field(pytree_node=False, default=(FLOOR, WALL, GOAL))
     optimal_steps_at_reset: bool = struct.field(pytree_node=False, default=True)
+    observation: str = struct.field(pytree_node=False, default="egocentric")
+    see_through_walls: bool = struct.field(pytree_node=False, default=True)
 
     def __post_init__(self):
         if self.task not in TASKS:
@@ -125,12 +156,28 @@ class MiniGridParams:
                 f"MiniGridParams.optimal_steps_at_reset={self.optimal_steps_at_reset!r} is invalid; "
                 "allowed: True or False"
             )
+        if self.observation not in OBSERVATIONS:
+            raise ValueError(
+                f"MiniGridParams.observation={self.observation!r} is invalid; "
+                f"allowed: {', '.join(OBSERVATIONS)}"
+            )
+        if not isinstance(self.see_through_walls, bool):
+            raise ValueError(
+                f"MiniGridParams.see_through_walls={self.see_through_walls!r} is invalid; "
+                "allowed: True or False"
+            )
         tiles = tuple(self.tiles)
         bad = any(not _is_int(t) or not (FLOOR <= t <= STAR) for t in tiles)
         if not tiles or bad or len(set(tiles)) < len(tiles):
             raise ValueError(
                 f"MiniGridParams.tiles={self.tiles!r} is invalid; allowed: distinct tile ids in "
                 f"{FLOOR}..{STAR} ({', '.join(f'{i} {n}' for i, n in enumerate(TILE_NAMES) if i)})"
+            )
+        if self.observation == "egocentric" and any(MG_OBJECT[t] < 0 for t in tiles):
+            raise ValueError(
+                f"MiniGridParams.tiles={self.tiles!r} lists a tile that MiniGrid's encoding has no object "
+                "for (pyramid, hex, star); allowed with observation='egocentric': "
+                + ", ".join(f"{i} {n}" for i, n in enumerate(TILE_NAMES) if i and MG_OBJECT[i] >= 0)
             )
 
     # the attributes the core reads from any env's params
@@ -149,18 +196,25 @@ class MiniGridParams:
 
     @property
     def num_channels(self) -> int:
-        return FIXED_CHANNELS + len(self.tiles)
+        fixed = EGO_FIXED_CHANNELS if self.observation == "egocentric" else FIXED_CHANNELS
+        return fixed + len(self.tiles)
 
     @property
     def obs_shape(self) -> tuple[int, int, int]:
+        if self.observation == "egocentric":
+            return (self.view_size, self.view_size, self.num_channels)
         return (self.height, self.width, self.num_channels)
 
     @property
     def channel_names(self) -> tuple[str, ...]:
-        """The observation's channels in order: agent, its heading (4), carrying, then one per tile of
-        ``tiles`` (``TILE_NAMES``; the wall plane is named ``walls``, as GridNav's, for Fig. 7)."""
-        fixed = ("agent", "heading_up", "heading_right", "heading_down", "heading_left", "carrying")
-        return fixed + tuple("walls" if t == WALL else TILE_NAMES[t] for t in self.tiles)
+        """The observation's channels in order (``TILE_NAMES``; the wall plane is named ``walls``, as
+        GridNav's, for Fig. 7): egocentric: one per tile of ``tiles``, the heading (4), carrying;
+        grid: agent, its heading (4), carrying, then one per tile."""
+        heading = ("heading_up", "heading_right", "heading_down", "heading_left")
+        tiles = tuple("walls" if t == WALL else TILE_NAMES[t] for t in self.tiles)
+        if self.observation == "egocentric":
+            return tiles + heading + ("carrying",)
+        return ("agent", *heading, "carrying") + tiles
 
     @property
     def obs_high(self) -> float:
@@ -237,6 +291,61 @@ def view_mask(pos: jax.Array, direction: jax.Array, height: int, width: int, vie
     rows = (jnp.arange(height) >= r0) & (jnp.arange(height) < r0 + view)
     cols = (jnp.arange(width) >= c0) & (jnp.arange(width) < c0 + view)
     return rows[:, None] & cols[None, :]
+
+
+def egocentric_view(state: MiniGridState, params: MiniGridParams) -> jax.Array:
+    """uint8[view, view, 2] (xminigrid tile, colour) of the agent's view, rows from the farthest, the
+    agent on ``[view - 1, view // 2]`` facing up (xminigrid's ``crop_field_of_view`` and
+    ``align_with_up``), as MiniGrid shows it: cells off the grid are grey walls, cells hidden by a
+    wall or a closed door are ``EMPTY`` (unseen) unless ``params.see_through_walls``, and the
+    agent's own cell holds what it carries (black floor when nothing)."""
+    obs = _xminigrid("xminigrid.core.observation")
+    v = params.view_size
+    crop = obs.crop_field_of_view(state.xm.grid, state.xm.agent, v, v)  # off the grid: EMPTY
+    wall = jnp.array([WALL, 6], jnp.uint8)  # grey, as MiniGrid's grid.slice fills it
+    crop = jnp.where(crop[..., :1] == EMPTY, wall, crop)
+    view = obs.align_with_up(crop, state.xm.agent.direction)
+    if not params.see_through_walls:
+        seen = obs.generate_viz_mask_minigrid(view)
+        view = jnp.where(seen[..., None], view, jnp.uint8(EMPTY))
+    pocket = state.xm.agent.pocket.astype(jnp.uint8)
+    here = jnp.where(pocket[0] == EMPTY, jnp.array([FLOOR, 7], jnp.uint8), pocket)
+    return view.at[v - 1, v // 2].set(here)
+
+
+def minigrid_direction(direction: jax.Array) -> jax.Array:
+    """MiniGrid's heading (0 right, 1 down, 2 left, 3 up) of xminigrid's (0 up, 1 right, 2 down, 3 left)."""
+    return (jnp.asarray(direction, jnp.int32) + 3) % 4
+
+
+def minigrid_image(state: MiniGridState, params: MiniGridParams) -> jax.Array:
+    """uint8[view, view, 3]: the view in MiniGrid's encoding (``gen_obs()["image"]``: indexed [x, y],
+    (object, colour, state) per ``minigrid.core.constants``; unseen (0, 0, 0), empty floor
+    (1, 0, 0), door state 0 open, 1 closed, 2 locked)."""
+    view = egocentric_view(state, params).astype(jnp.int32)
+    tile, colour = view[..., 0], view[..., 1]
+    obj = jnp.asarray(MG_OBJECT)[tile]
+    plain = (obj == MG_UNSEEN) | (obj == MG_EMPTY)
+    colour = jnp.where(plain, 0, jnp.asarray(MG_COLOR)[colour])
+    image = jnp.stack([jnp.maximum(obj, 0), colour, jnp.asarray(MG_STATE)[tile]], axis=-1)
+    return jnp.swapaxes(image, 0, 1).astype(jnp.uint8)  # [row, col] -> MiniGrid's [x, y]
+
+
+def planes_from_minigrid(image: jax.Array, direction: jax.Array, params: MiniGridParams) -> jax.Array:
+    """float32[view, view, C] network planes of a MiniGrid observation (``image`` uint8[view, view, 3]
+    indexed [x, y], ``direction`` MiniGrid's heading): one plane per tile of ``params.tiles``, rows from
+    the farthest (the agent on the bottom row's middle), then the heading (up, right, down, left)
+    and carrying, broadcast over the view.  Leading axes are batch axes."""
+    image = jnp.swapaxes(jnp.asarray(image, jnp.int32), -3, -2)  # [x, y] -> [row, col]
+    obj = jnp.clip(image[..., 0], 0, XM_TILE.shape[0] - 1)
+    tile = jnp.asarray(XM_TILE)[obj, jnp.clip(image[..., 2], 0, 2)]
+    planes = tile[..., None] == jnp.asarray(params.tiles, jnp.int32)
+    v = params.view_size
+    carrying = image[..., v - 1, v // 2, 0] > MG_EMPTY  # MiniGrid shows the carried object there
+    heading = (jnp.asarray(direction, jnp.int32) + 1) % 4  # -> xminigrid's 0 up, 1 right, 2 down, 3 left
+    fixed = jnp.concatenate([heading[..., None] == jnp.arange(4), carrying[..., None]], axis=-1)
+    fixed = jnp.broadcast_to(fixed[..., None, None, :], planes.shape[:-1] + (EGO_FIXED_CHANNELS,))
+    return jnp.concatenate([planes, fixed], axis=-1).astype(jnp.float32)
 
 
 def _cell(pos: jax.Array, height: int, width: int) -> jax.Array:
@@ -393,8 +502,11 @@ class MiniGrid:
 
     # ------------------------------------------------------------ observation
     def get_obs(self, state: MiniGridState, params: MiniGridParams) -> jax.Array:
-        """float32[H, W, C]: agent, heading (4), carrying, then one plane per tile of ``params.tiles``
-        inside the view (module docstring)."""
+        """float32 planes of ``params.observation`` (module docstring): egocentric ``[view, view, C]``
+        (``planes_from_minigrid`` of ``minigrid_obs``), or the grid frame ``[H, W, C]``."""
+        if params.observation == "egocentric":
+            mg = self.minigrid_obs(state, params)
+            return planes_from_minigrid(mg["image"], mg["direction"], params)
         h, w = params.height, params.width
         agent = _cell(state.agent_pos, h, w)
         heading = agent[..., None] & (jnp.arange(4) == state.direction)
@@ -405,6 +517,12 @@ class MiniGrid:
         return jnp.concatenate([agent[..., None], heading, carrying[..., None], tiles], axis=-1).astype(
             jnp.float32
         )
+
+    @staticmethod
+    def minigrid_obs(state: MiniGridState, params: MiniGridParams) -> dict[str, jax.Array]:
+        """MiniGrid's own observation of ``state``: ``{"image": uint8[view, view, 3], "direction": int32}``
+        (``minigrid_image``, ``minigrid_direction``), whatever ``params.observation`` is."""
+        return {"image": minigrid_image(state, params), "direction": minigrid_direction(state.direction)}
 
     # ------------------------------------------------------------------- step
     def transition(
@@ -553,8 +671,13 @@ __all__ = [
     "MiniGrid",
     "MiniGridParams",
     "MiniGridState",
+    "OBSERVATIONS",
     "cost_to_go",
+    "egocentric_view",
+    "minigrid_direction",
+    "minigrid_image",
     "oracle_policy",
+    "planes_from_minigrid",
     "random_policy",
     "view_mask",
 ]

@@ -402,19 +402,75 @@ def test_append_refuses_a_different_run_and_writes_nothing(sweep, tmp_path, chan
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == snapshot
 
 
-def test_append_refuses_an_own_override_that_the_variant_replaces_and_writes_nothing(sweep, tmp_path):
-    """``shwm-obs`` sets ``eta`` itself, so ``--set eta=0.03`` would train a row named
-    ``shwm-obs@eta=0.03`` at the variant's η = 0.1: refused before anything is written."""
+def test_own_overrides_apply_after_the_variant_s_switch_the_directory_s_before():
+    """An ``--append`` row's own ``--set`` entries are applied after the variant's switch, so
+    ``shwm-obs@eta=0.03`` is trained at η = 0.03 (not the variant's 0.1) with the rest of the
+    switch kept; the directory's own are applied before it, so ``no-bonus`` stays at η = 0 and
+    ``shwm-obs`` at 0.1 in a directory made with ``--set eta=0.05``."""
+    args = cli.parse_experiments_args([*_with_variants("shwm-obs"), "--set", "eta=0.05", "wm_epochs=2"])
+    variants = ["shwm-nm", "no-bonus", "shwm-obs"]
+    plain = experiments.build_configs(args, variants)  # a new directory: every --set is its own
+    assert {v: c.eta for v, c in plain.items()} == {"shwm-nm": 0.05, "no-bonus": 0.0, "shwm-obs": 0.1}
+    experiment = {"overrides": ["eta=0.05", "wm_epochs=2"]}
+    assert {v: c.eta for v, c in experiments.append_configs(args, variants, experiment, {}).items()} == {
+        "shwm-nm": 0.05,
+        "no-bonus": 0.0,
+        "shwm-obs": 0.1,
+    }
+    rows = experiments.append_configs(args, variants, experiment, {"eta": "0.03"})
+    assert {v: c.eta for v, c in rows.items()} == {"shwm-nm": 0.03, "no-bonus": 0.03, "shwm-obs": 0.03}
+    obs = rows["shwm-obs"]
+    assert (obs.variant, obs.bonus, obs.obs_embed_dim, obs.wm_epochs) == ("shwm-obs", "potential", 64, 2)
+
+
+def test_an_own_override_the_variant_cannot_take_exits_2(capsys):
+    """``Config.validate`` still judges the row's config: a baseline has no bonus to weigh."""
+    args = cli.parse_experiments_args(_with_variants("ppo-mlp"))
+    with pytest.raises(SystemExit) as e:
+        experiments.append_configs(args, ["ppo-mlp"], {"overrides": []}, {"eta": "0.03"})
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "do not apply to the baseline 'ppo-mlp'" in err, err
+    assert "(variant ppo-mlp, row ppo-mlp@eta=0.03)" in err, err
+
+
+def test_append_refuses_an_own_override_of_the_variant_and_writes_nothing(sweep, tmp_path, capsys):
     src, _ = sweep
     out = tmp_path / "appended"
     shutil.copytree(src, out)
     snapshot = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
-    argv = (*_with_variants("shwm-obs"), "--set", "eta=0.03", "--out", str(out), "--append")
-    proc = _run_experiments(*argv, timeout=300)
-    assert proc.returncode == 2, proc.stderr
-    assert "--set eta=0.03: variant shwm-obs sets eta = 0.1 itself" in proc.stderr, proc.stderr
-    assert "Traceback" not in proc.stderr
+    argv = [*_with_variants("shwm-nm"), "--set", "variant=no-map", "--out", str(out), "--append"]
+    with pytest.raises(SystemExit) as e:
+        experiments.run(cli.parse_experiments_args(argv))
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "--set variant=no-map: a row's variant is" in err, err
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == snapshot
+
+
+def test_append_trains_an_own_override_of_a_field_the_variant_sets(sweep, tmp_path):
+    """``--variants shwm-obs --set eta=0.03 --append``: the row ``shwm-obs@eta=0.03`` is trained, and
+    recorded, at η = 0.03 (``shwm-obs`` itself sets η = 0.1), sharing the kept pre-training."""
+    src, _ = sweep
+    out = tmp_path / "appended"
+    shutil.copytree(src, out)
+    argv = (*_with_variants("shwm-obs"), "--set", "eta=0.03", "--out", str(out), "--append")
+    proc = _run_experiments(*argv, "--no-tensorboard", "--no-figures")
+    assert proc.returncode == 0, proc.stderr
+    assert "shwm-obs@eta=0.03 (1/1): phases 1-2 from pretrained/" in proc.stderr
+    row = out / "runs" / "shwm-obs@eta=0.03"
+    cfg = load(row / "config.json")["config"]
+    assert (cfg["variant"], cfg["eta"], cfg["bonus"]) == ("shwm-obs", 0.03, "potential")
+    assert cfg["obs_embed_dim"] == 64
+    m = load(row / "metrics.json")
+    results.validate_metrics(m)
+    assert m["variant"] == "shwm-obs" and m["config"]["eta"] == 0.03
+    exp = load(out / "experiment.json")
+    assert exp["overrides"] == [] and exp["appended"][-1]["variants"] == ["shwm-obs@eta=0.03"]
+    assert "--set eta=0.03" in exp["appended"][-1]["command"]
+    assert "shwm-obs@eta=0.03" in exp["variants"]
+    by = {r["row"]: r for r in csv.DictReader(open(out / "table4.csv"))}
+    assert by["shwm-obs@eta=0.03"]["status"] == "ok"
+    label = next(x for x in (out / "table4.md").read_text().splitlines() if ", with `eta=0.03` |" in x)
+    assert label.split("|")[2].strip() == "4", label  # its seeds
 
 
 def test_append_with_overrides_of_its_own_makes_a_row_named_by_them(sweep, tmp_path):

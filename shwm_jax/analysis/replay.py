@@ -64,11 +64,10 @@ def record_replay(
 ) -> list[dict]:
     """Play ``num_episodes`` episodes of one seed's agent on ``config.env_id``; each cut to its length,
     with the env's ``action_names`` (the frames' titles name the actions)."""
-    import envs
     from shwm_jax.analysis import trajectory
 
     rec = trajectory.record_episodes(key, agent_params, wm_params, config, num_episodes, sampled=sampled)
-    names = tuple(envs.PRESETS[config.env_id].action_names)
+    names = tuple(config.env_params.action_names)
     return [{**trajectory.select_episode(rec, i), "action_names": names} for i in range(num_episodes)]
 
 

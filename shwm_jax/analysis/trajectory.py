@@ -20,14 +20,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import envs
 from shwm_jax.core import agent, evaluate, world_model
 
 __all__ = ["record_episodes", "select_episode", "pick_episode", "reconstruct", "record_greedy_episode"]
 
 
 def _record(key, agent_params, wm_params, config, num_episodes: int, sampled: bool = False):
-    env, params = envs.make(config.env_id)
+    env, params = config.make_env()
     act = agent.act_fn(agent_params, wm_params, config, sampled=sampled)
     carry0 = agent.carry_init(config)
 

@@ -79,7 +79,7 @@ def two_value_heads(config: Config) -> bool:
 
 def make_nets(config: Config) -> AgentNets:
     return AgentNets(
-        PolicyNet(num_actions=envs.PRESETS[config.env_id].num_actions),
+        PolicyNet(num_actions=config.env_params.num_actions),
         ValueNet(),
         neural_map.MapProjection(config.feature_dim),
         neural_map.QueryMLP(feature_dim=config.feature_dim),
@@ -102,7 +102,7 @@ def init_agent_params(key: jax.Array, config: Config) -> dict:
         "query": nets.query.init(k4, z)["params"],
     }
     if nets.obs_embed is not None:  # its own key: the paper's parameters are drawn as without it
-        obs = jnp.zeros(envs.PRESETS[config.env_id].obs_shape)
+        obs = jnp.zeros(config.env_params.obs_shape)
         params["obs_embed"] = nets.obs_embed.init(jax.random.fold_in(key, 5), obs)["params"]
     if nets.value_int is not None:  # its own key too: the other parameters are drawn as without it
         params["value_int"] = nets.value_int.init(jax.random.fold_in(key, 6), x)["params"]
@@ -338,13 +338,13 @@ class ActorCarry:
 
 
 def map_size_for(config: Config) -> int:
-    return config.resolved_map_size(envs.PRESETS[config.env_id].size)
+    return config.resolved_map_size(config.env_params.size)
 
 
 def max_init_cells(config: Config) -> int:
     """At most how many cells the map carried into a segment holds: one per step of the episode."""
     m = map_size_for(config)
-    return min(m * m, int(envs.PRESETS[config.env_id].max_steps))
+    return min(m * m, int(config.env_params.max_steps))
 
 
 def fresh_maps(config: Config, num_envs: int) -> neural_map.SlotMap:

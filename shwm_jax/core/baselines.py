@@ -88,12 +88,12 @@ def make_net(config: Config) -> BaselineNet:
     return BaselineNet(
         hidden=config.baseline_hidden,
         recurrent=config.variant == "ppo-gru",
-        num_actions=envs.PRESETS[config.env_id].num_actions,
+        num_actions=config.env_params.num_actions,
     )
 
 
 def init_params(key: jax.Array, config: Config) -> dict:
-    obs_shape = envs.PRESETS[config.env_id].obs_shape
+    obs_shape = config.env_params.obs_shape
     h = jnp.zeros((config.baseline_hidden,))
     return make_net(config).init(key, h, jnp.zeros(obs_shape), jnp.bool_(True))["params"]
 
@@ -127,7 +127,7 @@ class Transition(NamedTuple):
 
 
 def init_carry(key: jax.Array, config: Config, num_envs: int) -> BaselineCarry:
-    env, env_params = envs.make(config.env_id)
+    env, env_params = config.make_env()
     env_params = envs.rollout_params(env_params)  # the same transitions, no optimal-steps search
     obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(key, num_envs), env_params)
     hidden = jnp.zeros((num_envs, config.baseline_hidden))
@@ -136,7 +136,7 @@ def init_carry(key: jax.Array, config: Config, num_envs: int) -> BaselineCarry:
 
 def rollout(params, carry: BaselineCarry, key, config: Config):
     """``rollout_steps`` x ``num_envs`` steps of pi from ``carry`` (auto-reset): (carry, [T, E] steps)."""
-    env, env_params = envs.make(config.env_id)
+    env, env_params = config.make_env()
     env_params = envs.rollout_params(env_params)  # the same transitions, no optimal-steps search
 
     def one_env(c: BaselineCarry, k):

@@ -72,6 +72,10 @@ def static(default: Any):
 class Config:
     # ---------------------------------------------------------------- run / env
     env_id: str = static("GridNav-Paper-8x8")
+    # The observation the agents see (``env_params``): "" = the env's own default (MiniGrid: its
+    # egocentric view; GridNav: its grid, the only one it has), or a MiniGrid task's
+    # ``MiniGridParams.observation``: "egocentric" or "grid" (the grid frame of earlier rows).
+    observation: str = static("")
     variant: str = static("shwm-nm")
     preset: str = static("paper")
 
@@ -196,6 +200,29 @@ class Config:
     def resolved_map_size(self, grid_size: int) -> int:
         return self.map_size if self.map_size > 0 else 2 * grid_size + 1
 
+    @property
+    def env_params(self):
+        """The env's params as this config's agents see it: ``envs.PRESETS[env_id]`` with
+        ``observation`` (when set) in place of the preset's own."""
+        import envs  # local import: envs does not depend on shwm_jax
+
+        params = envs.PRESETS[self.env_id]
+        if self.observation and hasattr(params, "observation"):
+            params = params.replace(observation=self.observation)
+        return params
+
+    @property
+    def observation_kind(self) -> str:
+        """The observation the agents see: "egocentric" or "grid" (every GridNav env's)."""
+        return getattr(self.env_params, "observation", "grid")
+
+    def make_env(self):
+        """``(env, params)`` as ``envs.make`` returns them, with ``env_params``."""
+        import envs
+
+        env, _ = envs.make(self.env_id)
+        return env, self.env_params
+
     # ------------------------------------------------------------------ methods
     def replace(self, **updates) -> Config:  # noqa: D401 (flax provides this; typed here)
         return dataclasses.replace(self, **updates)
@@ -241,7 +268,15 @@ class Config:
             raise ValueError(
                 f"unknown Config field(s) {sorted(unknown)}; allowed: {', '.join(sorted(names))}"
             )
+        if "observation" not in d and str(d.get("env_id", "")).startswith("MiniGrid-"):
+            # a record from before the field: every MiniGrid agent then saw the grid frame
+            d = {**d, "observation": "grid"}
         return cls(**d)
+
+    def observation_record(self) -> dict[str, Any]:
+        """What the agents saw, for a run's records: ``observation`` ("egocentric" or "grid") and
+        ``obs_shape``."""
+        return {"observation": self.observation_kind, "obs_shape": list(self.env_params.obs_shape)}
 
     def validate(self, grid_size: int | None = None) -> Config:
         """Raise ``ValueError`` naming the field, its value and the allowed range."""
@@ -252,6 +287,10 @@ class Config:
 
         if self.env_id not in envs.PRESETS:
             bad("env_id", ", ".join(envs.PRESETS))
+        own = getattr(envs.PRESETS[self.env_id], "observation", None)
+        kinds = ("", "egocentric", "grid") if own is not None else ("", "grid")
+        if self.observation not in kinds:
+            bad("observation", f"{', '.join(repr(k) for k in kinds)} for {self.env_id}")
         if self.variant not in VARIANTS:
             bad("variant", ", ".join(VARIANTS))
         if self.preset not in PRESETS and self.preset != "custom":
@@ -339,7 +378,7 @@ class Config:
         if self.variant == "no-ensemble" and self.ensemble_size != 1:
             bad("ensemble_size", "1 for variant 'no-ensemble' (use Config.for_variant)")
         if grid_size is None:
-            grid_size = envs.PRESETS[self.env_id].size
+            grid_size = self.env_params.size
         need = 2 * grid_size - 1  # any offset pos - start in [-(N-3), N-3] must fit; 2N+1 by default
         if self.map_size and self.map_size < need:
             bad(
@@ -358,7 +397,7 @@ class Config:
                 f"large enough that the validation (val_frac={self.val_frac}) and test splits hold >= 1 "
                 f"episode each (they get {n_val} and {self.collect_episodes - n_train - n_val})",
             )
-        max_len = envs.PRESETS[self.env_id].max_steps
+        max_len = self.env_params.max_steps
         if self.wm_batch_size > n_train * max_len:
             bad("wm_batch_size", f"<= the training split's capacity ({n_train * max_len} transitions)")
         return self

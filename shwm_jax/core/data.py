@@ -21,8 +21,6 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-import envs
-
 TRAIN, VAL, TEST = 0, 1, 2
 SPLITS = {"train": TRAIN, "val": VAL, "test": TEST}
 
@@ -78,7 +76,7 @@ def dataset_nbytes(config) -> int:
     ``obs`` and ``next_obs`` (float32 [E, T, N, N, C]) are nearly all of it: 2.1 GB per seed for
     500 episodes of MiniGrid-DoorKey-8x8 (T = 640, 8 x 8 x 13).
     """
-    _, params = envs.make(config.env_id)
+    _, params = config.make_env()
     e, t = config.collect_episodes, params.max_steps
     n_obs = math.prod(int(d) for d in params.obs_shape)
     # obs, next_obs; action, reward; done, terminated, mask; pos, next_pos
@@ -126,7 +124,7 @@ def collect(key: jax.Array, config) -> Dataset:
     One jitted, vmappable function of the key (the env preset and the counts are static config
     fields).
     """
-    env, params = envs.make(config.env_id)
+    env, params = config.make_env()
     e = config.collect_episodes
     k_ep, k_split = jax.random.split(key)
     traj = jax.vmap(lambda k: _episode(k, env, params))(jax.random.split(k_ep, e))

@@ -247,7 +247,7 @@ def evaluate_agent(
     path_efficiency, timeout_rate and the mean (over each episode's steps, then episodes) of
     u_enc, u_dyn, u_map, u_total and map_norm.
     """
-    env, params = envs.make(config.env_id)
+    env, params = config.make_env()
     n = config.eval_episodes if num_episodes is None else num_episodes
     act = agent.act_fn(agent_params, wm_params, config, sampled=sampled)
     metrics, aux = run_episodes(key, env, params, act, agent.carry_init(config, slots=True), n)

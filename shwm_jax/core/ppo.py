@@ -84,13 +84,13 @@ def make_optimizer(config: Config) -> optax.GradientTransformation:
 
 
 def env_and_params(config: Config):
-    return envs.make(config.env_id)
+    return config.make_env()
 
 
 def rollout_env_and_params(config: Config):
     """The env and the params of training rollouts (``envs.rollout_params``: no per-episode
     bookkeeping that no training quantity reads; the same transitions)."""
-    env, params = envs.make(config.env_id)
+    env, params = config.make_env()
     return env, envs.rollout_params(params)
 
 

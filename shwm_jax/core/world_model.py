@@ -23,7 +23,6 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-import envs
 from shwm_jax.core import networks, uncertainty
 
 WMParams = dict  # {"encoder": ..., "decoder": ..., "ensemble": ..., "reward": ...}
@@ -52,7 +51,7 @@ def _encoder(config) -> networks.Encoder:
 
 def num_actions(config) -> int:
     """The action count of ``config.env_id`` (the width of the ensemble's one-hot action input)."""
-    return envs.PRESETS[config.env_id].num_actions
+    return config.env_params.num_actions
 
 
 def _ensemble(config) -> networks.TransitionEnsemble:

@@ -22,16 +22,20 @@ from shwm_jax.run.errors import fail
 from shwm_jax.run.references import reference_rows
 
 
-def check_env(env: str, trained_env: str) -> None:
-    """Exit 2 unless ``env`` is a preset whose observations have the shape the agent was trained on."""
+def check_env(env: str, trained) -> None:
+    """Exit 2 unless ``env`` is a preset whose observations (as the ``trained`` config sees them) have
+    the shape the agent was trained on."""
     if env not in envs.PRESETS:
         fail(f"--env {env!r} is not an environment; allowed: {', '.join(envs.PRESETS)}")
-    want = tuple(envs.PRESETS[trained_env].obs_shape)
-    got = tuple(envs.PRESETS[env].obs_shape)
+
+    def shape(name):
+        return tuple(trained.replace(env_id=name).env_params.obs_shape)
+
+    want, got = shape(trained.env_id), shape(env)
     if got != want:
-        ok = [name for name, p in envs.PRESETS.items() if tuple(p.obs_shape) == want]
+        ok = [name for name in envs.PRESETS if shape(name) == want]
         fail(
-            f"--env {env} has observations of shape {got}, the agent was trained on {trained_env} "
+            f"--env {env} has observations of shape {got}, the agent was trained on {trained.env_id} "
             f"with {want}; allowed: {', '.join(ok)}"
         )
 
@@ -132,7 +136,7 @@ def load_for_evaluation(run_dir: str, env: str | None, seeds: Sequence[int] | No
         fail(str(e))
     trained_env = run.config.env_id
     env = env or trained_env
-    check_env(env, trained_env)
+    check_env(env, run.config)
     seeds = run.seeds if seeds is None else list(dict.fromkeys(seeds))
     bad = [s for s in seeds if s not in run.seeds]
     if bad:

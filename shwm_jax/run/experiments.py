@@ -14,8 +14,9 @@ be reported.  ``--append`` adds missing
 rows to a matching ``--out``, reusing the world models kept in ``pretrained/``
 (``world_model_store``) when the code and pre-training match; ``--set`` values beyond the
 directory's own overrides make rows of their own, ``runs/<variant>@<key>=<value>/``
-(``analysis.rows``), so one directory holds one table per (env, budget).  A non-finite variant is recorded
-as failed and the sweep goes on.
+(``analysis.rows``), trained at those values (applied after the variant's switch, where the
+directory's own are applied before it), so one directory holds one table per (env, budget).
+A non-finite variant is recorded as failed and the sweep goes on.
 Details: docs/design-choices.md, "shwm_jax.run.experiments"; flags: docs/cli.md.
 """
 
@@ -86,19 +87,23 @@ def variants_for(tables: Sequence[int], only: Sequence[str] | None = None) -> li
     return [v for v in RUN_ORDER if v in need]
 
 
-def build_configs(args: Any, variants: Sequence[str]) -> dict:
-    """``{variant: Config}``: ``plan.build_config`` with the ``--set`` values applied to the preset
-    before each variant's switch."""
+def build_configs(args: Any, variants: Sequence[str], own: dict[str, str] | None = None) -> dict:
+    """``{variant: Config}``: ``plan.build_config`` with the ``--set`` values of ``args`` applied to the
+    preset before each variant's switch, and a row's ``own`` overrides ({field: value as typed},
+    ``own_overrides``) after it, so that the row ``<variant>@<key>=<value>`` is trained at its value
+    even where the variant sets the field itself (``eta`` of ``shwm-obs``).  Exit 2 naming the
+    variant (and the row) on a bad value (``Config.validate``)."""
     try:
-        overrides = sweep.parse_set(args.overrides)
+        base = sweep.parse_set(args.overrides)
+        after = sweep.parse_set([f"{k}={x}" for k, x in (own or {}).items()])
     except sweep.SweepError as e:
         fail(str(e))
     out = {}
     for v in variants:
         try:
-            out[v] = build_config(args.preset, v, args.env, args.eval_episodes, base=overrides)
+            out[v] = build_config(args.preset, v, args.env, args.eval_episodes, base=base, overrides=after)
         except (ValueError, TypeError) as e:
-            fail(f"{e} (variant {v})")
+            fail(f"{e} (variant {v}" + (f", row {row_id(v, own)})" if own else ")"))
     return out
 
 
@@ -456,8 +461,7 @@ def prepare_append(args: Any, seeds: Sequence[int], eval_episodes: int) -> tuple
     defaults = _jsonable_config(Config())
     for r in present:
         v, ov = split_row(r)
-        row_args = argparse_like(args, base + [f"{k}={x}" for k, x in ov.items()])
-        cfg = build_configs(row_args, [v])[v]
+        cfg = build_configs(argparse_like(args, base), [v], ov)[v]
         stored = json.loads((out / "runs" / r / "config.json").read_text())["config"]
         now = _jsonable_config(cfg)
         now = {k: x for k, x in now.items() if k in stored or x != defaults.get(k)}
@@ -474,20 +478,21 @@ def prepare_append(args: Any, seeds: Sequence[int], eval_episodes: int) -> tuple
     return experiment, present, own
 
 
-def check_own_overrides(configs: dict, own: dict[str, str]) -> None:
-    """A row named for its own ``--set`` value (``<variant>@<key>=<value>``) must be trained at it:
-    the ``--set`` values are applied before each variant's switch, so a field the variant sets itself
-    (``eta`` of ``shwm-obs`` or ``no-bonus``) would carry the variant's value under the row's name.
-    Exit 2 naming the field, the variant and its value, before anything is written."""
-    wanted = sweep.parse_set([f"{k}={x}" for k, x in own.items()])
-    for v, cfg in configs.items():
-        for k, x in wanted.items():
-            if getattr(cfg, k) != x:
-                fail(
-                    f"--set {k}={own[k]}: variant {v} sets {k} = {getattr(cfg, k)!r} itself, so its row "
-                    f"{row_id(v, own)} would not be trained at {own[k]}; allowed: a field the variant "
-                    "does not set (train.py --variant V --set applies it after the variant)"
-                )
+def check_own_overrides(own: dict[str, str]) -> None:
+    """A row's own overrides are applied after its variant's switch (``build_configs``); ``variant``
+    cannot be one of them, since the switch's numbers would then be another variant's than the
+    config's.  Exit 2 before anything is written."""
+    if "variant" in own:
+        fail(
+            f"--set variant={own['variant']}: a row's variant is the one --variants/--tables names; "
+            "allowed: --variants V (and --set entries of other fields)"
+        )
+
+
+def append_configs(args: Any, variants: Sequence[str], experiment: dict, own: dict[str, str]) -> dict:
+    """``{variant: Config}`` of an ``--append``'s rows: the directory's own overrides (``experiment``'s
+    ``overrides``) applied before each variant's switch, the command's ``own`` ones after it."""
+    return build_configs(argparse_like(args, list(experiment.get("overrides") or [])), variants, own)
 
 
 def argparse_like(args: Any, overrides: Sequence[str]) -> Any:
@@ -522,9 +527,9 @@ def run(args: Any, hooks: TestHooks = NO_HOOKS) -> Path:
         fail("no variant to train; allowed: --tables and/or --variants naming at least one variant")
     seeds = list(range(args.seed, args.seed + args.num_seeds))
     first = next(iter(configs.values()))
-    check_datasets(configs, len(seeds))
     if args.append:
-        return _run_append(args, t_start, configs, seeds, first, hooks)
+        return _run_append(args, t_start, variants, seeds, first, hooks)
+    check_datasets(configs, len(seeds))
     out = prepare_out(args)
     (out / "runs").mkdir(exist_ok=True)
     (out / "artifacts").mkdir(exist_ok=True)
@@ -563,11 +568,13 @@ def run(args: Any, hooks: TestHooks = NO_HOOKS) -> Path:
     return _finish(args, out, experiment, variants, main_variant, save_experiment)
 
 
-def _run_append(args, t_start, configs, seeds, first, hooks: TestHooks = NO_HOOKS) -> Path:
+def _run_append(args, t_start, variants, seeds, first, hooks: TestHooks = NO_HOOKS) -> Path:
     """``--append``: train the requested variants that ``--out`` lacks, keep the rest, rebuild the report."""
     out = Path(args.out)
     experiment, present, own = prepare_append(args, seeds, first.eval_episodes)
-    check_own_overrides(configs, own)
+    check_own_overrides(own)
+    configs = append_configs(args, variants, experiment, own)
+    check_datasets(configs, len(seeds))
     configs = {row_id(v, own): c for v, c in configs.items()}
     todo = {r: c for r, c in configs.items() if r not in present}
     for r in configs:

@@ -31,9 +31,10 @@ def build_config(
     numbers it implies) -> ``overrides`` -> ``Config.validate``.
 
     ``train`` passes its ``--set`` values and sweep assignment as ``overrides`` (they win over the
-    variant's numbers); ``shwm_jax.run.experiments`` passes its ``--set`` values as ``base`` (applied
-    to the preset before each variant's switch).  Raises ``ValueError`` with a one-line message
-    naming the field, the value and what is allowed.
+    variant's numbers); ``shwm_jax.run.experiments`` passes the directory's ``--set`` values as
+    ``base`` (applied to the preset before each variant's switch) and an ``--append`` row's own
+    ones as ``overrides``.  Raises ``ValueError`` with a one-line message naming the field, the
+    value and what is allowed.
     """
     if variant in REFERENCE_POLICIES:
         raise ValueError(

@@ -4,6 +4,7 @@ docs/cli.md)::
     policy = load_policy("runs/full-shwm-nm-GridNav-Paper-8x8", seed=0)   # greedy; sampled=True: a ~ pi
     state = policy.reset(jax.random.key(0))
     action, state = policy.act(key, obs, state)          # obs [N, N, C] or [B, N, N, C]
+    action, state = policy.act(key, obs, state, cell=info["agent_pos"])   # MiniGrid's egocentric view
 
 ``reset(key) -> PolicyState`` and ``act(key, obs, state) -> (action, state)`` are pure and jittable
 (``act`` is jitted); a batch ``[B, N, N, C]`` needs ``reset(key, num_envs=B)`` (``act`` splits
@@ -11,7 +12,11 @@ docs/cli.md)::
 terminated | truncated)`` after every step.  The step is ``agent.act_fn``'s (docs/design.md §3
 order, no epsilon, ``config.policy_latent``): greedy = ``eval``, sampled = ``eval_sampled``.  It
 needs only observations: the agent's cell is the argmax of channel 0, the map's start cell the one
-at the episode's first observation.  ``PolicyState``: map, previous latent and action, start cell,
+at the episode's first observation.  On a MiniGrid task's egocentric view the observation does not
+hold the agent's cell: ``act`` then needs ``cell`` (int32[2] (row, col), or [B, 2]), which the
+gymnasium env gives as ``info["agent_pos"]`` (the functional env: ``state.agent_pos``); ``obs`` may
+be MiniGrid's own observation, the gymnasium dict ``{"image", "direction"}``, or the float planes
+``env.get_obs`` returns.  ``PolicyState``: map, previous latent and action, start cell,
 first-observation flag, latest U_enc, U_dyn, U_map, U_total; for a baseline (``ppo-mlp``,
 ``ppo-gru``) ``map`` holds the GRU state and the U's are NaN.  Works on any env with the trained
 ``Policy.obs_shape``.  Notes: docs/design-choices.md, "shwm_jax.run.policy".
@@ -87,10 +92,10 @@ def _fresh(config: Config) -> PolicyState:
     )
 
 
-def _act_one(policy: Policy, key, obs, state: PolicyState):
+def _act_one(policy: Policy, key, obs, state: PolicyState, cell=None):
 
     obs = jnp.asarray(obs, jnp.float32)
-    pos = agent_cell(obs)
+    pos = agent_cell(obs) if cell is None else jnp.asarray(cell, jnp.int32)
     start = jnp.where(state.first, pos, state.start)
     env_state = _fake_env_state(pos, start, obs.shape[-2])
     act = agent.act_fn(policy.agent_params, policy.wm_params, policy.config, sampled=policy.sampled)
@@ -111,17 +116,32 @@ def _act_one(policy: Policy, key, obs, state: PolicyState):
     return action, new
 
 
-def _act(policy: Policy, key, obs, state: PolicyState):
+def _act(policy: Policy, key, obs, state: PolicyState, cell=None):
+    if isinstance(obs, dict):  # MiniGrid's own observation (the gymnasium dict)
+        obs = envs.minigrid.planes_from_minigrid(obs["image"], obs["direction"], policy.config.env_params)
     obs = jnp.asarray(obs)
     if obs.shape[-3:] != tuple(policy.obs_shape) or obs.ndim not in (3, 4):
         raise ValueError(
             f"observation shape {tuple(obs.shape)} does not fit this policy; allowed: "
             f"{tuple(policy.obs_shape)} (one observation) or [B, *{tuple(policy.obs_shape)}] (a batch)"
         )
+    if cell is None and policy.config.observation_kind == "egocentric":
+        raise ValueError(
+            "this policy sees MiniGrid's egocentric view, which does not show the agent's cell that its "
+            "map writes at; allowed: act(key, obs, state, cell=info['agent_pos']) with the cell "
+            "int32[2] (row, col), or [B, 2] for a batch (the functional env: state.agent_pos)"
+        )
+    if cell is not None and jnp.shape(cell) != obs.shape[:-3] + (2,):
+        raise ValueError(
+            f"cell of shape {tuple(jnp.shape(cell))} does not fit observations of shape {tuple(obs.shape)}; "
+            f"allowed: {obs.shape[:-3] + (2,)} (row, col)"
+        )
     if obs.ndim == 3:
-        return _act_one(policy, key, obs, state)
+        return _act_one(policy, key, obs, state, cell)
     keys = jax.random.split(key, obs.shape[0])
-    return jax.vmap(lambda k, o, s: _act_one(policy, k, o, s))(keys, obs, state)
+    if cell is None:
+        return jax.vmap(lambda k, o, s: _act_one(policy, k, o, s))(keys, obs, state)
+    return jax.vmap(lambda k, o, s, c: _act_one(policy, k, o, s, c))(keys, obs, state, jnp.asarray(cell))
 
 
 _act_jit = jax.jit(_act)
@@ -148,9 +168,11 @@ class Policy:
             return one
         return jax.tree.map(lambda x: jnp.broadcast_to(x, (int(num_envs), *jnp.shape(x))), one)
 
-    def act(self, key: jax.Array, obs, state: PolicyState) -> tuple[jax.Array, PolicyState]:
-        """``(action int32, new state)`` for one observation ``[N, N, C]`` or a batch ``[B, N, N, C]``."""
-        return _act_jit(self, key, obs, state)
+    def act(self, key: jax.Array, obs, state: PolicyState, cell=None) -> tuple[jax.Array, PolicyState]:
+        """``(action int32, new state)`` for one observation ``[N, N, C]`` or a batch ``[B, N, N, C]``
+        (or MiniGrid's dict observation); ``cell``: the agent's (row, col), required on MiniGrid's
+        egocentric view (module docstring)."""
+        return _act_jit(self, key, obs, state, cell)
 
     def reset_done(self, state: PolicyState, done) -> PolicyState:
         """``state`` with the rows where ``done`` (bool ``[B]``, or a scalar) back at an episode's start."""
@@ -170,7 +192,7 @@ class Policy:
 
 def from_params(agent_params, wm_params, config: Config, *, sampled: bool = False, seed: int = 0) -> Policy:
     """A ``Policy`` from one seed's parameters (e.g. ``TrainOutput`` rows, or ``SavedRun.params``)."""
-    obs_shape = tuple(int(s) for s in envs.PRESETS[config.env_id].obs_shape)
+    obs_shape = tuple(int(s) for s in config.env_params.obs_shape)
     return Policy(agent_params, wm_params, config, sampled=bool(sampled), seed=int(seed), obs_shape=obs_shape)
 
 

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import jax
 
-import envs
 from shwm_jax.core import data
 from shwm_jax.core.config import Config
 from shwm_jax.run.errors import InsufficientMemoryError
@@ -78,7 +77,7 @@ def check_dataset_memory(config: Config, rows: int, available: int | None = None
     need = DATASET_PEAK * rows * one
     if need <= available:
         return
-    _, params = envs.make(config.env_id)
+    _, params = config.make_env()
     fits = int(available // (need / config.collect_episodes))
     shape = "x".join(str(int(d)) for d in params.obs_shape)
     raise ValueError(

@@ -116,6 +116,7 @@ def build_metrics(
     metrics = {
         "config": config.to_dict(),
         "env": config.env_id,
+        **config.observation_record(),
         "variant": config.variant,
         "seeds": list(seeds),
         "per_seed": per_seed,

@@ -15,7 +15,6 @@ from pathlib import Path
 import jax
 import numpy as np
 
-import envs
 from shwm_jax.core import algorithm, calibration
 from shwm_jax.core.config import REFERENCE_POLICIES
 from shwm_jax.run import results, saved_agent, tblog
@@ -57,6 +56,7 @@ def write_config_json(plan: Plan, devices: int) -> None:
     args = dataclasses.asdict(plan.args)
     body = {
         "config": plan.configs[0].to_dict(),
+        **plan.configs[0].observation_record(),
         "seeds": plan.seeds,
         "args": args,
         "environment": results.environment_info(),
@@ -187,7 +187,8 @@ def write_point(plan: Plan, p, rows: list[dict], timing: dict) -> dict:
     d = point_dir(plan, p.index)
     d.mkdir(parents=True, exist_ok=True)
     if plan.is_sweep:
-        results.write_json(d / "config.json", {"config": cfg.to_dict(), "seeds": seeds, "assign": p.assign})
+        body = {"config": cfg.to_dict(), **cfg.observation_record(), "seeds": seeds, "assign": p.assign}
+        results.write_json(d / "config.json", body)
     results.write_json(d / "metrics.json", metrics)
     hist = [h for r in mine for h in r["history"]]
     results.write_history(d / "history.csv", hist, mine[0]["columns"])
@@ -286,7 +287,7 @@ def next_commands(run: Path, cfg) -> str:
     q = shlex.quote(str(run))
     other = "GridNav-PO-8x8" if cfg.env_id == "GridNav-Paper-8x8" else "GridNav-Paper-8x8"
     cmds = [(f"shwm-evaluate {q}", "re-evaluate the saved agent (table + JSON)")]
-    if envs_obs_shape(other) == envs_obs_shape(cfg.env_id):
+    if cfg.replace(env_id=other).env_params.obs_shape == cfg.env_params.obs_shape:
         cmds.append((f"shwm-evaluate {q} --env {other}", "evaluate it on another env preset"))
     if cfg.uses_world_model:  # the replay draws the map and U_total: a baseline has neither
         gif = shlex.quote(str(run / "replay.gif"))
@@ -298,7 +299,3 @@ def next_commands(run: Path, cfg) -> str:
     ]
     lines += [f"  {c:<{width}}  # {why}" for c, why in cmds]
     return "\n".join(lines)
-
-
-def envs_obs_shape(env_id: str) -> tuple:
-    return tuple(envs.PRESETS[env_id].obs_shape)

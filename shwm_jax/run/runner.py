@@ -24,7 +24,6 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-import envs
 from shwm_jax.core.algorithm import PhaseKeys, TrainOutput, phase_keys, ppo_env_steps, seed_keys
 from shwm_jax.core.config import Config
 from shwm_jax.run import phase_checkpoints, preflight
@@ -78,7 +77,7 @@ def _canon_row_leaf(x):
 
 
 def _max_steps(cfg: Config) -> int:
-    return int(envs.PRESETS[cfg.env_id].max_steps)
+    return int(cfg.env_params.max_steps)
 
 
 class SeedRunner:

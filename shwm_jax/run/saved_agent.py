@@ -26,7 +26,6 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-import envs
 from shwm_jax.core.config import Config
 from shwm_jax.run import checkpoint
 
@@ -77,7 +76,7 @@ def params_like(config: Config, num_seeds: int) -> dict:
     as this code's networks build them for ``config`` (nothing is computed)."""
     from shwm_jax.core import agent, world_model
 
-    obs_shape = envs.PRESETS[config.env_id].obs_shape
+    obs_shape = config.env_params.obs_shape
 
     def init(key):
         return {
