@@ -20,6 +20,7 @@ field in every setting and in the shared pre-training (each record names both).
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import pickle
 import sys
@@ -139,6 +140,7 @@ def run_setting(name, seeds, wm, env=ENV, extra=None):
         "env": env,
         "overrides": SETTINGS[name],
         "set": extra or {},
+        "env_params": {k: v for k, v in vars(cfg.env_params).items() if isinstance(v, bool | int | str)},
         "seeds": list(seeds),
         "greedy_success": np.asarray(greedy["success_rate"]).tolist(),
         "sampled_success": np.asarray(sampled["success_rate"]).tolist(),
@@ -175,6 +177,13 @@ def main():
         metavar="KEY=VALUE",
         help="Config overrides for every setting and the shared pre-training",
     )
+    ap.add_argument(
+        "--env-set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="replace fields of the env preset's params for this process (e.g. see_through_walls=False)",
+    )
     ap.add_argument("--list", action="store_true")
     a = ap.parse_args()
     if a.list:
@@ -191,6 +200,9 @@ def main():
     from shwm_jax.run.sweep import parse_set
 
     try:
+        env_extra = {k: ast.literal_eval(v) for k, v in (e.split("=", 1) for e in a.env_set)}
+        if env_extra:  # every config reads the preset's params (Config.env_params)
+            envs.PRESETS[a.env] = envs.make(a.env, **env_extra)[1]
         extra = parse_set(a.set)
         base = get_preset("full", env_id=a.env).replace(**extra).validate()
     except (ValueError, TypeError) as e:

@@ -96,7 +96,8 @@ PRETRAIN_FIELDS = (
 def pretrain_signature(config: Config) -> tuple:
     """What phases 1-2 depend on: configs with equal signatures share their world model per seed."""
     d = config.to_dict()
-    return tuple((f, d[f]) for f in PRETRAIN_FIELDS) + (("stochastic_latent", config.stochastic_latent),)
+    derived = (("stochastic_latent", config.stochastic_latent), ("observation", config.observation_kind))
+    return tuple((f, d[f]) for f in PRETRAIN_FIELDS) + derived
 
 
 def train_fn(key: jax.Array, config: Config) -> TrainOutput:
