@@ -16,8 +16,8 @@ their default egocentric view: MiniGrid's own ``Dict({"image": Box(0, 255, (view
 "direction": Discrete(4)})`` (``MiniGrid.minigrid_obs``: Farama ``gen_obs()`` without
 ``"mission"``; batched ``image`` uint8[B, view, view, 3], ``direction`` int64[B]), so code written
 for Farama MiniGrid's image and direction (``minigrid.wrappers.ImgObsWrapper`` included) runs on it
-unchanged, and
-``envs.minigrid.planes_from_minigrid`` turns it into the float planes the agent is trained on.
+unchanged, and ``envs.minigrid.planes_from_minigrid`` turns it into the float planes the agent is
+trained on.
 Action space ``Discrete(params.num_actions)``; an action outside it raises ``ValueError``; info
 always has ``optimal_steps``, ``episode_return``, ``episode_length`` and ``agent_pos`` (int32
 (row, col) of the agent's cell, which the egocentric view does not show and the neural map writes

@@ -8,7 +8,7 @@ import gymnasium as gym
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
+from gymnasium.utils.env_checker import check_env, data_equivalence
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 import envs
@@ -62,7 +62,9 @@ def test_gym_make_spaces_and_no_time_limit():
     assert env.action_space == gym.spaces.Discrete(4)
     obs, info = env.reset(seed=0)
     assert obs.shape == (13, 13, 4) and obs.dtype == np.float32 and env.observation_space.contains(obs)
-    assert set(info) == {"optimal_steps", "episode_return", "episode_length"}
+    assert set(info) == {"optimal_steps", "episode_return", "episode_length", "agent_pos"}
+    np.testing.assert_array_equal(info["agent_pos"], np.asarray(env.unwrapped.state.agent_pos))
+    assert info["agent_pos"].dtype == np.int32 and info["agent_pos"].shape == (2,)
     # Overrides reach the params.
     assert gym.make("shwm/GridNav-Paper-8x8-v0", max_steps=7).unwrapped.params.max_steps == 7
 
@@ -80,10 +82,10 @@ def test_reset_seed_reproducible():
     obs_b, info_b = env.reset(seed=123)
     steps_b = [env.step(a) for a in (0, 1, 2, 3, 0)]
     np.testing.assert_array_equal(obs_a, obs_b)
-    assert info_a == info_b
+    assert data_equivalence(info_a, info_b)  # agent_pos is an array
     for x, y in zip(steps_a, steps_b, strict=True):
         np.testing.assert_array_equal(x[0], y[0])
-        assert x[1:] == y[1:]
+        assert data_equivalence(x[1:], y[1:])
     obs_c, _ = env.reset(seed=124)
     assert not np.array_equal(obs_a, obs_c)
     # Unseeded resets continue the generator: consecutive episodes differ.

@@ -1,5 +1,5 @@
 """The xminigrid adapter (envs/minigrid.py): its transitions against xminigrid's own step, its
-grid-frame observation against xminigrid's egocentric one, optimal_steps against a brute-force
+egocentric and grid-frame observations against xminigrid's field of view, optimal_steps against a brute-force
 search over the true dynamics, the registration, and an end-to-end ``train.py`` run per task.
 
 Compilation dominates: every jitted function is built once per task (module-level caches) and one
@@ -109,6 +109,7 @@ def _sample_one(key, params: MiniGridParams):
     v = params.view_size
     return {
         "state": state, "action": action, "obs_before": ENV.get_obs(state, params),
+        "grid_obs": ENV.get_obs(state, params.replace(observation="grid")),
         "ego": transparent_field_of_view(state.xm.grid, state.xm.agent, v, v),
         "new": new, "reward": reward, "terminated": term, "truncated": trunc, "obs": obs,
         "theirs": theirs, "optimal": ENV.optimal_steps(state, params),
@@ -138,9 +139,15 @@ def test_presets_registered_with_xminigrids_parameters():
         got = (params.height, params.width, params.view_size, params.max_steps)
         assert got == (xm_params.height, xm_params.width, xm_params.view_size, xm_params.max_steps)
         assert params.num_actions == 6
-        assert params.obs_shape == (params.height, params.width, 6 + len(params.tiles))
+        assert params.observation == "egocentric" and params.see_through_walls
+        v = params.view_size
+        assert params.obs_shape == (v, v, len(params.tiles) + 5)
+        grid = params.replace(observation="grid")
+        assert grid.obs_shape == (params.height, params.width, 6 + len(params.tiles))
         assert f"shwm/{name}-v0" in envs.register_gymnasium()
-    assert envs.PRESETS["MiniGrid-Memory-S13"].obs_shape == (7, 13, 10)
+    assert envs.PRESETS["MiniGrid-Memory-S13"].obs_shape == (3, 3, 9)
+    assert envs.make("MiniGrid-Memory-S13", observation="grid")[1].obs_shape == (7, 13, 10)
+    assert envs.PRESETS["MiniGrid-FourRooms"].obs_shape == (7, 7, 8)
     assert envs.make("MiniGrid-FourRooms", max_steps=50)[1].max_steps == 50
 
 
@@ -315,13 +322,13 @@ def _global_cell(pos, d, i, j, v):
 
 
 @pytest.mark.parametrize("name", TASKS)
-def test_observation_places_every_visible_tile_at_its_cell(name):
+def test_grid_observation_places_every_visible_tile_at_its_cell(name):
     params = envs.PRESETS[name]
     s = sample(name)
     v, h, w, k = params.view_size, params.height, params.width, len(params.tiles)
     xm = s["state"].xm
     for b in range(N_STATES):
-        obs, ego, grid = s["obs_before"][b], s["ego"][b], xm.grid[b]
+        obs, ego, grid = s["grid_obs"][b], s["ego"][b], xm.grid[b]
         pos, d = xm.agent.position[b], int(xm.agent.direction[b])
         expected = np.zeros((h, w, k), np.float32)
         for i in range(v):
@@ -338,9 +345,65 @@ def test_observation_places_every_visible_tile_at_its_cell(name):
         np.testing.assert_array_equal(obs[..., 0], agent)
         np.testing.assert_array_equal(obs[..., 1:5], agent[..., None] * (np.arange(4) == d))
         np.testing.assert_array_equal(obs[..., 5], agent * (xm.agent.pocket[b, 0] != minigrid.EMPTY))
+    grid_shape = params.replace(observation="grid").obs_shape
+    assert s["grid_obs"].dtype == np.float32 and s["grid_obs"].shape[1:] == grid_shape
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_egocentric_observation_is_the_view_ahead_with_the_agent_bottom_middle(name):
+    """Each plane cell (i, j) holds the tile of the grid cell i rows ahead and j - v//2 to the right of
+    the agent (off the grid: a wall, as MiniGrid's slice fills it); the agent's own cell shows what it
+    carries (floor when nothing); heading and carrying planes are constant over the view."""
+    params = envs.PRESETS[name]
+    s = sample(name)
+    v, h, w, k = params.view_size, params.height, params.width, len(params.tiles)
+    xm = s["state"].xm
     assert s["obs_before"].dtype == np.float32 and s["obs_before"].shape[1:] == params.obs_shape
-    # after the step: the step's observation is that of its new state
-    assert s["obs"][..., 0].sum() == N_STATES
+    for b in range(N_STATES):
+        obs, grid = s["obs_before"][b], xm.grid[b]
+        pos, d = xm.agent.position[b], int(xm.agent.direction[b])
+        pocket = int(xm.agent.pocket[b, 0])
+        expected = np.zeros((v, v, k), np.float32)
+        for i in range(v):
+            for j in range(v):
+                r, c = _global_cell(pos, d, i, j, v)
+                tile = int(grid[r, c, 0]) if (0 <= r < h and 0 <= c < w) else minigrid.WALL
+                if (i, j) == (v - 1, v // 2):
+                    tile = pocket if pocket != minigrid.EMPTY else minigrid.FLOOR
+                if tile in params.tiles:
+                    expected[i, j, params.tiles.index(tile)] = 1.0
+        np.testing.assert_array_equal(obs[..., :k], expected)
+        np.testing.assert_array_equal(obs[..., k : k + 4], np.broadcast_to(np.arange(4) == d, (v, v, 4)))
+        np.testing.assert_array_equal(obs[..., k + 4], np.full((v, v), pocket != minigrid.EMPTY, np.float32))
+    # after the step: the step's observation is that of its new state (one heading per view cell)
+    assert s["obs"][..., k : k + 4].sum() == N_STATES * v * v
+    assert s["obs"].shape[1:] == params.obs_shape
+
+
+def test_occluded_view_hides_what_walls_hide():
+    """``see_through_walls=False``: a cell behind a wall across the view is unseen (no plane set; a
+    single wall cell does not hide it in MiniGrid, whose visibility spreads diagonally), while the
+    transparent view shows it."""
+    params = envs.PRESETS["MiniGrid-FourRooms"]
+    state = ENV.reset_env(jax.random.key(3), params)
+    grid = np.asarray(state.xm.grid).copy()
+    # face up, with a wall across the row right ahead and floor behind it
+    r, c = 4, 8
+    grid[1:8, 1:17] = (minigrid.FLOOR, 7)
+    grid[r - 1, 1:17] = (minigrid.WALL, 6)
+    agent = state.xm.agent.replace(position=jnp.array([r, c]), direction=jnp.asarray(0))
+    state = state.replace(xm=state.xm.replace(grid=jnp.asarray(grid), agent=agent))
+    v = params.view_size
+    seen = ENV.get_obs(state, params)
+    hidden = ENV.get_obs(state, params.replace(see_through_walls=False))
+    floor = params.tiles.index(minigrid.FLOOR)
+    # two rows ahead: behind the wall
+    k = len(params.tiles)
+    assert seen[v - 3, v // 2, floor] == 1.0 and hidden[v - 3, v // 2, :k].sum() == 0  # no tile: unseen
+    wall = params.tiles.index(minigrid.WALL)
+    assert seen[v - 2, v // 2, wall] == 1.0 and hidden[v - 2, v // 2, wall] == 1.0
+    image = np.asarray(ENV.minigrid_obs(state, params.replace(see_through_walls=False))["image"])
+    assert tuple(image[v // 2, v - 3]) == (minigrid.MG_UNSEEN, 0, 0)
 
 
 @pytest.mark.parametrize("name", TASKS)
@@ -487,14 +550,49 @@ def test_fig7_draws_a_minigrid_observation_with_its_own_channel_names(tmp_path):
     for params in envs.PRESETS.values():
         assert len(params.channel_names) == params.num_channels
     name = "MiniGrid-Memory-S8"
-    (tmp_path / "experiment.json").write_text(json.dumps({"env": name}))
-    names = experiments._channel_names(tmp_path)  # what make_figures passes to Fig. 7
-    assert names == envs.PRESETS[name].channel_names and len(names) == 10 and "walls" in names
+    (tmp_path / "experiment.json").write_text(json.dumps({"env": name}))  # a record from before the field
+    grid_names = experiments._channel_names(tmp_path)  # what make_figures passes to Fig. 7
+    assert grid_names == envs.make(name, observation="grid")[1].channel_names and len(grid_names) == 10
+    (tmp_path / "experiment.json").write_text(json.dumps({"env": name, "observation": "egocentric"}))
+    names = experiments._channel_names(tmp_path)
+    assert names == envs.PRESETS[name].channel_names and len(names) == 9 and "walls" in names
     assert experiments._channel_names(tmp_path / "absent") == ("agent", "goal", "noise", "walls")
     env, params = envs.make(name)
     obs, _ = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.key(0), 2), params)
     obs = np.asarray(obs)
     out = plots.fig7_reconstructions(obs, obs, tmp_path / "fig7.png", channel_names=names)
     assert Path(out).stat().st_size > 0
-    with pytest.raises(ValueError, match="C = 10"):  # GridNav's four names (make_figures before the fix)
+    with pytest.raises(ValueError, match="C = 9"):  # GridNav's four names (make_figures before the fix)
         plots.fig7_reconstructions(obs, obs, tmp_path / "bad.png")
+
+
+def test_map_writes_at_the_agents_cell_on_the_egocentric_view():
+    """The egocentric view does not show the agent's cell: the neural map writes at the env state's
+    ``agent_pos`` (start-relative, ``neural_map.cell_index``), step after step, and the written slot is
+    that cell."""
+    from shwm_jax.core import agent, config, ppo, world_model
+
+    cfg = config.get_preset("smoke", env_id="MiniGrid-FourRooms").for_variant("shwm-obs").validate()
+    assert cfg.env_params.obs_shape == (7, 7, 8)
+    key = jax.random.key(0)
+    wm = world_model.init_world_model(key, cfg, cfg.env_params.obs_shape)
+    params = agent.init_agent_params(key, cfg)
+    env, env_params = cfg.make_env()
+    c = ppo.init_actor(key, cfg, 3)
+    m = agent.map_size_for(cfg)
+    fwd = jax.jit(
+        jax.vmap(lambda c, k: agent.forward(params, wm, c, k, jnp.int32(0), cfg)[3:5], in_axes=(0, None))
+    )
+    step = jax.jit(jax.vmap(lambda k, s, a: env.step_env(k, s, a, env_params)))
+    moved = False
+    for t in range(12):
+        cells, maps = fwd(c, key)
+        pos, start = np.asarray(c.env_state.agent_pos), np.asarray(c.env_state.start_pos)
+        np.testing.assert_array_equal(np.asarray(cells), pos - start + m // 2)
+        flat = np.asarray(cells)[:, 0] * m + np.asarray(cells)[:, 1]
+        assert all(f in np.asarray(maps.cells)[e] for e, f in enumerate(flat))  # the written slot
+        moved |= bool(np.any(pos != start))
+        action = jnp.full((3,), 2 if t % 3 else 1, jnp.int32)  # forward, with a right turn now and then
+        obs, state, *_ = step(jax.random.split(jax.random.key(t), 3), c.env_state, action)
+        c = c.replace(env_state=state, obs=obs, map_state=maps, first=jnp.zeros((3,), bool))
+    assert moved  # the check covered cells away from the start

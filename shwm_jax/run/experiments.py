@@ -274,11 +274,13 @@ def _env_steps_axis(run_dir: Path) -> tuple[int, int] | None:
 
 
 def _channel_names(out_dir: Path) -> tuple[str, ...]:
-    """The observation channels of the env recorded in ``out_dir/experiment.json`` (GridNav's
-    ``CHANNEL_NAMES`` when it names none: an older or hand-made directory)."""
+    """The observation channels of the env recorded in ``out_dir/experiment.json``, as its agents saw
+    it (its ``observation``; a MiniGrid directory that names none is from before the egocentric view:
+    the grid frame), GridNav's ``CHANNEL_NAMES`` when it names no env (a hand-made directory)."""
     try:
-        env_id = json.loads((out_dir / "experiment.json").read_text())["env"]
-        return envs.PRESETS[env_id].channel_names
+        record = json.loads((out_dir / "experiment.json").read_text())
+        seen = {"observation": record["observation"]} if "observation" in record else {}
+        return Config.from_dict({"env_id": record["env"], **seen}).env_params.channel_names
     except (OSError, ValueError, KeyError):
         return grid_nav.CHANNEL_NAMES
 
@@ -535,7 +537,8 @@ def run(args: Any, hooks: TestHooks = NO_HOOKS) -> Path:
     (out / "artifacts").mkdir(exist_ok=True)
     experiment = {
         "command": args.canonical_command(),
-        "preset": args.preset, "env": args.env, "seeds": seeds, "tables": args.tables, "variants": [],
+        "preset": args.preset, "env": args.env, **first.observation_record(),
+        "seeds": seeds, "tables": args.tables, "variants": [],
         "eval_episodes": first.eval_episodes, "overrides": list(args.overrides),
         "versions": versions(), "environment": results.environment_info(), "code_version": _code_version(),
         "git_commit": git_commit(), "started": _now(), "finished": None,
