@@ -264,6 +264,8 @@ def test_canonical_command_round_trips():
     assert cli.parse_experiments_args(po).out == "results/gridnav-po-8x8-480k"
     mem = ["--preset", "rooms", "--env", "MiniGrid-Memory-S8", "--set", "num_updates=100"]
     assert cli.parse_experiments_args(mem).out == "results/minigrid-memory-s8-1.28m"
+    grid = [*mem, "observation=grid"]  # a MiniGrid table of the grid frame says so in its name
+    assert cli.parse_experiments_args(grid).out == "results/minigrid-memory-s8-1.28m-grid-frame"
 
 
 @pytest.mark.parametrize(
@@ -431,6 +433,35 @@ def test_an_own_override_the_variant_cannot_take_exits_2(capsys):
     err = capsys.readouterr().err
     assert e.value.code == 2 and "do not apply to the baseline 'ppo-mlp'" in err, err
     assert "(variant ppo-mlp, row ppo-mlp@eta=0.03)" in err, err
+
+
+@pytest.mark.parametrize("field,value", [("env_id", "GridNav-PO-8x8"), ("observation", "grid")])
+def test_an_own_override_of_the_env_or_observation_exits_2(field, value, capsys):
+    """A row of a directory is on the directory's env and sees its observation."""
+    with pytest.raises(SystemExit) as e:
+        experiments.check_own_overrides({field: value})
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and f"--set {field}={value}:" in err, err
+    experiments.check_own_overrides({"eta": "0.03"})  # any other field is a row of its own
+
+
+def test_append_refuses_a_row_that_sees_another_observation(capsys):
+    """A MiniGrid directory from before the egocentric view (no ``observation`` recorded) holds
+    grid-frame rows: an egocentric row is refused, a grid one accepted; a recorded one is compared."""
+    from shwm_jax.core.config import get_preset
+
+    ego = get_preset("smoke", env_id="MiniGrid-FourRooms")
+    grid = ego.replace(observation="grid")
+    old = {"env": "MiniGrid-FourRooms"}
+    experiments.check_observation(old, {"ppo-mlp": grid}, Path("x"))
+    with pytest.raises(SystemExit) as e:
+        experiments.check_observation(old, {"ppo-mlp": ego}, Path("x"))
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "'egocentric'" in err and "--set observation=grid" in err, err
+    experiments.check_observation({**old, "observation": "egocentric"}, {"ppo-mlp": ego}, Path("x"))
+    with pytest.raises(SystemExit):
+        experiments.check_observation({**old, "observation": "egocentric"}, {"ppo-mlp": grid}, Path("x"))
+    experiments.check_observation({"env": "GridNav-PO-8x8"}, {"ppo-mlp": get_preset("smoke")}, Path("x"))
 
 
 def test_append_refuses_an_own_override_of_the_variant_and_writes_nothing(sweep, tmp_path, capsys):

@@ -427,7 +427,7 @@ def test_runs_without_the_sampled_evaluation_still_render(tmp_path):
         "gridnav-po-8x8-480k",
         "gridnav-paper-8x8-5k",
         "gridnav-rooms-13x13-3.84m",
-        "minigrid-memory-s8-1.28m",
+        "minigrid-memory-s8-1.28m-grid-frame",
     ],
 )
 def test_committed_results_render_with_their_numbers(tmp_path, name):

@@ -28,7 +28,15 @@ from shwm_jax.analysis import rows
 from shwm_jax.analysis.report import atomic_write_text
 from shwm_jax.core.config import VARIANTS
 
-__all__ = ["INDEX_NAME", "describe", "build_index", "write_index", "budget_name", "scheme_name"]
+__all__ = [
+    "INDEX_NAME",
+    "describe",
+    "build_index",
+    "write_index",
+    "budget_name",
+    "observation_suffix",
+    "scheme_name",
+]
 
 INDEX_NAME = "README.md"
 COLUMNS = (
@@ -120,25 +128,37 @@ def budget_name(steps_per_seed: float) -> str:
     return f"{round(steps_per_seed / 1e6, 2):g}m"
 
 
+def observation_suffix(env: str, observation: str | None) -> str:
+    """``-grid-frame`` for a MiniGrid table whose agents saw the grid frame (``observation`` "grid";
+    None = a record from before the field: the grid frame), else "" (MiniGrid's egocentric view,
+    and GridNav's one observation)."""
+    if not str(env).startswith("MiniGrid-"):
+        return ""
+    return "-grid-frame" if observation in (None, "grid") else ""
+
+
 def scheme_name(d: Path) -> str | None:
     """The name results directory ``d`` has under the one naming scheme, ``<env>-<budget>``: its
     env in lower case and ``budget_name`` of its rows' PPO env steps per seed (the directory's
-    ``--set`` overrides and a row's own are in the index and the row labels, not in the name); None
+    ``--set`` overrides and a row's own are in the index and the row labels, not in the name),
+    then ``observation_suffix`` (a MiniGrid table of the grid-frame observation); None
     when ``d`` is not a results directory or its rows do not share one budget (then it is two
     tables and needs two directories)."""
     d = Path(d)
     e = _read_json(d / "experiment.json")
     if e is not None and e.get("kind") != TRAIN_RUN:
         env, found = e.get("env"), [_read_json(p) for p in sorted((d / "runs").glob("*/metrics.json"))]
+        observation = e.get("observation")
     else:
         m = _read_json(d / "metrics.json")
         env, found = (m or {}).get("env"), [m]
+        observation = (m or {}).get("observation")
     per_seed = {
         (m.get("timing") or {}).get("env_steps", 0) / len(m["seeds"]) for m in found if m and m.get("seeds")
     }
     if not env or len(per_seed) != 1 or not min(per_seed):
         return None
-    return f"{env.lower()}-{budget_name(per_seed.pop())}"
+    return f"{env.lower()}-{budget_name(per_seed.pop())}{observation_suffix(env, observation)}"
 
 
 def _time(stamp: str | None) -> str | None:

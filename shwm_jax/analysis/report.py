@@ -649,6 +649,10 @@ def _context(run: dict) -> str:
     text = f"{env}, preset `{preset}`, {len(seeds)} seeds, {ep} greedy evaluation episodes per seed"
     if _has_sampled(run):
         text += " (and as many with actions sampled from π)"
+    if str(env).startswith("MiniGrid-") and e.get("observation"):  # what its agents saw
+        shape = "×".join(str(x) for x in e.get("obs_shape") or [])
+        view = "MiniGrid's egocentric view" if e["observation"] == "egocentric" else "the grid frame"
+        text = f"{text}; observation `{e['observation']}` ({view}, {shape})"
     return text
 
 

@@ -377,7 +377,9 @@ class ExperimentsArgs:
     variants: tuple[str, ...] | None = None
     """Train only these variants (default: every variant the tables need)."""
     overrides: Annotated[tuple[str, ...], tyro.conf.arg(name="set")] = ()
-    """Config overrides KEY=VALUE ... applied to the preset before each variant's switch."""
+    """Config overrides KEY=VALUE ... applied to the preset before each variant's switch; with --append,
+    the entries beyond the directory's own make a row of their own (<variant>@KEY=VALUE), applied
+    after its variant's switch."""
     out: str | None = None
     """Output directory (default: results/<env>-<budget>, the results index's naming scheme: the env in
     lower case and the PPO env steps per seed after --set, e.g. results/gridnav-po-8x8-480k)."""
@@ -465,9 +467,10 @@ def parse_experiments_args(argv: Sequence[str] | None = None, prog: str | None =
 
 
 def default_out_name(args: ExperimentsArgs) -> str:
-    """``<env>-<budget>``: the directory name the results index's scheme gives these rows
+    """``<env>-<budget>`` (``-grid-frame`` after it for a MiniGrid table of the grid-frame
+    observation): the directory name the results index's scheme gives these rows
     (``shwm_jax.analysis.index.scheme_name``), from the preset, env and ``--set`` overrides."""
-    from shwm_jax.analysis.index import budget_name
+    from shwm_jax.analysis.index import budget_name, observation_suffix
     from shwm_jax.core.algorithm import ppo_env_steps
     from shwm_jax.run import sweep
     from shwm_jax.run.plan import build_config
@@ -477,7 +480,8 @@ def default_out_name(args: ExperimentsArgs) -> str:
         cfg = build_config(args.preset, "shwm-nm", args.env, base=base)
     except ValueError as e:
         fail(str(e))
-    return f"{args.env.lower()}-{budget_name(ppo_env_steps(cfg))}"
+    suffix = observation_suffix(args.env, cfg.observation_kind)
+    return f"{args.env.lower()}-{budget_name(ppo_env_steps(cfg))}{suffix}"
 
 
 def experiments_main(argv: Sequence[str] | None = None, prog: str | None = None) -> int:

@@ -481,14 +481,33 @@ def prepare_append(args: Any, seeds: Sequence[int], eval_episodes: int) -> tuple
 
 
 def check_own_overrides(own: dict[str, str]) -> None:
-    """A row's own overrides are applied after its variant's switch (``build_configs``); ``variant``
-    cannot be one of them, since the switch's numbers would then be another variant's than the
-    config's.  Exit 2 before anything is written."""
-    if "variant" in own:
-        fail(
-            f"--set variant={own['variant']}: a row's variant is the one --variants/--tables names; "
-            "allowed: --variants V (and --set entries of other fields)"
-        )
+    """A row's own overrides are applied after its variant's switch (``build_configs``); ``variant``,
+    ``env_id`` and ``observation`` cannot be one of them: the row would be another variant's, or on
+    another env or observation than the directory's table.  Exit 2 before anything is written."""
+    fixed = {
+        "variant": "a row's variant is the one --variants/--tables names; allowed: --variants V",
+        "env_id": "a row's env is the directory's; allowed: --env ENV with another --out",
+        "observation": "a row sees the directory's observation; allowed: another --out",
+    }
+    for k, why in fixed.items():
+        if k in own:
+            fail(f"--set {k}={own[k]}: {why} (and --set entries of other fields)")
+
+
+def check_observation(experiment: dict, configs: dict, where: Path) -> None:
+    """Exit 2 unless every appended row sees the observation the directory's rows saw (its
+    experiment.json's ``observation``; a MiniGrid directory that names none is from before the
+    egocentric view, the grid frame)."""
+    recorded = experiment.get("observation")
+    if recorded is None:
+        recorded = "grid" if str(experiment.get("env", "")).startswith("MiniGrid-") else None
+    for v, cfg in configs.items():
+        if recorded is not None and cfg.observation_kind != recorded:
+            fail(
+                f"--append: {v} would see the {cfg.observation_kind!r} observation, {where} holds rows "
+                f"that saw {recorded!r}; allowed: --set observation={recorded} (the directory's), or "
+                "another --out"
+            )
 
 
 def append_configs(args: Any, variants: Sequence[str], experiment: dict, own: dict[str, str]) -> dict:
@@ -577,6 +596,7 @@ def _run_append(args, t_start, variants, seeds, first, hooks: TestHooks = NO_HOO
     experiment, present, own = prepare_append(args, seeds, first.eval_episodes)
     check_own_overrides(own)
     configs = append_configs(args, variants, experiment, own)
+    check_observation(experiment, configs, out / "experiment.json")
     check_datasets(configs, len(seeds))
     configs = {row_id(v, own): c for v, c in configs.items()}
     todo = {r: c for r, c in configs.items() if r not in present}
