@@ -453,16 +453,21 @@ def test_lr_schedule_runs_over_the_phase(schedule):
         CFG.replace(lr_schedule="step").validate()
 
 
-def test_obs_embed_gives_the_heads_a_trainable_view_that_replays_like_the_rollout():
+@pytest.mark.parametrize("map_input", ["z", "z+obs"])
+def test_obs_embed_gives_the_heads_a_trainable_view_that_replays_like_the_rollout(map_input):
     """``obs_embed_dim`` > 0: the heads see ReLU(Dense(obs)) beside [z; c; U]; the paper's
     parameters are drawn exactly as without it, the rollout's logits/values are replayed (dense
-    bootstrap included), PPO's gradient reaches the embedding, and a baseline refuses the field."""
-    cfg = CFG.replace(obs_embed_dim=16).validate()
+    bootstrap included), PPO's gradient reaches the embedding, and a baseline refuses the field.
+    ``map_input="z+obs"``: the map's write f and query see [z; the embedding] too, and replay alike."""
+    cfg = CFG.replace(obs_embed_dim=16, map_input=map_input).validate()
     base = agent.init_agent_params(jax.random.PRNGKey(0), CFG)
     params = agent.init_agent_params(jax.random.PRNGKey(0), cfg)
     assert "obs_embed" not in base and params["obs_embed"]["Dense_0"]["kernel"].shape == (8 * 8 * 3, 16)
+    width = cfg.latent_dim + (16 if map_input == "z+obs" else 0)
+    assert params["proj"]["dense"]["kernel"].shape == (width, cfg.feature_dim)
+    assert params["query"]["hidden"]["kernel"].shape[0] == width
     for name in base:  # the paper's parameters: the same draws (the heads' first layers are wider)
-        if name not in ("policy", "value"):
+        if name not in ("policy", "value") and not (map_input == "z+obs" and name in ("proj", "query")):
             jax.tree.map(np.testing.assert_array_equal, params[name], base[name])
     wm = world_model.init_world_model(jax.random.PRNGKey(3), cfg, (8, 8, 3))
     state = ppo.init_ppo(jax.random.PRNGKey(4), wm, cfg)
@@ -502,3 +507,7 @@ def test_obs_embed_gives_the_heads_a_trainable_view_that_replays_like_the_rollou
         CFG.for_variant("ppo-mlp").replace(obs_embed_dim=8).validate()
     with pytest.raises(ValueError, match="obs_embed_dim"):
         CFG.replace(obs_embed_dim=-1).validate()
+    with pytest.raises(ValueError, match="map_input"):  # 'z+obs' needs the embedding
+        CFG.replace(map_input="z+obs").validate()
+    with pytest.raises(ValueError, match="map_input"):
+        CFG.replace(obs_embed_dim=16, map_input="obs").validate()

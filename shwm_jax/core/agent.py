@@ -94,7 +94,7 @@ def init_agent_params(key: jax.Array, config: Config) -> dict:
     nets = make_nets(config)
     k1, k2, k3, k4 = jax.random.split(key, 4)
     x = jnp.zeros((config.latent_dim + config.feature_dim + 1 + config.obs_embed_dim,))
-    z = jnp.zeros((config.latent_dim,))
+    z = jnp.zeros((map_input_dim(config),))
     params = {
         "policy": nets.policy.init(k1, x)["params"],
         "value": nets.value.init(k2, x)["params"],
@@ -107,6 +107,21 @@ def init_agent_params(key: jax.Array, config: Config) -> dict:
     if nets.value_int is not None:  # its own key too: the other parameters are drawn as without it
         params["value_int"] = nets.value_int.init(jax.random.fold_in(key, 6), x)["params"]
     return params
+
+
+def map_input_dim(config: Config) -> int:
+    """Width of what f and MLP_query see (``Config.map_input``): z, or [z; the obs embedding]."""
+    return config.latent_dim + (config.obs_embed_dim if config.map_input == "z+obs" else 0)
+
+
+def map_input(params, nets, z, obs, config: Config):
+    """What the map's write f (Eq. 17) and query (Eq. 19) see: z, or [z; ObsEmbed(obs)] with
+    ``config.map_input == "z+obs"`` (``obs`` [..., H, W, C] is then required)."""
+    if config.map_input != "z+obs":
+        return z
+    if obs is None:
+        raise ValueError("Config.map_input='z+obs': the map needs the observation")
+    return jnp.concatenate([z, nets.obs_embed.apply({"params": params["obs_embed"]}, obs)], axis=-1)
 
 
 class MapStepOut(NamedTuple):
@@ -136,11 +151,11 @@ def epsilon(u_total, updates_done, config: Config):
     return uncertainty.exploration_epsilon(u_total, updates_done, config)
 
 
-def _read(params, nets, map_state, z, config: Config):
+def _read(params, nets, map_state, z, config: Config, obs=None):
     """Step 3 (Eq. 19-22): (c, U_map); zeros without the map."""
     if not config.use_map:
         return jnp.zeros((config.feature_dim,), z.dtype), jnp.zeros((), z.dtype)
-    q = nets.query.apply({"params": params["query"]}, z)
+    q = nets.query.apply({"params": params["query"]}, map_input(params, nets, z, obs, config))
     gamma = config.map_gamma if config.propagate_uncertainty else 0.0
     context, u_map, _ = neural_map.read(map_state, q, gamma, config.map_read)
     return context, u_map
@@ -148,7 +163,7 @@ def _read(params, nets, map_state, z, config: Config):
 
 def map_value(params, nets, map_state, post, config: Config):
     """V of the observation ``post`` (a ``PostStep`` of one agent) read from ``map_state``, no write."""
-    context, u_map = _read(params, nets, map_state, post.z, config)
+    context, u_map = _read(params, nets, map_state, post.z, config, post.obs)
     u_tot = uncertainty.u_total(post.u_enc, post.u_dyn, u_map, config)
     return _heads(params, nets, post.z, context, u_tot, config, post.obs)[1]
 
@@ -167,11 +182,11 @@ def map_step(
 ) -> tuple[neural_map.MapState, MapStepOut]:
     """Steps 3-6 for one agent: read, U_total, write, policy/value heads (``obs``: the step's
     observation, which the heads see only when ``config.obs_embed_dim`` > 0)."""
-    context, u_map = _read(params, nets, map_state, z, config)
+    context, u_map = _read(params, nets, map_state, z, config, obs)
     u_raw = uncertainty.u_total_raw(u_enc, u_dyn, u_map, config)
     u_tot = jnp.clip(u_raw, 0.0, 1.0)
     if config.use_map:
-        value_feature = nets.proj.apply({"params": params["proj"]}, z)
+        value_feature = nets.proj.apply({"params": params["proj"]}, map_input(params, nets, z, obs, config))
         u_write = write_uncertainty(u_enc, u_dyn, u_tot, config)
         map_state = neural_map.write(
             map_state, cell, value_feature, u_write, config.map_alpha, config.map_beta
@@ -293,16 +308,19 @@ def replay_segment(
         )
     post_ctx = post_u_map = None
     if config.use_map:
-        q = nets.query.apply({"params": params["query"]}, z)
+        x = map_input(params, nets, z, obs, config)
+        q = nets.query.apply({"params": params["query"]}, x)
         gamma = config.map_gamma if config.propagate_uncertainty else 0.0
         u_write = write_uncertainty(u_enc, u_dyn, None, config)
-        feats = nets.proj.apply({"params": params["proj"]}, z)
+        feats = nets.proj.apply({"params": params["proj"]}, x)
         values = (1.0 - config.map_alpha) * (1.0 - u_write)[:, None] * feats
         if plan is None:
             plan = segment_plan(u_enc, u_dyn, cells, first, map_size, config, init_map, max_init_cells)
         reads = neural_map.segment_reads(
             plan, values, q, gamma, map_size, mode=config.map_read,
-            post_queries=None if post is None else nets.query.apply({"params": params["query"]}, post.z),
+            post_queries=None if post is None else nets.query.apply(
+                {"params": params["query"]}, map_input(params, nets, post.z, post.obs, config)
+            ),
             post_index=None if post is None else post.index, per_step_smooth=False,
         )  # fmt: skip
         context, u_map, smooth = reads.context, reads.u_map, reads.smooth_mean

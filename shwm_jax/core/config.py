@@ -56,6 +56,7 @@ BASELINES = ("ppo-mlp", "ppo-gru")
 REFERENCE_POLICIES = ("random", "oracle")
 MAP_WRITE_UNCERTAINTY = ("local", "total")
 MAP_READ = ("pooled", "literal")
+MAP_INPUT = ("z", "z+obs")
 POLICY_LATENT = ("mean", "sample")
 LR_SCHEDULES = ("constant", "linear", "cosine")
 # Static fields only the host-side driver reads (``runner.SeedRunner``'s checkpoint cadence): the
@@ -116,6 +117,10 @@ class Config:
     # Eq. 20-22 over the cells: "pooled" (default) = the unwritten cells (all M = 0, U = 1) form one
     # "unknown" slot; "literal" = every cell its own softmax term (neural_map module docstring).
     map_read: str = static("pooled")
+    # What the map's write f (Eq. 17) and query MLP_query (Eq. 19) see: "z" (the paper) or "z+obs" =
+    # [z; the heads' trainable observation embedding] (needs obs_embed_dim > 0; not in the paper), so
+    # that PPO can shape what the map stores and asks for (docs/design-choices.md, "What the map stores").
+    map_input: str = static("z")
     map_alpha: float = 0.5  # Eq. 17
     map_beta: float = 0.3  # Eq. 18
     map_gamma: float = 2.0  # Eq. 20 uncertainty penalty
@@ -167,6 +172,13 @@ class Config:
 
     # The baselines' width H (``baselines.BaselineNet``: embedding, MLP torso or GRU, head layers).
     baseline_hidden: int = static(128)
+    # The baselines' observation encoder (``baselines`` module docstring): "dense" (default) = Dense(H)
+    # on the flattened observation; "conv" = a per-cell tile embedding, up to three 2x2 convs (16, 32,
+    # 64 channels), then Dense(H).  Baselines only.
+    baseline_encoder: str = static("dense")
+    # The baselines' torso input with [one_hot(previous action); previous reward] after the encoder's
+    # (XLand-MiniGrid's GRU-PPO recipe; 0 at an episode's first step).  Baselines only.
+    baseline_prev_action_reward: bool = static(False)
 
     # ---------------------------------------------------------------- evaluation
     eval_episodes: int = static(1000)
@@ -299,6 +311,8 @@ class Config:
             bad("map_write_uncertainty", ", ".join(MAP_WRITE_UNCERTAINTY))
         if self.map_read not in MAP_READ:
             bad("map_read", ", ".join(MAP_READ))
+        if self.map_input not in MAP_INPUT:
+            bad("map_input", ", ".join(MAP_INPUT))
         if self.policy_latent not in POLICY_LATENT:
             bad("policy_latent", ", ".join(POLICY_LATENT))
         if self.lr_schedule not in LR_SCHEDULES:
@@ -373,8 +387,17 @@ class Config:
             )
         if self.variant in BASELINES and self.bonus != "eq27":
             bad("bonus", f"'eq27' for the baseline {self.variant!r} (plain PPO, no bonus; for_variant)")
+        if self.map_input == "z+obs" and self.uses_world_model and self.obs_embed_dim == 0:
+            bad("map_input", "'z' when obs_embed_dim = 0 ('z+obs' reads the heads' observation embedding)")
         if self.variant in BASELINES and self.obs_embed_dim != 0:
             bad("obs_embed_dim", f"0 for the baseline {self.variant!r} (its network sees the obs already)")
+        if self.baseline_encoder not in ("dense", "conv"):
+            bad("baseline_encoder", "'dense', 'conv'")
+        if not isinstance(self.baseline_prev_action_reward, bool):
+            bad("baseline_prev_action_reward", "True or False")
+        for name, default in (("baseline_encoder", "dense"), ("baseline_prev_action_reward", False)):
+            if self.uses_world_model and getattr(self, name) != default:
+                bad(name, f"{default!r} for variant {self.variant!r} (it applies to ppo-mlp/ppo-gru only)")
         if self.variant == "no-ensemble" and self.ensemble_size != 1:
             bad("ensemble_size", "1 for variant 'no-ensemble' (use Config.for_variant)")
         if grid_size is None:

@@ -501,7 +501,7 @@ def baseline_update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
 
     def loss_fn(params, t, e):
         (tr, sub_adv, sub_targets), (sub_h0,) = t, e
-        logits, values = baselines.replay(params, config, sub_h0, tr.obs, tr.first)
+        logits, values = baselines.replay(params, config, sub_h0, tr)
         logp = jnp.take_along_axis(jax.nn.log_softmax(logits), tr.action[..., None], axis=-1)[..., 0]
         return clipped_loss(logp, tr.log_prob, sub_adv, logits, values, sub_targets, config)
 
