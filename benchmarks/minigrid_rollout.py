@@ -26,13 +26,14 @@ sys.path.insert(0, str(ROOT))
 DEFAULT_OUT = ROOT / "benchmarks" / "results" / "minigrid_rollout.json"
 
 
-def steps_per_s(env_id: str, rollout: bool, n: int, steps: int, repeats: int) -> list[float]:
+def steps_per_s(env_id: str, rollout: bool, n: int, steps: int, repeats: int, **overrides) -> list[float]:
+    """Steps/s of ``repeats`` timed calls; ``overrides`` replace fields of the preset's params."""
     import jax
     import jax.numpy as jnp
 
     import envs
 
-    env, params = envs.make(env_id)
+    env, params = envs.make(env_id, **overrides)
     if rollout:
         params = envs.rollout_params(params)
     _, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), n), params)

@@ -14,7 +14,10 @@ GridNav-Rooms-13x13`` with the same overrides computes.  One JSON line per setti
 ``--out`` (greedy/sampled success, lengths, env steps, wall time of phase 3 + evaluation); the tuning
 log in docs/experiments/rooms-tuning.md is made from it.  ``--env`` runs the same settings on
 another env (the budget probes of docs/experiments/minigrid.md), ``--set KEY=VALUE`` overrides a
-field in every setting and in the shared pre-training (each record names both).
+field in every setting and in the shared pre-training (each record names both; the baselines' own
+fields, ``baseline_*``, e.g. ``--set baseline_encoder=conv baseline_prev_action_reward=true``, only
+in the settings, and a setting of a world-model variant refuses the two that apply to the baselines
+only).
 """
 
 from __future__ import annotations
@@ -204,7 +207,14 @@ def main():
         if env_extra:  # every config reads the preset's params (Config.env_params)
             envs.PRESETS[a.env] = envs.make(a.env, **env_extra)[1]
         extra = parse_set(a.set)
-        base = get_preset("full", env_id=a.env).replace(**extra).validate()
+        # the shared pre-training's config: the baselines' own fields (baseline_*) do not apply to it
+        base_extra = {k: v for k, v in extra.items() if not k.startswith("baseline_")}
+        base = get_preset("full", env_id=a.env).replace(**base_extra).validate()
+        for name in a.settings:  # every setting's config, before any runs (e.g. a baseline_* field for SHWM)
+            try:
+                setting_config(name, a.env, extra)
+            except ValueError as e:
+                raise ValueError(f"{e} (setting {name!r})") from None
     except (ValueError, TypeError) as e:
         ap.error(str(e))
     wm = None

@@ -14,9 +14,10 @@ are xminigrid's.  What the adapter adds:
   down, 5 toggle).  An action outside 0..5 is a no-op that takes a step (as GridNav's).
 * **Observation** (``MiniGridParams.observation``): ``"egocentric"`` (default) is MiniGrid's own
   view, what a MiniGrid agent sees: the ``view_size`` x ``view_size`` square ahead of the agent,
-  rotated so that the agent stands on its bottom row's middle facing up; transparent by default
-  (xminigrid's ``transparent_field_of_view``; ``see_through_walls=False`` hides what walls and
-  closed doors occlude, as Farama MiniGrid does).  ``minigrid_obs`` gives it in MiniGrid's own
+  rotated so that the agent stands on its bottom row's middle facing up; what walls and closed
+  doors hide is unseen by default, as Farama MiniGrid shows it (``see_through_walls=False``:
+  xminigrid's ``minigrid_field_of_view`` mask); ``see_through_walls=True`` is xminigrid's
+  ``transparent_field_of_view``.  ``minigrid_obs`` gives it in MiniGrid's own
   encoding (``image`` uint8[view, view, 3] indexed [x, y] with (object, colour, state) as
   ``minigrid.core.constants``, and ``direction``); the networks get float32 ``[view, view, C]``
   planes made from that image (``planes_from_minigrid``, the same function a saved policy applies
@@ -106,7 +107,7 @@ class MiniGridParams:
     for (a tile type not listed is invisible, so a preset lists every type its task can show).
     ``observation``: ``"egocentric"`` (MiniGrid's view, the default) or ``"grid"`` (the grid frame;
     module docstring); ``see_through_walls``: whether the egocentric view shows cells behind walls
-    and closed doors (True: xminigrid's transparent view; False: MiniGrid's occlusion).
+    and closed doors (False, the default: MiniGrid's occlusion; True: xminigrid's transparent view).
     ``optimal_steps_at_reset``: whether ``reset_env`` computes the episode's ``optimal_steps``
     (a breadth-first search over the grid); False leaves ``episode_optimal_steps`` at -1 (not
     computed).  ``step`` resets every episode of a batch at every step and selects, so the search
@@ -122,7 +123,7 @@ class MiniGridParams:
     tiles: tuple = struct.field(pytree_node=False, default=(FLOOR, WALL, GOAL))
     optimal_steps_at_reset: bool = struct.field(pytree_node=False, default=True)
     observation: str = struct.field(pytree_node=False, default="egocentric")
-    see_through_walls: bool = struct.field(pytree_node=False, default=True)
+    see_through_walls: bool = struct.field(pytree_node=False, default=False)
 
     def __post_init__(self):
         if self.task not in TASKS:

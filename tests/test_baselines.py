@@ -1,12 +1,16 @@
 """The PPO baselines (docs/design.md §6, ``shwm_jax.core.baselines``): ``ppo-mlp`` and ``ppo-gru``.
 
-What is checked: the config switches; the GRU's reset at episode starts; the loss's replay of a
-segment from its stored first hidden state reproduces the rollout's log-probabilities and values
-(so the PPO ratio starts at 1, and the hidden state carried across segments is the one the loss
-sees); determinism; the chunked, sharded driver computes what ``train_fn`` computes; a baseline
-learns on a tiny env; a run of many updates per compiled chunk finishes (PureJaxRL's ppo_rnn hangs
-there under XLA:CPU); ``train.py --variant`` end to end with its saved agent, the policy
-object and the gymnasium loop, and a resumed run.
+What is checked: the config switches and the options ``baseline_encoder`` and
+``baseline_prev_action_reward`` (validation, ``--set`` parsing, the conv encoder's parameter shapes on
+3x3 to 19x19 inputs); the GRU's reset at episode starts; the loss's replay of a segment from its
+stored first hidden state reproduces the rollout's log-probabilities and values (so the PPO ratio
+starts at 1, and the hidden state carried across segments is the one the loss sees), with either
+option on GridNav and MiniGrid; the previous action and reward (0 at an episode's first step, the
+last step's otherwise, in the rollout and in the evaluation's step); determinism; the chunked,
+sharded driver computes what ``train_fn`` computes; a baseline learns on a tiny env, and one with
+both options trains and evaluates; a run of many updates per compiled chunk finishes (PureJaxRL's
+ppo_rnn hangs there under XLA:CPU); ``train.py --variant`` end to end with its saved agent, the
+policy object and the gymnasium loop, and a resumed run.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import subprocess
 import sys
 import textwrap
 
+import distrax
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
@@ -55,6 +60,89 @@ def test_baselines_are_variants_without_world_model_bonus_or_epsilon(variant):
         cfg.replace(baseline_hidden=0).validate()
 
 
+def test_baseline_encoder_and_previous_inputs_are_validated_and_settable():
+    gru = get_preset("smoke").for_variant("ppo-gru")
+    assert gru.baseline_encoder == "dense" and gru.baseline_prev_action_reward is False  # today's net
+    for variant in BASELINES:
+        get_preset("smoke").for_variant(variant).replace(**CONV, **PREV).validate()
+    with pytest.raises(ValueError, match=r"baseline_encoder='cnn' is invalid; allowed: 'dense', 'conv'"):
+        gru.replace(baseline_encoder="cnn").validate()
+    with pytest.raises(
+        ValueError, match=r"Config.baseline_prev_action_reward='true' is invalid; allowed: True or False"
+    ):
+        gru.replace(baseline_prev_action_reward="true").validate()
+    for variant in ("shwm-nm", "no-map", "shwm-obs"):
+        wm = get_preset("smoke").for_variant(variant)
+        with pytest.raises(
+            ValueError,
+            match=rf"Config.baseline_encoder='conv' is invalid; allowed: 'dense' for variant '{variant}' "
+            r"\(it applies to ppo-mlp/ppo-gru only\)",
+        ):
+            wm.replace(**CONV).validate()
+        with pytest.raises(
+            ValueError,
+            match=r"Config.baseline_prev_action_reward=True is invalid; allowed: False for variant .*"
+            r"\(it applies to ppo-mlp/ppo-gru only\)",
+        ):
+            wm.replace(**PREV).validate()
+    # --set (sweep.parse_set): a string and a bool, then to_dict / from_dict
+    from shwm_jax.core.config import Config
+    from shwm_jax.run import sweep
+
+    over = sweep.parse_set(["baseline_encoder=conv baseline_prev_action_reward=true"])
+    assert over == {"baseline_encoder": "conv", "baseline_prev_action_reward": True}
+    cfg = gru.replace(**over).validate()
+    d = cfg.to_dict()
+    assert d["baseline_encoder"] == "conv" and d["baseline_prev_action_reward"] is True
+    assert Config.from_dict(d) == cfg
+    with pytest.raises(sweep.SweepError, match=r"baseline_prev_action_reward='maybe' is invalid"):
+        sweep.parse_set(["baseline_prev_action_reward=maybe"])
+
+
+# (env, observation, expected conv layers and the spatial size after them)
+CONV_SHAPES = [
+    ("MiniGrid-Memory-S8", "", 2, (1, 1)),  # a 3x3 view: the 64-channel conv is left out
+    ("MiniGrid-FourRooms", "", 3, (4, 4)),  # 7x7
+    ("GridNav-Paper-8x8", "", 3, (5, 5)),
+    ("MiniGrid-FourRooms", "grid", 3, (16, 16)),  # 19x19
+    ("MiniGrid-Memory-S8", "grid", 3, (4, 5)),  # 7x8
+]
+
+
+@pytest.mark.parametrize("env,observation,n_convs,spatial", CONV_SHAPES)
+def test_conv_encoder_parameter_shapes(env, observation, n_convs, spatial):
+    H = 32
+    cfg = get_preset("smoke", env_id=env, observation=observation, baseline_hidden=H).for_variant("ppo-gru")
+    obs_shape = cfg.env_params.obs_shape
+    c, a = obs_shape[-1], cfg.env_params.num_actions
+    key = jax.random.PRNGKey(0)
+    p = jax.eval_shape(baselines.init_params, key, cfg.replace(**CONV).validate())
+    shapes = jax.tree.map(lambda x: x.shape, p)
+    assert shapes["tile_embed"] == {"kernel": (c, 16), "bias": (16,)}
+    assert sorted(k for k in shapes if k.startswith("conv_")) == [f"conv_{i}" for i in range(n_convs)]
+    widths = (16, 16, 32, 64)
+    for i in range(n_convs):
+        assert shapes[f"conv_{i}"] == {"kernel": (2, 2, widths[i], widths[i + 1]), "bias": (widths[i + 1],)}
+    flat = spatial[0] * spatial[1] * widths[n_convs]
+    assert shapes["embed"]["kernel"] == (flat, H)  # the torso's input stays width H
+    assert shapes["gru"]["ir"]["kernel"] == (H, H)
+    conv = cfg.replace(**CONV)
+    _, logits, value = jax.eval_shape(
+        lambda p: baselines.apply(p, conv, jnp.zeros(H), jnp.zeros(obs_shape), jnp.bool_(True)), p
+    )
+    assert logits.shape == (a,) and value.shape == ()
+    # with the previous action and reward: the GRU's (and the MLP torso's) input is [H; A; 1]
+    both = jax.eval_shape(baselines.init_params, key, cfg.replace(**CONV, **PREV).validate())
+    assert both["gru"]["ir"]["kernel"].shape == (H + a + 1, H)
+    mlp = jax.eval_shape(baselines.init_params, key, cfg.for_variant("ppo-mlp").replace(**PREV).validate())
+    assert mlp["torso"]["kernel"].shape == (H + a + 1, H)
+    # the default ("dense"): Dense(H) on the flattened observation, no tile embedding or convs
+    dense = jax.tree.map(lambda x: x.shape, jax.eval_shape(baselines.init_params, key, cfg))
+    assert dense["embed"]["kernel"] == (int(np.prod(obs_shape)), H)
+    assert not any(k == "tile_embed" or k.startswith("conv_") for k in dense)
+    assert dense["gru"]["ir"]["kernel"] == (H, H)
+
+
 # ----------------------------------------------------------------------------- the network
 def test_gru_state_resets_where_an_episode_starts_and_is_carried_otherwise():
     cfg = get_preset("smoke").for_variant("ppo-gru")
@@ -75,25 +163,146 @@ def test_gru_state_resets_where_an_episode_starts_and_is_carried_otherwise():
     np.testing.assert_array_equal(np.asarray(out_h[1]), np.asarray(out_0[1]))  # memoryless
 
 
-@pytest.mark.parametrize("variant", BASELINES)
-def test_loss_replay_of_each_segment_reproduces_the_rollout(variant):
+# (env, variant, the baseline's options): the defaults on GridNav, and the XLand-MiniGrid recipe's
+# options (the "conv" encoder, the previous action and reward) on GridNav and on MiniGrid's
+# egocentric views (3x3 on Memory, 7x7 on FourRooms)
+CONV = {"baseline_encoder": "conv"}
+PREV = {"baseline_prev_action_reward": True}
+REPLAY_CASES = [
+    ("GridNav-Paper-8x8", "ppo-mlp", {}),
+    ("GridNav-Paper-8x8", "ppo-gru", {}),
+    ("GridNav-Paper-8x8", "ppo-gru", CONV),
+    ("GridNav-Paper-8x8", "ppo-gru", PREV),
+    ("GridNav-Paper-8x8", "ppo-mlp", {**CONV, **PREV}),
+    ("MiniGrid-Memory-S8", "ppo-gru", {**CONV, **PREV}),
+    ("MiniGrid-FourRooms", "ppo-gru", CONV),
+]
+
+
+def _case_id(case):
+    env, variant, options = case
+    return "-".join([env, variant, *(f"{k.removeprefix('baseline_')}={v}" for k, v in options.items())])
+
+
+def _log_probs(logits, action):
+    return jnp.take_along_axis(jax.nn.log_softmax(logits), action[..., None], -1)[..., 0]
+
+
+@pytest.mark.parametrize("case", REPLAY_CASES, ids=_case_id)
+def test_loss_replay_of_each_segment_reproduces_the_rollout(case):
     """Two consecutive segments (the hidden state carried across, episodes cut by the segment end):
-    the replay from the stored first state gives the rollout's log pi(a) and V, so the ratio is 1."""
-    cfg = get_preset("smoke", num_envs=4, rollout_steps=20).for_variant(variant)
+    the replay from the stored first state gives the rollout's log pi(a) and V, so the ratio is 1;
+    with the previous action and reward, the replay without them (zeros) does not."""
+    env, variant, options = case
+    cfg = get_preset("smoke", env_id=env, num_envs=4, rollout_steps=20).for_variant(variant)
+    cfg = cfg.replace(**options).validate()
     state = ppo.init_ppo(jax.random.PRNGKey(0), {}, cfg)
+    rollout = jax.jit(baselines.rollout, static_argnums=3)
     for seg in range(2):
         h0 = state.actor.hidden
-        actor, traj = jax.jit(baselines.rollout, static_argnums=3)(
-            state.agent_params, state.actor, jax.random.PRNGKey(seg), cfg
-        )
-        logits, values = baselines.replay(state.agent_params, cfg, h0, traj.obs, traj.first)
-        logp = jnp.take_along_axis(jax.nn.log_softmax(logits), traj.action[..., None], -1)[..., 0]
+        actor, traj = rollout(state.agent_params, state.actor, jax.random.PRNGKey(seg), cfg)
+        logits, values = baselines.replay(state.agent_params, cfg, h0, traj)
+        logp = _log_probs(logits, traj.action)
         np.testing.assert_allclose(np.asarray(logp), np.asarray(traj.log_prob), rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(np.asarray(values), np.asarray(traj.value), rtol=1e-5, atol=1e-5)
         assert bool(traj.first[0].all()) == (seg == 0)  # the second segment goes on with the episodes
+        if cfg.baseline_prev_action_reward:
+            blind = traj._replace(prev_action=jnp.zeros_like(traj.prev_action))
+            blind = blind._replace(prev_reward=jnp.zeros_like(traj.prev_reward))
+            logits_0, values_0 = baselines.replay(state.agent_params, cfg, h0, blind)
+            assert np.abs(np.asarray(_log_probs(logits_0, traj.action) - traj.log_prob)).max() > 1e-4
+            assert np.abs(np.asarray(values_0 - traj.value)).max() > 1e-2
         state = state.replace(actor=actor)
     if variant == "ppo-gru":
         assert float(jnp.abs(state.actor.hidden).max()) > 0  # carried, not reset at the segment start
+
+
+def test_previous_action_and_reward_are_the_last_steps_and_zero_at_an_episodes_start(tiny_env):
+    """The stored inputs over two segments (6-step episodes, so several start inside a segment and
+    one goes on across the segment end): 0 at first steps, the previous step's action and reward
+    otherwise; the network reads them except at first steps."""
+    cfg = get_preset("smoke", env_id=tiny_env, num_envs=8, rollout_steps=10).for_variant("ppo-gru")
+    cfg = cfg.replace(baseline_prev_action_reward=True).validate()
+    state = ppo.init_ppo(jax.random.PRNGKey(0), {}, cfg)
+    segs = []
+    for seg in range(2):
+        actor, traj = jax.jit(baselines.rollout, static_argnums=3)(
+            state.agent_params, state.actor, jax.random.PRNGKey(seg), cfg
+        )
+        segs.append(traj)
+        state = state.replace(actor=actor)
+    tr = jax.tree.map(lambda *x: np.concatenate([np.asarray(a) for a in x]), *segs)
+    first, later = tr.first[1:], ~tr.first[1:]
+    assert tr.first[0].all() and first.any() and later.any()
+    assert (tr.action[:-1][first] != 0).any()  # a first step whose previous env step had a non-0 action
+    np.testing.assert_array_equal(tr.prev_action[0], 0)
+    np.testing.assert_array_equal(tr.prev_reward[0], 0.0)
+    np.testing.assert_array_equal(tr.prev_action[1:][first], 0)
+    np.testing.assert_array_equal(tr.prev_reward[1:][first], 0.0)
+    np.testing.assert_array_equal(tr.prev_action[1:][later], tr.action[:-1][later])
+    np.testing.assert_array_equal(tr.prev_reward[1:][later], tr.reward[:-1][later])
+    assert (tr.prev_reward[1:][later] != 0).all()  # GridNav's step penalty: a reward at every step
+    # the carry after the second segment: the last step's action and reward, 0 where an episode starts
+    done = np.asarray(segs[1].terminated[-1] | segs[1].truncated[-1])
+    assert done.any() and (~done).any()
+    np.testing.assert_array_equal(np.asarray(state.actor.prev_action), np.where(done, 0, tr.action[-1]))
+    np.testing.assert_array_equal(np.asarray(state.actor.prev_reward), np.where(done, 0.0, tr.reward[-1]))
+    # the network reads them, except at an episode's first step (where they are 0 whatever is passed)
+    params = baselines.init_params(jax.random.PRNGKey(1), cfg)
+    obs, h = jnp.asarray(tr.obs[3, 0]), jax.random.normal(jax.random.PRNGKey(2), (cfg.baseline_hidden,))
+    out = {
+        (f, a, r): baselines.apply(params, cfg, h, obs, jnp.bool_(f), jnp.int32(a), jnp.float32(r))[1]
+        for f in (True, False) for a, r in ((0, 0.0), (2, 0.0), (0, -0.5))
+    }  # fmt: skip
+    for a, r in ((2, 0.0), (0, -0.5)):
+        np.testing.assert_array_equal(np.asarray(out[True, a, r]), np.asarray(out[True, 0, 0.0]))
+        assert not np.allclose(np.asarray(out[False, a, r]), np.asarray(out[False, 0, 0.0]), atol=1e-6)
+    with pytest.raises(ValueError, match=r"prev_action and prev_reward are None"):
+        baselines.apply(params, cfg, h, obs, jnp.bool_(False))
+
+
+def test_evaluation_step_carries_the_previous_action_and_reward(tiny_env):
+    """``act_fn`` (the evaluation's step) over whole episodes equals the network fed the previous
+    action and reward the env gave (0 at the first step): the same actions and GRU states; with a
+    reward of 0 passed instead (the env state's return left out), the GRU states differ."""
+    cfg = get_preset("smoke", env_id=tiny_env).for_variant("ppo-gru")
+    cfg = cfg.replace(baseline_prev_action_reward=True).validate()
+    params = baselines.init_params(jax.random.PRNGKey(0), cfg)
+    env, env_params = cfg.make_env()
+    act = jax.jit(baselines.act_fn(params, {}, cfg, sampled=True))
+    net = jax.jit(lambda h, o, f, a, r: baselines.apply(params, cfg, h, o, f, a, r))
+    key, steps, gap = jax.random.PRNGKey(1), 0, 0.0
+    for episode in range(3):
+        obs, env_state = env.reset(jax.random.PRNGKey(10 + episode), env_params)
+        carry = baselines.carry_init(cfg)
+        h_ref, h_blind, a_prev, r_prev, first, done = carry[0], carry[0], 3, 0.0, True, False
+        while not done:
+            key, k_act, k_env = jax.random.split(key, 3)
+            action, carry, aux = act(carry, k_act, obs, env_state, jnp.bool_(first))
+            h_ref, logits, _ = net(h_ref, obs, jnp.bool_(first), jnp.int32(a_prev), jnp.float32(r_prev))
+            h_blind = net(h_blind, obs, jnp.bool_(first), jnp.int32(a_prev), jnp.float32(0))[0]
+            ref = distrax.Categorical(logits=logits).sample(seed=k_act)
+            assert aux == {} and int(action) == int(ref)
+            np.testing.assert_allclose(np.asarray(carry[0]), np.asarray(h_ref), rtol=1e-5, atol=1e-5)
+            gap = max(gap, float(jnp.abs(h_blind - h_ref).max()))
+            obs, env_state, reward, term, trunc, _ = env.step_env(k_env, env_state, action, env_params)
+            a_prev, r_prev, first, done = int(action), float(reward), False, bool(term | trunc)
+            steps += 1
+    assert steps > 3 and gap > 1e-4
+
+
+def test_a_baseline_with_the_xland_options_trains_and_evaluates(tiny_env):
+    """``ppo-gru`` with the "conv" encoder and the previous action and reward: two updates (the PPO loss
+    replays the stored inputs), then the greedy and sampled evaluations (``act_fn``); finite numbers."""
+    cfg = get_preset("smoke", env_id=tiny_env, num_updates=2, eval_episodes=8).for_variant("ppo-gru")
+    cfg = cfg.replace(baseline_encoder="conv", baseline_prev_action_reward=True).validate()
+    out = jax.jit(algorithm.make_train(cfg))(jax.random.PRNGKey(0))
+    assert np.asarray(out.ppo_history["pg_loss"]).shape == (2,)
+    for k in ("pg_loss", "value_loss", "entropy"):
+        assert np.isfinite(np.asarray(out.ppo_history[k])).all(), k
+    for ev in (out.eval, out.eval_sampled):
+        assert 0.0 <= float(ev["success_rate"]) <= 1.0 and float(ev["trajectory_length"]) >= 1
+    assert "conv_2" in out.agent_params and out.agent_params["gru"]["ir"]["kernel"].shape[0] == 128 + 4 + 1
 
 
 @pytest.mark.parametrize("variant", BASELINES)

@@ -110,6 +110,7 @@ def _sample_one(key, params: MiniGridParams):
     return {
         "state": state, "action": action, "obs_before": ENV.get_obs(state, params),
         "grid_obs": ENV.get_obs(state, params.replace(observation="grid")),
+        "see_through": ENV.get_obs(state, params.replace(see_through_walls=True)),
         "ego": transparent_field_of_view(state.xm.grid, state.xm.agent, v, v),
         "new": new, "reward": reward, "terminated": term, "truncated": trunc, "obs": obs,
         "theirs": theirs, "optimal": ENV.optimal_steps(state, params),
@@ -139,7 +140,7 @@ def test_presets_registered_with_xminigrids_parameters():
         got = (params.height, params.width, params.view_size, params.max_steps)
         assert got == (xm_params.height, xm_params.width, xm_params.view_size, xm_params.max_steps)
         assert params.num_actions == 6
-        assert params.observation == "egocentric" and params.see_through_walls
+        assert params.observation == "egocentric" and not params.see_through_walls  # MiniGrid's occlusion
         v = params.view_size
         assert params.obs_shape == (v, v, len(params.tiles) + 5)
         grid = params.replace(observation="grid")
@@ -352,15 +353,16 @@ def test_grid_observation_places_every_visible_tile_at_its_cell(name):
 @pytest.mark.parametrize("name", TASKS)
 def test_egocentric_observation_is_the_view_ahead_with_the_agent_bottom_middle(name):
     """Each plane cell (i, j) holds the tile of the grid cell i rows ahead and j - v//2 to the right of
-    the agent (off the grid: a wall, as MiniGrid's slice fills it); the agent's own cell shows what it
-    carries (floor when nothing); heading and carrying planes are constant over the view."""
+    the agent (off the grid: a wall, as MiniGrid's slice fills it) in the transparent view; the agent's
+    own cell shows what it carries (floor when nothing); heading and carrying planes are constant over
+    the view.  The default (occluded) view shows the same or nothing at every cell."""
     params = envs.PRESETS[name]
     s = sample(name)
     v, h, w, k = params.view_size, params.height, params.width, len(params.tiles)
     xm = s["state"].xm
     assert s["obs_before"].dtype == np.float32 and s["obs_before"].shape[1:] == params.obs_shape
     for b in range(N_STATES):
-        obs, grid = s["obs_before"][b], xm.grid[b]
+        obs, grid = s["see_through"][b], xm.grid[b]
         pos, d = xm.agent.position[b], int(xm.agent.direction[b])
         pocket = int(xm.agent.pocket[b, 0])
         expected = np.zeros((v, v, k), np.float32)
@@ -375,6 +377,13 @@ def test_egocentric_observation_is_the_view_ahead_with_the_agent_bottom_middle(n
         np.testing.assert_array_equal(obs[..., :k], expected)
         np.testing.assert_array_equal(obs[..., k : k + 4], np.broadcast_to(np.arange(4) == d, (v, v, 4)))
         np.testing.assert_array_equal(obs[..., k + 4], np.full((v, v), pocket != minigrid.EMPTY, np.float32))
+    occluded = s["obs_before"][..., :k]
+    hidden = occluded.sum(-1) == 0  # unseen cells: no tile plane
+    np.testing.assert_array_equal(occluded[~hidden], s["see_through"][..., :k][~hidden])
+    assert (s["see_through"][..., :k].sum(-1) > 0).all()  # the transparent view shows every cell
+    if name != "MiniGrid-Memory-S8":  # a 3x3 view seldom has a cell behind a wall
+        assert hidden.any()
+    np.testing.assert_array_equal(s["obs_before"][..., k:], s["see_through"][..., k:])
     # after the step: the step's observation is that of its new state (one heading per view cell)
     assert s["obs"][..., k : k + 4].sum() == N_STATES * v * v
     assert s["obs"].shape[1:] == params.obs_shape
@@ -394,15 +403,15 @@ def test_occluded_view_hides_what_walls_hide():
     agent = state.xm.agent.replace(position=jnp.array([r, c]), direction=jnp.asarray(0))
     state = state.replace(xm=state.xm.replace(grid=jnp.asarray(grid), agent=agent))
     v = params.view_size
-    seen = ENV.get_obs(state, params)
-    hidden = ENV.get_obs(state, params.replace(see_through_walls=False))
+    seen = ENV.get_obs(state, params.replace(see_through_walls=True))
+    hidden = ENV.get_obs(state, params)  # the default: MiniGrid's occlusion
     floor = params.tiles.index(minigrid.FLOOR)
     # two rows ahead: behind the wall
     k = len(params.tiles)
     assert seen[v - 3, v // 2, floor] == 1.0 and hidden[v - 3, v // 2, :k].sum() == 0  # no tile: unseen
     wall = params.tiles.index(minigrid.WALL)
     assert seen[v - 2, v // 2, wall] == 1.0 and hidden[v - 2, v // 2, wall] == 1.0
-    image = np.asarray(ENV.minigrid_obs(state, params.replace(see_through_walls=False))["image"])
+    image = np.asarray(ENV.minigrid_obs(state, params)["image"])
     assert tuple(image[v // 2, v - 3]) == (minigrid.MG_UNSEEN, 0, 0)
 
 
@@ -519,6 +528,38 @@ def test_train_smoke_runs_end_to_end_on_each_task(tmp_path, name):
     agent_params, wm_params = saved_agent.load_run(out).params(0)
     assert agent_params["policy"]["Dense_2"]["kernel"].shape[-1] == 6
     assert wm_params["ensemble"]["members"]["fc0"]["kernel"].shape[-2] == 32 + 6
+    assert metrics["observation"] == "egocentric" and metrics["obs_shape"] == list(
+        envs.PRESETS[name].obs_shape
+    )
+    if name == "MiniGrid-Memory-S13":
+        _gym_loop_acts_as_the_functional_policy(out, name)
+
+
+def _gym_loop_acts_as_the_functional_policy(run_dir, name):
+    """docs/cli.md's load -> act loop on MiniGrid: the policy fed the gymnasium dict and
+    ``info["agent_pos"]`` acts as on the functional env's planes and cell; without the cell it refuses."""
+    import gymnasium as gym
+
+    from shwm_jax import load_policy
+
+    policy = load_policy(run_dir, seed=0)
+    env = gym.make(f"shwm/{name}-v0")
+    obs, info = env.reset(seed=3)
+    with pytest.raises(ValueError, match="cell=info"):
+        policy.act(jax.random.key(0), obs, policy.reset())
+    state = twin = policy.reset()
+    params = envs.PRESETS[name]
+    for t in range(12):
+        functional = env.unwrapped.state
+        k = jax.random.key(t)
+        action, state = policy.act(k, obs, state, cell=info["agent_pos"])
+        planes = MiniGrid().get_obs(functional, params)
+        same, twin = policy.act(k, planes, twin, cell=functional.agent_pos)
+        assert int(action) == int(same)
+        np.testing.assert_allclose(np.asarray(state.map.features), np.asarray(twin.map.features))
+        obs, _, terminated, truncated, info = env.step(int(action))
+        if terminated or truncated:
+            break
 
 
 def test_baselines_and_agent_size_their_heads_to_the_env():

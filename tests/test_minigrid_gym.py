@@ -153,12 +153,14 @@ def test_grid_override_keeps_the_float_box():
 # ------------------------------------------------------------------ against Farama MiniGrid
 @pytest.mark.parametrize("preset", COMPARED)
 def test_observation_equals_farama_gen_obs(preset):
-    """Two envs in lockstep (same seeds and actions, so the same states): the default transparent view
-    against Farama's ``see_through_walls=True``, and ``see_through_walls=False`` against Farama's
-    ``False``.  12 random actions from each seeded reset, then the oracle (on DoorKey: the key is
-    picked up and carried, the door opened) until the episode ends; the planes of each Dict equal
-    the functional env's ``get_obs`` of the state."""
-    pair = (gym.make(env_id(preset)), gym.make(env_id(preset), see_through_walls=False))
+    """Two envs in lockstep (same seeds and actions, so the same states): the transparent view
+    (``see_through_walls=True``) against Farama's ``see_through_walls=True``, and the default
+    (``see_through_walls=False``, MiniGrid's occlusion) against Farama's ``False``.  12 random actions
+    from each seeded reset, then the oracle (on DoorKey: the key is picked up and carried, the door
+    opened) until the episode ends; the planes of each Dict equal the functional env's ``get_obs`` of
+    the state."""
+    pair = (gym.make(env_id(preset), see_through_walls=True), gym.make(env_id(preset)))
+    assert not pair[1].unwrapped.params.see_through_walls
     params = pair[0].unwrapped.params
     rng = np.random.default_rng(0)
     seen = {"states": 0, "carrying": 0, "door_open": 0, "occluded_differs": 0}
