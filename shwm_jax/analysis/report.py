@@ -651,7 +651,9 @@ def _context(run: dict) -> str:
         text += " (and as many with actions sampled from π)"
     if str(env).startswith("MiniGrid-") and e.get("observation"):  # what its agents saw
         shape = "×".join(str(x) for x in e.get("obs_shape") or [])
-        view = "MiniGrid's egocentric view" if e["observation"] == "egocentric" else "the grid frame"
+        view = {"egocentric": "MiniGrid's egocentric view", "grid": "the grid frame"}.get(
+            e["observation"], "xminigrid's transparent egocentric view"
+        )
         text = f"{text}; observation `{e['observation']}` ({view}, {shape})"
     return text
 

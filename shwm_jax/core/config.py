@@ -74,8 +74,9 @@ class Config:
     # ---------------------------------------------------------------- run / env
     env_id: str = static("GridNav-Paper-8x8")
     # The observation the agents see (``env_params``): "" = the env's own default (MiniGrid: its
-    # egocentric view; GridNav: its grid, the only one it has), or a MiniGrid task's
-    # ``MiniGridParams.observation``: "egocentric" or "grid" (the grid frame of earlier rows).
+    # egocentric view as MiniGrid shows it, walls occlude; GridNav: its grid, the only one it has), or
+    # on a MiniGrid task "egocentric" (the same), "egocentric-transparent" (xminigrid's view: walls do
+    # not occlude, ``MiniGridParams.see_through_walls``) or "grid" (the grid frame of earlier rows).
     observation: str = static("")
     variant: str = static("shwm-nm")
     preset: str = static("paper")
@@ -220,13 +221,20 @@ class Config:
 
         params = envs.PRESETS[self.env_id]
         if self.observation and hasattr(params, "observation"):
-            params = params.replace(observation=self.observation)
+            transparent = self.observation == "egocentric-transparent"
+            kind = "egocentric" if transparent else self.observation
+            params = params.replace(observation=kind, see_through_walls=transparent)
         return params
 
     @property
     def observation_kind(self) -> str:
-        """The observation the agents see: "egocentric" or "grid" (every GridNav env's)."""
-        return getattr(self.env_params, "observation", "grid")
+        """The observation the agents see: "egocentric", "egocentric-transparent" or "grid" (every
+        GridNav env's)."""
+        params = self.env_params
+        kind = getattr(params, "observation", "grid")
+        if kind == "egocentric" and params.see_through_walls:
+            return "egocentric-transparent"
+        return kind
 
     def make_env(self):
         """``(env, params)`` as ``envs.make`` returns them, with ``env_params``."""
@@ -286,7 +294,7 @@ class Config:
         return cls(**d)
 
     def observation_record(self) -> dict[str, Any]:
-        """What the agents saw, for a run's records: ``observation`` ("egocentric" or "grid") and
+        """What the agents saw, for a run's records: ``observation`` (``observation_kind``) and
         ``obs_shape``."""
         return {"observation": self.observation_kind, "obs_shape": list(self.env_params.obs_shape)}
 
@@ -300,7 +308,7 @@ class Config:
         if self.env_id not in envs.PRESETS:
             bad("env_id", ", ".join(envs.PRESETS))
         own = getattr(envs.PRESETS[self.env_id], "observation", None)
-        kinds = ("", "egocentric", "grid") if own is not None else ("", "grid")
+        kinds = ("", "egocentric", "egocentric-transparent", "grid") if own is not None else ("", "grid")
         if self.observation not in kinds:
             bad("observation", f"{', '.join(repr(k) for k in kinds)} for {self.env_id}")
         if self.variant not in VARIANTS:

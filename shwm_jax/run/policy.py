@@ -125,7 +125,7 @@ def _act(policy: Policy, key, obs, state: PolicyState, cell=None):
             f"observation shape {tuple(obs.shape)} does not fit this policy; allowed: "
             f"{tuple(policy.obs_shape)} (one observation) or [B, *{tuple(policy.obs_shape)}] (a batch)"
         )
-    if cell is None and policy.config.observation_kind == "egocentric":
+    if cell is None and policy.config.observation_kind.startswith("egocentric"):
         raise ValueError(
             "this policy sees MiniGrid's egocentric view, which does not show the agent's cell that its "
             "map writes at; allowed: act(key, obs, state, cell=info['agent_pos']) with the cell "
