@@ -282,6 +282,7 @@ class GridNav:
             "optimal_steps": state.episode_optimal_steps,
             "episode_return": state.episode_return,
             "episode_length": state.time,
+            "agent_pos": state.agent_pos,  # of the step's state, before an auto-reset
         }
 
     def step_env(self, key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams | None = None):

@@ -141,22 +141,15 @@ def _reset_batch_jit(env, key: jax.Array, params: EnvParams, num_envs: int):
 
 
 def _step_one(env, key: jax.Array, state, action: jax.Array, params):
-    """``env.step`` (same-step auto-reset) with the observations handed out (``_handout``), and
-    ``info["agent_pos"]``: ``info["final_obs"]`` and ``info["agent_pos"]`` describe the state the step
-    reached before the reset.  ``env.step`` returns only the selected state, so the cell is read off
-    the agent channel (0) of the float ``final_obs`` (GridNav, MiniGrid's grid frame); the egocentric
-    MiniGrid view has none, so that state is recomputed by ``env.transition`` with ``MiniGrid.step``'s
-    move key (its dynamics are deterministic; the repeated transition is cheap next to the reset)."""
+    """``env.step`` (same-step auto-reset) with the observations handed out (``_handout``):
+    ``info["final_obs"]`` is the handed-out observation of the state the step reached before the
+    reset (MiniGrid's view: ``info["final_minigrid_obs"]``, which ``MiniGrid.step`` gives), and
+    ``info["agent_pos"]`` its cell."""
     obs, new_state, reward, terminated, truncated, info = env.step(key, state, action, params)
     info = dict(info)
+    final_dict = info.pop("final_minigrid_obs", None)
     if _minigrid_dict(params):
-        stepped = env.transition(jax.random.split(key)[0], state, action, params)[0]
-        info["final_obs"] = env.minigrid_obs(stepped, params)
-        info["agent_pos"] = stepped.agent_pos
-    else:
-        agent = info["final_obs"][..., 0]
-        flat = jnp.argmax(agent.reshape(-1))
-        info["agent_pos"] = jnp.stack([flat // agent.shape[1], flat % agent.shape[1]]).astype(jnp.int32)
+        info["final_obs"] = final_dict
     return _handout(env, obs, new_state, params), new_state, reward, terminated, truncated, info
 
 

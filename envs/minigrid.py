@@ -563,6 +563,7 @@ class MiniGrid:
             "optimal_steps": state.episode_optimal_steps,
             "episode_return": state.episode_return,
             "episode_length": state.time,
+            "agent_pos": state.agent_pos,  # of the step's state, before an auto-reset
         }
 
     def step_env(
@@ -590,6 +591,8 @@ class MiniGrid:
         obs = jnp.where(done, self.get_obs(fresh, params), final_obs)
         info = self._info(stepped)
         info["final_obs"] = final_obs
+        if params.observation == "egocentric":  # MiniGrid's own, for the gymnasium adapter (unused: DCE)
+            info["final_minigrid_obs"] = self.minigrid_obs(stepped, params)
         return obs, new_state, reward, terminated, truncated, info
 
     @staticmethod

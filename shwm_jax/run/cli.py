@@ -477,6 +477,8 @@ def default_out_name(args: ExperimentsArgs) -> str:
 
     try:
         base = sweep.parse_set(args.overrides)
+        # the baselines' own fields change neither the budget nor the observation (and shwm-nm refuses them)
+        base = {k: v for k, v in base.items() if not k.startswith("baseline_")}
         cfg = build_config(args.preset, "shwm-nm", args.env, base=base)
     except ValueError as e:
         fail(str(e))
