@@ -637,3 +637,30 @@ def test_map_writes_at_the_agents_cell_on_the_egocentric_view():
         obs, state, *_ = step(jax.random.split(jax.random.key(t), 3), c.env_state, action)
         c = c.replace(env_state=state, obs=obs, map_state=maps, first=jnp.zeros((3,), bool))
     assert moved  # the check covered cells away from the start
+
+
+def test_config_observation_picks_the_view_and_old_records_read_as_the_grid_frame():
+    from shwm_jax.core.config import Config, get_preset
+
+    cfg = get_preset("smoke", env_id="MiniGrid-FourRooms")
+    kinds = {
+        o: cfg.replace(observation=o).validate() for o in ("", "egocentric", "egocentric-transparent", "grid")
+    }
+    assert {o: c.observation_record()["observation"] for o, c in kinds.items()} == {
+        "": "egocentric", "egocentric": "egocentric", "egocentric-transparent": "egocentric-transparent",
+        "grid": "grid",
+    }  # fmt: skip
+    assert kinds["egocentric-transparent"].env_params.see_through_walls
+    assert not kinds[""].env_params.see_through_walls
+    assert kinds["grid"].observation_record()["obs_shape"] == [19, 19, 9]
+    assert kinds[""].observation_record()["obs_shape"] == [7, 7, 8]
+    # a config.json from before the field (every MiniGrid agent then saw the grid frame)
+    old = {k: v for k, v in cfg.to_dict().items() if k != "observation"}
+    assert Config.from_dict(old).observation_kind == "grid"
+    assert Config.from_dict(get_preset("smoke").to_dict()).observation_kind == "grid"  # GridNav's only one
+    with pytest.raises(ValueError, match="Config.observation='egocentric' is invalid"):
+        get_preset("smoke").replace(observation="egocentric").validate()
+    with pytest.raises(ValueError, match="Config.observation='ego' is invalid"):
+        cfg.replace(observation="ego").validate()
+    with pytest.raises(ValueError, match="MiniGridParams.observation='x'"):
+        envs.make("MiniGrid-FourRooms", observation="x")
