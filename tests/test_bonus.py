@@ -257,3 +257,72 @@ def test_a_baseline_refuses_a_bonus_form():
     needle = r"Config.bonus='potential' is invalid; allowed: 'eq27' for the baseline"
     with pytest.raises(ValueError, match=needle):
         cfg.replace(bonus="potential").validate()
+
+
+# ------------------------------------------------------------------ the episodic map-gain form
+def _gains(cells, u_write, map_size=9, slots=None):
+    """g_t of writing ``cells`` [T, 2] with ``u_write`` [T] into a fresh map, dense and as slots."""
+    from shwm_jax.core import neural_map
+
+    def run(state):
+        def step(st, x):
+            cell, u = x
+            before = neural_map.uncertainty_at(st, cell)
+            st = neural_map.write(st, cell, jnp.ones((4,)), u, 0.5, 0.3)
+            return st, before - neural_map.uncertainty_at(st, cell)
+
+        return jax.lax.scan(step, state, (cells, u_write))
+
+    dense = run(neural_map.init(map_size, 4))
+    slot = run(neural_map.init_slots(map_size, 4, slots or len(cells)))
+    return dense, slot
+
+
+def test_map_gain_of_an_episode_is_bounded_by_the_maps_initial_uncertainty():
+    """Random walks with random write uncertainties: the gains of each cell telescope, so an
+    episode's sum is sum over written cells of (1 - U_end) <= the cells written <= the map's initial
+    uncertainty (its cell count); the slot map gives the same gains as the dense one."""
+    key = jax.random.PRNGKey(0)
+    for _ in range(5):
+        key, k1, k2 = jax.random.split(key, 3)
+        cells = jax.random.randint(k1, (200, 2), 0, 9)
+        u = jax.random.uniform(k2, (200,))
+        (dense, g), (_, g_slot) = _gains(cells, u)
+        np.testing.assert_allclose(np.asarray(g), np.asarray(g_slot), atol=1e-6)
+        written = np.asarray(dense.written)
+        end = np.asarray(dense.uncertainty)
+        assert float(g.sum()) == pytest.approx(float((1.0 - end)[written].sum()), abs=1e-4)
+        assert float(g.sum()) <= written.sum() <= 9 * 9
+
+
+def test_map_gain_pays_a_policy_that_circles_visited_cells_nothing():
+    """Two cells visited in turn for 100 steps: the gains fall geometrically (beta = 0.3) and the
+    last 60 steps earn < 1e-6 together, while first visits earn (1 - beta)(1 - u)."""
+    cells = jnp.asarray([[4, 4], [4, 5]] * 50, jnp.int32)
+    u = jnp.full((100,), 0.2)
+    (_, g), _ = _gains(cells, u)
+    g = np.asarray(g)
+    np.testing.assert_allclose(g[:2], (1 - 0.3) * (1 - 0.2), rtol=1e-6)
+    assert g[40:].sum() < 1e-6 and g.sum() <= 2.0
+
+
+def test_map_gain_rewards_enter_the_advantages():
+    """``bonus="map-gain"``: the GAE's rewards are r + eta * g (the rollout's ``map_gain``), a variant
+    without the map refuses the form, and the rollout's gains are > 0 on an episode's first step."""
+    cfg = CFG.replace(bonus="map-gain", eta=0.5).validate()
+    reward = jnp.zeros((4, 2))
+    gain = jnp.asarray([[0.7, 0.0], [0.1, 0.7], [0.0, 0.0], [0.7, 0.2]])
+    term = jnp.zeros((4, 2), bool)
+    r = bonus.episodic_rewards(reward, jnp.zeros((4, 2)), term, term, cfg, gain)
+    np.testing.assert_allclose(np.asarray(r), 0.5 * np.asarray(gain))
+    with pytest.raises(ValueError, match="map_gain"):
+        bonus.episodic_rewards(reward, jnp.zeros((4, 2)), term, term, cfg)
+    with pytest.raises(ValueError, match="no map to gain from"):
+        CFG.for_variant("no-map").replace(bonus="map-gain").validate()
+    from shwm_jax.core import world_model
+
+    wm = world_model.init_world_model(jax.random.PRNGKey(1), cfg, (8, 8, 3))
+    state = ppo.init_ppo(jax.random.PRNGKey(2), wm, cfg)
+    _, traj = jax.jit(ppo.rollout, static_argnums=1)(state, cfg)
+    g, first = np.asarray(traj.map_gain), np.asarray(traj.first)
+    assert (g[first] > 0.3).all() and (g >= -1e-6).all() and (g <= 1.0).all()

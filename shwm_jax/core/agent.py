@@ -132,6 +132,7 @@ class MapStepOut(NamedTuple):
     eps: jax.Array
     map_norm: jax.Array  # mean feature norm of the map after the write
     u_total_raw: jax.Array  # Eq. 15 before the clip to [0, 1]
+    map_gain: jax.Array  # U of the written cell before the write minus after it (0 without the map)
 
 
 def write_uncertainty(u_enc, u_dyn, u_total, config: Config):
@@ -185,16 +186,19 @@ def map_step(
     context, u_map = _read(params, nets, map_state, z, config, obs)
     u_raw = uncertainty.u_total_raw(u_enc, u_dyn, u_map, config)
     u_tot = jnp.clip(u_raw, 0.0, 1.0)
+    map_gain = jnp.zeros((), z.dtype)
     if config.use_map:
         value_feature = nets.proj.apply({"params": params["proj"]}, map_input(params, nets, z, obs, config))
         u_write = write_uncertainty(u_enc, u_dyn, u_tot, config)
+        u_before = neural_map.uncertainty_at(map_state, cell)
         map_state = neural_map.write(
             map_state, cell, value_feature, u_write, config.map_alpha, config.map_beta
         )
+        map_gain = u_before - neural_map.uncertainty_at(map_state, cell)
     logits, value = _heads(params, nets, z, context, u_tot, config, obs)
     eps = epsilon(u_tot, updates_done, config)
     map_norm = neural_map.mean_feature_norm(map_state)
-    return map_state, MapStepOut(logits, value, u_map, u_tot, eps, map_norm, u_raw)
+    return map_state, MapStepOut(logits, value, u_map, u_tot, eps, map_norm, u_raw, map_gain)
 
 
 def behaviour_log_prob(logits, action, eps):

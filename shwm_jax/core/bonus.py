@@ -22,6 +22,15 @@ docs/design-choices.md, "The bonus's form").
   ``value_int``) with a GAE that neither a termination nor a truncation cuts (discount
   ``int_discount``); the advantage is A_ext + eta * A_int (``ppo.update``).  Ending an episode then
   does not end the intrinsic return, so the bonus cannot pay for staying alive.
+* ``"map-gain"`` (not in the paper): an episodic information gain of the neural map, r_t + eta * g_t
+  with g_t = U(c_t) before step t's write minus after it, at the cell c_t the step writes (Eq. 18:
+  g_t = (1 - beta) (U(c_t) - u_t)).  U decays with visits within an episode and the map starts
+  fresh with each episode, so a first visit pays most (U = 1 before it), a revisit less (geometric in
+  beta), and the gains of one cell telescope: an episode earns at most sum_cells (1 - U_end) <= the
+  map's initial uncertainty (its cell count), however long it lasts; a policy that circles visited
+  cells earns ~0 (``map_gain_rewards``).  It rewards what this episode has not seen yet, as
+  episodic novelty does (E3B, NovelD's episodic restriction), which a frozen world model's
+  U_enc and U_dyn cannot.
 
 Pure functions of time-major [T, E] arrays; the forward filter is a ``lax.scan`` over T.
 """
@@ -55,9 +64,19 @@ def potential_shaping(u_total, terminated, truncated, eta, discount) -> jax.Arra
     return eta * (discount * next_potential(u_total, terminated, truncated) - u_total)
 
 
-def episodic_rewards(reward, u_total, terminated, truncated, config: Config) -> jax.Array:
-    """The rewards of the (extrinsic) GAE: Eq. 27's r + eta * U_total, r + F (``"potential"``), or
-    r alone (``"non-episodic"``: its bonus is the intrinsic return, ``intrinsic_rewards``)."""
+def map_gain_rewards(reward, map_gain, eta) -> jax.Array:
+    """r_t + eta * g_t, g_t the write's drop of the map's uncertainty at the agent's cell."""
+    return reward + eta * map_gain
+
+
+def episodic_rewards(reward, u_total, terminated, truncated, config: Config, map_gain=None) -> jax.Array:
+    """The rewards of the (extrinsic) GAE: Eq. 27's r + eta * U_total, r + F (``"potential"``),
+    r + eta * g (``"map-gain"``, ``map_gain`` [T, E] required) or r alone (``"non-episodic"``: its
+    bonus is the intrinsic return, ``intrinsic_rewards``)."""
+    if config.bonus == "map-gain":
+        if map_gain is None:
+            raise ValueError("Config.bonus='map-gain' needs the map's gains (ppo.Transition.map_gain)")
+        return map_gain_rewards(reward, map_gain, config.eta)
     if config.bonus == "potential":
         return reward + potential_shaping(u_total, terminated, truncated, config.eta, config.discount)
     if config.bonus == "non-episodic":

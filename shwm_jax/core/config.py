@@ -50,7 +50,7 @@ VARIANTS = PAPER_VARIANTS + REPAIRED_VARIANTS
 # The variants without the neural map (c = 0, U_map = 0; ``Config.use_map``).
 NO_MAP_VARIANTS = ("no-map", "shwm-obs-no-map")
 # The form of the uncertainty bonus (``Config.bonus``, ``shwm_jax.core.bonus``).
-BONUS_FORMS = ("eq27", "potential", "non-episodic")
+BONUS_FORMS = ("eq27", "potential", "non-episodic", "map-gain")
 # Not in the paper (docs/design.md §6): PPO on the observation itself, no world model, map or uncertainty.
 BASELINES = ("ppo-mlp", "ppo-gru")
 REFERENCE_POLICIES = ("random", "oracle")
@@ -164,7 +164,9 @@ class Config:
     # "eq27" (default) = the paper's per-step r + eta * U_total; "potential" = potential-based
     # shaping eta * (gamma * Phi(s') - Phi(s)) with Phi = U_total (Ng et al. 1999), which cannot pay
     # for staying alive; "non-episodic" = RND's (Burda et al. 2018) intrinsic return, normalised and
-    # learned by a second value head (``value_int``), never cut by the end of an episode.
+    # learned by a second value head (``value_int``), never cut by the end of an episode;
+    # "map-gain" = r + eta * (the drop of the map's U at the cell each step writes), an episodic
+    # information gain, bounded per episode by the map's cell count (not in the paper).
     bonus: str = static("eq27")
     int_discount: float = 0.99  # the discount of the non-episodic intrinsic return (RND's gamma_int)
     eps_max: float = 0.3  # Eq. 25
@@ -393,6 +395,8 @@ class Config:
                 f"baseline {self.variant!r} (plain PPO, no bonus, no epsilon); "
                 "allowed: 0 and 0 (Config.for_variant)"
             )
+        if self.bonus == "map-gain" and self.uses_world_model and not self.use_map:
+            bad("bonus", f"not 'map-gain' for {self.variant!r}, which has no map to gain from")
         if self.variant in BASELINES and self.bonus != "eq27":
             bad("bonus", f"'eq27' for the baseline {self.variant!r} (plain PPO, no bonus; for_variant)")
         if self.map_input == "z+obs" and self.uses_world_model and self.obs_embed_dim == 0:

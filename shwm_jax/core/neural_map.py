@@ -138,6 +138,18 @@ def cell_index(pos, start_pos, map_size: int) -> jax.Array:
     return jnp.clip(cell, 0, map_size - 1).astype(jnp.int32)
 
 
+def uncertainty_at(state, cell) -> jax.Array:
+    """U of ``cell`` (int32[2]) in a ``MapState`` or ``SlotMap``: 1 where it is unwritten."""
+    if isinstance(state, SlotMap):
+        m = state.size
+        cell = jnp.clip(jnp.asarray(cell, jnp.int32), 0, m - 1)
+        match = state.cells == cell[0] * m + cell[1]
+        return jnp.where(jnp.any(match), state.uncertainty[jnp.argmax(match)], 1.0)
+    h, w = state.uncertainty.shape
+    cell = jnp.asarray(cell, jnp.int32)
+    return state.uncertainty[jnp.clip(cell[0], 0, h - 1), jnp.clip(cell[1], 0, w - 1)]
+
+
 def write(state: MapState, cell, value_feature, u_write, alpha, beta) -> MapState:
     """Eq. 17-18 at one cell: ``M <- alpha M + (1-alpha)(1-u) f(z)``, ``U <- beta U + (1-beta) u``.
 

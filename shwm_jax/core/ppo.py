@@ -54,6 +54,7 @@ class Transition(NamedTuple):
     optimal_steps: jax.Array
     next_obs: jax.Array  # the pre-reset observation after the step
     u_dyn_next: jax.Array  # U_dyn of next_obs, from the ensemble's prediction given (z_t, a_t)
+    map_gain: jax.Array  # the write's drop of U at the agent's cell (``bonus.map_gain_rewards``)
     obs: jax.Array | None  # the step's observation (stored for joint_training / obs_embed_dim only)
 
 
@@ -148,7 +149,7 @@ def rollout(state: PPOState, config: Config) -> tuple[PPOState, Transition]:
         tr = Transition(
             z, u_enc, u_dyn, cell, c.first, action, blp, out.eps, out.value, reward, term, trunc,
             out.u_map, out.u_total, out.u_total_raw, out.map_norm, info["episode_return"],
-            info["episode_length"], info["optimal_steps"], info["final_obs"], u_dyn_next,
+            info["episode_length"], info["optimal_steps"], info["final_obs"], u_dyn_next, out.map_gain,
             c.obs if stores_obs(config) else None,
         )  # fmt: skip
         return new_c, tr
@@ -464,12 +465,14 @@ def advantages(traj: Transition, next_values, int_stats, config: Config):
     """
     gamma, lam = config.discount, config.gae_lambda
     if not agent.two_value_heads(config):
-        rewards = bonus.episodic_rewards(traj.reward, traj.u_total, traj.terminated, traj.truncated, config)
+        rewards = bonus.episodic_rewards(
+            traj.reward, traj.u_total, traj.terminated, traj.truncated, config, traj.map_gain
+        )
         adv, targets = gae(
             rewards, traj.value, next_values, next_values[-1], traj.terminated, traj.truncated, gamma, lam
         )  # fmt: skip
         metrics = {}
-        if config.bonus == "potential":
+        if config.bonus in ("potential", "map-gain"):
             metrics["bonus_shaping"] = (rewards - traj.reward).mean()
         return adv, targets, None, metrics
     int_stats, r_int = bonus.intrinsic_rewards(int_stats, traj.u_total, config.int_discount)
