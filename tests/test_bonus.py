@@ -18,13 +18,14 @@ from shwm_jax.core.config import BONUS_FORMS, Config, get_preset
 CFG = get_preset("smoke", num_envs=2, rollout_steps=6, num_minibatches=1).validate()
 
 
-def fake_traj(reward, u_total, terminated, truncated, two_heads: bool):
+def fake_traj(reward, u_total, terminated, truncated, two_heads: bool, map_gain=None):
     """A ``ppo.Transition`` with the fields ``ppo.advantages`` reads ([T, E]); values all 0."""
     value = jnp.zeros(reward.shape + ((2,) if two_heads else ()))
     fields = dict.fromkeys(ppo.Transition._fields)
+    gain = jnp.zeros_like(jnp.asarray(reward, jnp.float32)) if map_gain is None else jnp.asarray(map_gain)
     fields.update(
         reward=jnp.asarray(reward, jnp.float32), u_total=jnp.asarray(u_total, jnp.float32),
-        terminated=jnp.asarray(terminated), truncated=jnp.asarray(truncated), value=value,
+        terminated=jnp.asarray(terminated), truncated=jnp.asarray(truncated), value=value, map_gain=gain,
     )  # fmt: skip
     return ppo.Transition(**fields), jnp.zeros_like(value)
 
@@ -136,7 +137,9 @@ def test_on_a_chain_eq27_pays_to_avoid_the_goal_and_the_new_forms_prefer_it(form
     in every state, eta = 0.1, gamma = 0.99).  The objective of the first step (V = 0, lambda = 1:
     ``ppo.advantages`` gives the discounted return) under Eq. 27 is larger for the policy that stays
     away from the goal (1.98 against 1.21); potential shaping and the non-episodic return rank
-    reaching the goal first."""
+    reaching the goal first, and so does the map's gain (``"map-gain"``: the reaching policy writes a
+    new cell each step, (1 - beta)(1 - u) = 0.35; the avoiding one goes back and forth between two
+    cells, whose gains fall by beta = 0.3 a visit)."""
     t_len, goal_steps, limit, u = 200, 5, 50, 0.5
     cfg = CFG.replace(bonus=form, eta=0.1, gae_lambda=1.0).validate()
     two = form == "non-episodic"
@@ -144,7 +147,15 @@ def test_on_a_chain_eq27_pays_to_avoid_the_goal_and_the_new_forms_prefer_it(form
     value = {}
     for policy in ("reach", "avoid"):
         reward, term, trunc = chain_stream(policy, t_len, goal_steps, limit)
-        traj, nv = fake_traj(reward, np.full((t_len, 1), u), term, trunc, two_heads=two)
+        ends = np.asarray(term | trunc)[:, 0]
+        t_in = np.zeros(t_len, int)  # each step's index in its episode
+        for t in range(1, t_len):
+            t_in[t] = 0 if ends[t - 1] else t_in[t - 1] + 1
+        visit = t_in if policy == "reach" else t_in // 2  # the how-manieth visit of its cell, from 0
+        gain = 0.7 * (1 - u) * 0.3 ** np.where(policy == "reach", 0, visit)
+        traj, nv = fake_traj(
+            reward, np.full((t_len, 1), u), term, trunc, two_heads=two, map_gain=gain[:, None]
+        )
         adv, *_ = jax.jit(lambda tr, nv: ppo.advantages(tr, nv, stats, cfg))(traj, nv)
         value[policy] = float(adv[0, 0])
     g = 0.99
