@@ -152,11 +152,11 @@ def epsilon(u_total, updates_done, config: Config):
     return uncertainty.exploration_epsilon(u_total, updates_done, config)
 
 
-def _read(params, nets, map_state, z, config: Config, obs=None):
-    """Step 3 (Eq. 19-22): (c, U_map); zeros without the map."""
+def _read(params, nets, map_state, x, config: Config):
+    """Step 3 (Eq. 19-22) with the query of ``x`` = ``map_input``: (c, U_map); zeros without the map."""
     if not config.use_map:
-        return jnp.zeros((config.feature_dim,), z.dtype), jnp.zeros((), z.dtype)
-    q = nets.query.apply({"params": params["query"]}, map_input(params, nets, z, obs, config))
+        return jnp.zeros((config.feature_dim,), x.dtype), jnp.zeros((), x.dtype)
+    q = nets.query.apply({"params": params["query"]}, x)
     gamma = config.map_gamma if config.propagate_uncertainty else 0.0
     context, u_map, _ = neural_map.read(map_state, q, gamma, config.map_read)
     return context, u_map
@@ -164,7 +164,7 @@ def _read(params, nets, map_state, z, config: Config, obs=None):
 
 def map_value(params, nets, map_state, post, config: Config):
     """V of the observation ``post`` (a ``PostStep`` of one agent) read from ``map_state``, no write."""
-    context, u_map = _read(params, nets, map_state, post.z, config, post.obs)
+    context, u_map = _read(params, nets, map_state, map_input(params, nets, post.z, post.obs, config), config)
     u_tot = uncertainty.u_total(post.u_enc, post.u_dyn, u_map, config)
     return _heads(params, nets, post.z, context, u_tot, config, post.obs)[1]
 
@@ -183,12 +183,13 @@ def map_step(
 ) -> tuple[neural_map.MapState, MapStepOut]:
     """Steps 3-6 for one agent: read, U_total, write, policy/value heads (``obs``: the step's
     observation, which the heads see only when ``config.obs_embed_dim`` > 0)."""
-    context, u_map = _read(params, nets, map_state, z, config, obs)
+    x = map_input(params, nets, z, obs, config)
+    context, u_map = _read(params, nets, map_state, x, config)
     u_raw = uncertainty.u_total_raw(u_enc, u_dyn, u_map, config)
     u_tot = jnp.clip(u_raw, 0.0, 1.0)
     map_gain = jnp.zeros((), z.dtype)
     if config.use_map:
-        value_feature = nets.proj.apply({"params": params["proj"]}, map_input(params, nets, z, obs, config))
+        value_feature = nets.proj.apply({"params": params["proj"]}, x)
         u_write = write_uncertainty(u_enc, u_dyn, u_tot, config)
         u_before = neural_map.uncertainty_at(map_state, cell)
         map_state = neural_map.write(
