@@ -34,7 +34,8 @@ def test_the_variants_switch_the_same_settings_on_every_env(preset):
         base = get_preset(preset, env_id=env_id)
         for v in REPAIRED_VARIANTS:
             cfg = base.for_variant(v).validate()
-            assert (cfg.obs_embed_dim, cfg.bonus) == (64, "potential"), (v, env_id)
+            form = "map-gain" if v == "shwm-obs-gain" else "potential"
+            assert (cfg.obs_embed_dim, cfg.bonus) == (64, form), (v, env_id)
             assert cfg.eta == (0.0 if v == "shwm-obs-no-bonus" else 0.1)
             assert cfg.use_map == (v != "shwm-obs-no-map")
             # everything else is the preset's: the same phase 1-2 (they reuse shwm-nm's world model)

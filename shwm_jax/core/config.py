@@ -45,7 +45,8 @@ PAPER_VARIANTS = (
 # Not in the paper (docs/design-choices.md, "The repaired agent"): the heads' observation embedding
 # (obs_embed_dim 64) with the potential-based bonus (eta 0.1), the same without the bonus (eta 0) and
 # without the map; they run only where asked for (``--variant``, ``--variants``).
-REPAIRED_VARIANTS = ("shwm-obs", "shwm-obs-no-bonus", "shwm-obs-no-map")
+# ``shwm-obs-gain``: the same agent with the episodic map-gain bonus (bonus "map-gain", eta 0.1) instead.
+REPAIRED_VARIANTS = ("shwm-obs", "shwm-obs-no-bonus", "shwm-obs-no-map", "shwm-obs-gain")
 VARIANTS = PAPER_VARIANTS + REPAIRED_VARIANTS
 # The variants without the neural map (c = 0, U_map = 0; ``Config.use_map``).
 NO_MAP_VARIANTS = ("no-map", "shwm-obs-no-map")
@@ -263,7 +264,8 @@ class Config:
             cfg = cfg.replace(eta=0.0, eps_max=0.0, eps_min=0.0, obs_embed_dim=0, bonus="eq27")
         elif variant in REPAIRED_VARIANTS:  # the same settings on every env (docs/design-choices.md)
             eta = 0.0 if variant == "shwm-obs-no-bonus" else 0.1
-            cfg = cfg.replace(obs_embed_dim=64, bonus="potential", eta=eta)
+            form = "map-gain" if variant == "shwm-obs-gain" else "potential"
+            cfg = cfg.replace(obs_embed_dim=64, bonus=form, eta=eta)
         return cfg
 
     def without_host_only(self) -> Config:
