@@ -2,8 +2,10 @@
 Welch and permutation tests, Holm over the compared rows (``shwm_jax.analysis.stats``).
 
     python benchmarks/compare_rows.py --against results/minigrid-memory-s8-1.28m-grid-frame:ppo-mlp \
-        --rows results/minigrid-memory-s8-1.28m-grid-frame:ppo-gru results/minigrid-memory-s8-1.28m-grid-frame:shwm-nm \
-               results/minigrid-memory-s8-1.28m-grid-frame:no-map results/minigrid-memory-s8-1.28m-grid-frame:no-bonus \
+        --rows results/minigrid-memory-s8-1.28m-grid-frame:ppo-gru \
+               results/minigrid-memory-s8-1.28m-grid-frame:shwm-nm \
+               results/minigrid-memory-s8-1.28m-grid-frame:no-map \
+               results/minigrid-memory-s8-1.28m-grid-frame:no-bonus \
                results/minigrid-memory-s8-1.28m-grid-frame:no-map@eta=0 \
         --out benchmarks/results/minigrid_memory_s8_compare.json
 
