@@ -33,11 +33,12 @@ import envs
 from envs.grid_nav import EnvParams
 from shwm_jax import load_policy, load_run
 from shwm_jax.core import algorithm, baselines, evaluate, ppo
-from shwm_jax.core.config import BASELINES, VARIANTS, get_preset
+from shwm_jax.core.config import BASELINES, RND_VARIANTS, VARIANTS, get_preset
 from shwm_jax.run import experiments
 from shwm_jax.run.runner import SeedRunner
 
 TINY = "GridNav-Tiny-5x5"
+PLAIN = tuple(v for v in BASELINES if v not in RND_VARIANTS)  # no bonus (ppo-gru-rnd: tests/test_rnd.py)
 
 
 @pytest.fixture
@@ -47,7 +48,7 @@ def tiny_env(monkeypatch):
 
 
 # ----------------------------------------------------------------------------- config
-@pytest.mark.parametrize("variant", BASELINES)
+@pytest.mark.parametrize("variant", PLAIN)
 def test_baselines_are_variants_without_world_model_bonus_or_epsilon(variant):
     assert variant in VARIANTS
     cfg = get_preset("smoke").for_variant(variant).validate()
@@ -76,13 +77,13 @@ def test_baseline_encoder_and_previous_inputs_are_validated_and_settable():
         with pytest.raises(
             ValueError,
             match=rf"Config.baseline_encoder='conv' is invalid; allowed: 'dense' for variant '{variant}' "
-            r"\(it applies to ppo-mlp/ppo-gru only\)",
+            r"\(it applies to ppo-mlp/ppo-gru/ppo-gru-rnd only\)",
         ):
             wm.replace(**CONV).validate()
         with pytest.raises(
             ValueError,
             match=r"Config.baseline_prev_action_reward=True is invalid; allowed: False for variant .*"
-            r"\(it applies to ppo-mlp/ppo-gru only\)",
+            r"\(it applies to ppo-mlp/ppo-gru/ppo-gru-rnd only\)",
         ):
             wm.replace(**PREV).validate()
     # --set (sweep.parse_set): a string and a bool, then to_dict / from_dict
@@ -332,9 +333,9 @@ def test_train_is_deterministic_and_the_driver_computes_the_same(variant):
 def test_a_baseline_learns_on_a_tiny_env(tiny_env, variant):
     """The learning test's env (tests/test_learning.py) with 60 updates of 32 envs x 6 steps at lr
     1e-3 (the rooms preset's).  Measured (2-core CPU, seeds 0-3 each alone): greedy success 1.00 for
-    every seed of both (sampled 0.99-1.00); random 0.34.  The learning test's own 30 updates at lr
-    3e-3 are not stable for the GRU: seed 0 collapsed to 0.23 greedy there (seeds 1-3: 0.93-1.00),
-    and at lr 1e-3 30 updates leave seed 1 at 0.795."""
+    every seed of ppo-mlp and ppo-gru (sampled 0.99-1.00) and of ppo-gru-rnd (sampled 1.00); random
+    0.34.  The learning test's own 30 updates at lr 3e-3 are not stable for the GRU: seed 0 collapsed
+    to 0.23 greedy there (seeds 1-3: 0.93-1.00), and at lr 1e-3 30 updates leave seed 1 at 0.795."""
     cfg = get_preset(
         "smoke", env_id=tiny_env, num_envs=32, rollout_steps=6, num_updates=60, num_minibatches=2,
         policy_lr=1e-3, eval_episodes=200,
@@ -477,14 +478,19 @@ def test_replay_of_a_baseline_is_refused_in_one_line(gru_run):
 def test_interrupted_baseline_resumes_to_the_same_metrics(tmp_path, gru_run):
     """SIGTERM after the first phase-3 checkpoint (step 0: a baseline checkpoints phase 3 only), then
     --resume: the same metrics.json, history.csv and saved agent as the uninterrupted run."""
-    out = tmp_path / "gru"
-    proc, _ = start_paused(*GRU_ARGS, "--out", str(out), pause_at=0)
+    interrupt_and_resume(GRU_ARGS, tmp_path / "gru", gru_run)
+
+
+def interrupt_and_resume(args, out, reference):
+    """``train.py *args --out out``, SIGTERM after checkpoint step 0 (the first phase-3 chunk of a
+    baseline), then --resume; asserts the run's files equal those of ``reference``."""
+    proc, _ = start_paused(*args, "--out", str(out), pause_at=0)
     rc, _, err = kill(proc, signal.SIGTERM)
     assert rc == 143, err
     assert (out / "checkpoints" / "0").is_dir() and not (out / "metrics.json").exists()
     p = run_train("--resume", str(out))
     assert "resuming from checkpoint step 0 (policy, 2 updates done)" in p.stderr
-    assert without_timing(load(out / "metrics.json")) == without_timing(load(gru_run / "metrics.json"))
-    assert (out / "history.csv").read_bytes() == (gru_run / "history.csv").read_bytes()
-    a, b = load_run(out), load_run(gru_run)
+    assert without_timing(load(out / "metrics.json")) == without_timing(load(reference / "metrics.json"))
+    assert (out / "history.csv").read_bytes() == (reference / "history.csv").read_bytes()
+    a, b = load_run(out), load_run(reference)
     assert all(jax.tree.leaves(jax.tree.map(np.array_equal, a.agent_params, b.agent_params)))

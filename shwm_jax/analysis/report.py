@@ -69,7 +69,12 @@ TABLE3_ROWS: tuple[tuple[str, str, dict], ...] = (
     ("ppo-gru", "PPO with a GRU on the observation (`ppo-gru`; not in the paper)", {}),
     ("oracle", "Oracle, BFS shortest path (not in the paper)", {}),
 )  # fmt: skip
-BASELINE_ROWS = ("ppo-mlp", "ppo-gru")
+BASELINE_ROWS = ("ppo-mlp", "ppo-gru", "ppo-gru-rnd")
+# Not in the paper (config.RND_VARIANTS; docs/design.md §6): the rows of Tables 3 and 4 after the PPO
+# baselines' for the variants that ran (or failed) only (``ran_rows``).
+RND_ROWS: tuple[tuple[str, str, dict], ...] = (
+    ("ppo-gru-rnd", "PPO with a GRU and RND exploration (`ppo-gru-rnd`; not in the paper)", {}),
+)
 
 TABLE4_ROWS: tuple[tuple[str, str, dict], ...] = (
     ("shwm-nm", "Full SHWM-NM", {"avg_reward": (4.61, 1.45), "success_rate": 0.46, "u_total": 0.121}),
@@ -527,11 +532,23 @@ def with_own_overrides(run: dict, spec) -> tuple[tuple[str, str, dict], ...]:
     return tuple(out)
 
 
+def ran_rows(run: dict, rows) -> tuple[tuple[str, str, dict], ...]:
+    """The rows of ``rows`` whose variant ran (or failed) in ``run``."""
+    failed = run["experiment"].get("failed") or {}
+    ran = {variant_of(r) for r in set(run["metrics"]) | set(failed)}
+    return tuple(r for r in rows if r[0] in ran)
+
+
+def table3_rows(run: dict) -> tuple[tuple[str, str, dict], ...]:
+    """``TABLE3_ROWS`` with the ``RND_ROWS`` that ran before the oracle's row."""
+    return TABLE3_ROWS[:-1] + ran_rows(run, RND_ROWS) + TABLE3_ROWS[-1:]
+
+
 def table3(run: dict) -> tuple[str, list[dict], list[str]]:
     """Table 3 (+ oracle, + rows with overrides of their own): markdown, csv rows, csv columns."""
     md, rows, cols = _nav_table(
         run,
-        with_own_overrides(run, TABLE3_ROWS),
+        with_own_overrides(run, table3_rows(run)),
         T3_METRICS,
         [
             ("avg_reward", "Avg reward"),
@@ -545,11 +562,9 @@ def table3(run: dict) -> tuple[str, list[dict], list[str]]:
 
 
 def table4_rows(run: dict) -> tuple[tuple[str, str, dict], ...]:
-    """``TABLE4_ROWS``, then the ``REPAIRED_ROWS`` of the variants that ran (or failed) in ``run``,
-    each followed by its rows with overrides of their own (``with_own_overrides``)."""
-    failed = run["experiment"].get("failed") or {}
-    ran = {variant_of(r) for r in set(run["metrics"]) | set(failed)}
-    return with_own_overrides(run, TABLE4_ROWS + tuple(r for r in REPAIRED_ROWS if r[0] in ran))
+    """``TABLE4_ROWS``, then the ``RND_ROWS`` and ``REPAIRED_ROWS`` of the variants that ran (or failed)
+    in ``run``, each followed by its rows with overrides of their own (``with_own_overrides``)."""
+    return with_own_overrides(run, TABLE4_ROWS + ran_rows(run, RND_ROWS + REPAIRED_ROWS))
 
 
 def table4(run: dict) -> tuple[str, list[dict], list[str]]:
@@ -723,7 +738,7 @@ def _atomic_write(path: Path, text: str) -> None:
 def headline(run: dict) -> str:
     """The short table of a directory (headline.md): success, return and length of the Table 3 rows."""
     rows = []
-    for key, label, paper in TABLE3_ROWS:
+    for key, label, paper in table3_rows(run):
         status = _status(run, key)
         if status == "not run":
             continue

@@ -6,6 +6,10 @@
 * ``ppo-gru``: the encoder -> GRU(H) -> the same heads.  The hidden state is carried in the runner
   state across rollout segments (like SHWM-NM's map) and reset to 0 where an episode starts; the
   loss replays each segment from its stored first hidden state (truncated BPTT).
+* ``ppo-gru-rnd``: ``ppo-gru`` with random network distillation (``shwm_jax.core.rnd``): a second
+  value head Dense(H) -> ReLU -> Dense(1) (``v_int``) beside V, so the value output is [.., 2] =
+  (V_ext, V_int), and the rollout keeps each step's pre-reset next observation (``next_obs``), on
+  which RND's intrinsic reward is computed (``ppo.baseline_update``).
 
 The encoder (``Config.baseline_encoder``) ends in Dense(H) -> ReLU, so the torso's input has width H:
 
@@ -25,7 +29,8 @@ the rollout's log pi and V.  On MiniGrid the reward is paid only at the step tha
 there the previous reward is always 0; GridNav pays its step penalty every step.
 
 No world model, no map, no uncertainty: phases 1-2 are skipped (``Config.uses_world_model``), no
-epsilon-random actions (the PPO ratio is pi's own), no bonus (r only).  Everything else is the
+epsilon-random actions (the PPO ratio is pi's own), no bonus (r only; ``ppo-gru-rnd``: RND's
+non-episodic intrinsic return, ``Config.bonus = "non-episodic"``).  Everything else is the
 agent's PPO (``ppo``): GAE (Eq. 27 with eta = 0), the clipped loss (Eq. 26, ``ppo.clipped_loss``),
 the minibatches over envs and the Adam schedule (``ppo.sgd_epochs``), the episode statistics and
 the evaluation (``act_fn``: greedy = argmax, sampled = a ~ pi).  Shapes: ``Transition`` [T, E].
@@ -79,18 +84,21 @@ ORTHOGONAL_STEPS = 80  # enough for a smallest singular value of ||A||_F * 1e-12
 
 CONV_CHANNELS = (16, 32, 64)  # the "conv" encoder's 2x2 VALID convs (module docstring)
 TILE_EMBED = 16  # the "conv" encoder's per-cell embedding width
+RECURRENT = ("ppo-gru", "ppo-gru-rnd")  # the baselines with the GRU torso
 
 
 class BaselineNet(nn.Module):
     """``(hidden [.., H], obs [.., N, N, C], first [..], prev_action [..], prev_reward [..]) -> (hidden',
     logits [.., A], value [..])``; ``prev_action`` (int) and ``prev_reward`` are read only with
-    ``prev_action_reward`` (module docstring), and are taken as 0 where ``first``."""
+    ``prev_action_reward`` (module docstring), and are taken as 0 where ``first``.  With
+    ``value_heads = 2`` (``ppo-gru-rnd``) the value is [.., 2] = (V_ext, V_int)."""
 
     hidden: int = 128
     recurrent: bool = False
     num_actions: int = 4
     encoder: str = "dense"
     prev_action_reward: bool = False
+    value_heads: int = 1
 
     @nn.compact
     def __call__(self, h, obs, first, prev_action=None, prev_reward=None):
@@ -117,16 +125,21 @@ class BaselineNet(nn.Module):
         logits = nn.Dense(self.num_actions, kernel_init=orthogonal(0.01), name="pi")(a)
         v = nn.relu(nn.Dense(self.hidden, name="v_hidden")(x))
         value = nn.Dense(1, kernel_init=orthogonal(1.0), name="v")(v)[..., 0]
+        if self.value_heads == 2:  # RND's intrinsic value head, on the same torso output
+            v_int = nn.relu(nn.Dense(self.hidden, name="v_int_hidden")(x))
+            v_int = nn.Dense(1, kernel_init=orthogonal(1.0), name="v_int")(v_int)[..., 0]
+            value = jnp.stack([value, v_int], axis=-1)
         return h, logits, value
 
 
 def make_net(config: Config) -> BaselineNet:
     return BaselineNet(
         hidden=config.baseline_hidden,
-        recurrent=config.variant == "ppo-gru",
+        recurrent=config.variant in RECURRENT,
         num_actions=config.env_params.num_actions,
         encoder=config.baseline_encoder,
         prev_action_reward=config.baseline_prev_action_reward,
+        value_heads=2 if config.uses_rnd else 1,
     )
 
 
@@ -176,6 +189,7 @@ class Transition(NamedTuple):
     truncated: jax.Array
     episode_return: jax.Array
     episode_length: jax.Array
+    next_obs: jax.Array | None = None  # the pre-reset next observation (``ppo-gru-rnd`` only: RND's input)
 
 
 def init_carry(key: jax.Array, config: Config, num_envs: int) -> BaselineCarry:
@@ -205,6 +219,7 @@ def rollout(params, carry: BaselineCarry, key, config: Config):
         tr = Transition(
             c.obs, c.first, c.prev_action, c.prev_reward, action, dist.log_prob(action), value, next_value,
             reward, term, trunc, info["episode_return"], info["episode_length"],
+            info["final_obs"] if config.uses_rnd else None,
         )  # fmt: skip
         done = term | trunc  # obs2 is the next episode's first: no previous action or reward
         prev_action = jnp.where(done, jnp.int32(0), action)
@@ -220,9 +235,10 @@ def rollout(params, carry: BaselineCarry, key, config: Config):
 def replay(params, config: Config, h0, traj: Transition):
     """Logits [T, B, A] and values [T, B] of a segment ``traj`` (its ``obs``, ``first``, ``prev_action``
     and ``prev_reward``, [T, B, ..]), the GRU run from its stored first state ``h0`` [B, H] (gradients
-    stop there: truncated BPTT); the MLP applied to every step at once."""
+    stop there: truncated BPTT); the MLP applied to every step at once.  Values [T, B, 2] with two
+    value heads (``ppo-gru-rnd``)."""
     inputs = (traj.obs, traj.first, traj.prev_action, traj.prev_reward)
-    if config.variant != "ppo-gru":
+    if config.variant not in RECURRENT:
         _, logits, values = apply(params, config, jnp.zeros(traj.obs.shape[:2] + h0.shape[-1:]), *inputs)
         return logits, values
 

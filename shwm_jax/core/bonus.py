@@ -21,7 +21,9 @@ docs/design-choices.md, "The bonus's form").
   mean/std, ``IntStats``, ``intrinsic_rewards``), learned by a second value head (``agent``'s
   ``value_int``) with a GAE that neither a termination nor a truncation cuts (discount
   ``int_discount``); the advantage is A_ext + eta * A_int (``ppo.update``).  Ending an episode then
-  does not end the intrinsic return, so the bonus cannot pay for staying alive.
+  does not end the intrinsic return, so the bonus cannot pay for staying alive.  The baseline
+  ``ppo-gru-rnd`` (``shwm_jax.core.rnd``) passes RND's own intrinsic reward, the predictor's
+  error, through the same normalisation.
 * ``"map-gain"`` (not in the paper): an episodic information gain of the neural map, r_t + eta * g_t
   with g_t = U(c_t) before step t's write minus after it, at the cell c_t the step writes (Eq. 18:
   g_t = (1 - beta) (U(c_t) - u_t)).  U decays with visits within an episode and the map starts
@@ -36,6 +38,8 @@ Pure functions of time-major [T, E] arrays; the forward filter is a ``lax.scan``
 """
 
 from __future__ import annotations
+
+import math
 
 import jax
 import jax.numpy as jnp
@@ -104,13 +108,15 @@ def init_int_stats(num_envs: int) -> IntStats:
     return IntStats(jnp.zeros((num_envs,)), jnp.float32(0.0), jnp.float32(0.0), jnp.float32(1.0))
 
 
-def update_moments(count, mean, var, x: jax.Array):
-    """(count, mean, var) of the values seen so far and of the batch ``x`` (all its elements)
-    together: Chan, Golub & LeVeque's parallel combination, as RND's ``RunningMeanStd``; with
-    count = 0 the batch's own moments."""
-    n = jnp.asarray(x.size, jnp.float32)
-    b_mean = jnp.mean(x)
-    b_var = jnp.var(x)
+def update_moments(count, mean, var, x: jax.Array, axis=None):
+    """(count, mean, var) of the values seen so far and of the batch ``x`` together: Chan, Golub &
+    LeVeque's parallel combination, as RND's ``RunningMeanStd``; with count = 0 the batch's own
+    moments.  ``axis=None``: scalar moments of all of ``x``'s elements; a tuple of axes: moments per
+    entry of the others (RND's observation normalisation, ``rnd.update_obs_moments``), ``count``
+    the number of samples along ``axis``."""
+    n = jnp.asarray(x.size if axis is None else math.prod(x.shape[a] for a in axis), jnp.float32)
+    b_mean = jnp.mean(x, axis=axis)
+    b_var = jnp.var(x, axis=axis)
     tot = count + n
     delta = b_mean - mean
     new_mean = mean + delta * n / tot

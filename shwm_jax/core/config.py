@@ -47,13 +47,20 @@ PAPER_VARIANTS = (
 # without the map; they run only where asked for (``--variant``, ``--variants``).
 # ``shwm-obs-gain``: the same agent with the episodic map-gain bonus (bonus "map-gain", eta 0.1) instead.
 REPAIRED_VARIANTS = ("shwm-obs", "shwm-obs-no-bonus", "shwm-obs-no-map", "shwm-obs-gain")
-VARIANTS = PAPER_VARIANTS + REPAIRED_VARIANTS
+# Not in the paper (docs/design.md §6): ``ppo-gru`` with random network distillation (Burda et al.
+# 2018, ``shwm_jax.core.rnd``), a baseline with an exploration bonus of its own; it runs only where
+# asked for (``--variant``, ``--variants``), like the repaired agent.
+RND_VARIANTS = ("ppo-gru-rnd",)
+VARIANTS = PAPER_VARIANTS + REPAIRED_VARIANTS + RND_VARIANTS
 # The variants without the neural map (c = 0, U_map = 0; ``Config.use_map``).
 NO_MAP_VARIANTS = ("no-map", "shwm-obs-no-map")
 # The form of the uncertainty bonus (``Config.bonus``, ``shwm_jax.core.bonus``).
 BONUS_FORMS = ("eq27", "potential", "non-episodic", "map-gain")
 # Not in the paper (docs/design.md §6): PPO on the observation itself, no world model, map or uncertainty.
-BASELINES = ("ppo-mlp", "ppo-gru")
+BASELINES = ("ppo-mlp", "ppo-gru") + RND_VARIANTS
+# ``ppo-gru-rnd``'s eta (A_ext + eta * A_int): RND's advantage coefficients, 2 (extrinsic) and 1
+# (intrinsic), in the ratio that the minibatch-normalised advantage keeps (docs/design-choices.md).
+RND_ETA = 0.5
 REFERENCE_POLICIES = ("random", "oracle")
 MAP_WRITE_UNCERTAINTY = ("local", "total")
 MAP_READ = ("pooled", "literal")
@@ -183,6 +190,14 @@ class Config:
     # The baselines' torso input with [one_hot(previous action); previous reward] after the encoder's
     # (XLand-MiniGrid's GRU-PPO recipe; 0 at an episode's first step).  Baselines only.
     baseline_prev_action_reward: bool = static(False)
+    # ``ppo-gru-rnd`` only (``shwm_jax.core.rnd``; docs/design-choices.md, "The RND baseline"): the
+    # random target f and the trained predictor f^ are both Dense(rnd_hidden) -> ReLU ->
+    # Dense(rnd_hidden) -> ReLU -> Dense(rnd_embed_dim) on the normalised observation; each sample
+    # of a minibatch enters the predictor's loss with probability rnd_update_proportion (RND's
+    # proportion of experience used for training the predictor; 1 = all, for small batches).
+    rnd_hidden: int = static(128)
+    rnd_embed_dim: int = static(64)
+    rnd_update_proportion: float = 0.25
 
     # ---------------------------------------------------------------- evaluation
     eval_episodes: int = static(1000)
@@ -192,6 +207,12 @@ class Config:
     def uses_world_model(self) -> bool:
         """False for the baselines (docs/design.md §6): phases 1-2 are skipped, PPO sees the observation."""
         return self.variant not in BASELINES
+
+    @property
+    def uses_rnd(self) -> bool:
+        """``ppo-gru-rnd`` (``RND_VARIANTS``): the baseline with RND's predictor, target and intrinsic
+        value head (``shwm_jax.core.rnd``)."""
+        return self.variant in RND_VARIANTS
 
     @property
     def use_map(self) -> bool:
@@ -259,6 +280,8 @@ class Config:
             cfg = cfg.replace(eta=0.0)
         elif variant == "no-uncertainty-propagation":
             cfg = cfg.replace(map_gamma=0.0)
+        elif variant in RND_VARIANTS:  # RND's non-episodic intrinsic return, no epsilon (design.md §6)
+            cfg = cfg.replace(eta=RND_ETA, eps_max=0.0, eps_min=0.0, obs_embed_dim=0, bonus="non-episodic")
         elif variant in BASELINES:  # plain PPO: no bonus, no epsilon-random actions (docs/design.md §6)
             # (and no extra observation embedding: the baseline's network sees the observation)
             cfg = cfg.replace(eta=0.0, eps_max=0.0, eps_min=0.0, obs_embed_dim=0, bonus="eq27")
@@ -334,7 +357,7 @@ class Config:
         positive_ints = (
             "collect_episodes wm_epochs wm_batch_size det_dim sto_dim ensemble_size feature_dim "
             "num_envs rollout_steps num_updates ppo_epochs num_minibatches updates_per_chunk eval_episodes "
-            "pretrain_checkpoint_every baseline_hidden"
+            "pretrain_checkpoint_every baseline_hidden rnd_hidden rnd_embed_dim"
         ).split()
         for name in positive_ints:
             v = getattr(self, name)
@@ -391,15 +414,20 @@ class Config:
             bad("logvar_min", f"< logvar_max={_num(self.logvar_max)!r}")
         if self.num_envs % self.num_minibatches != 0:
             bad("num_minibatches", f"a divisor of num_envs={self.num_envs}")
-        if self.variant in BASELINES and (_num(self.eta) != 0.0 or _num(self.eps_max) != 0.0):
+        plain_baseline = self.variant in BASELINES and not self.uses_rnd
+        if plain_baseline and (_num(self.eta) != 0.0 or _num(self.eps_max) != 0.0):
             raise ValueError(
                 f"Config.eta={_num(self.eta)!r} / eps_max={_num(self.eps_max)!r} do not apply to the "
                 f"baseline {self.variant!r} (plain PPO, no bonus, no epsilon); "
                 "allowed: 0 and 0 (Config.for_variant)"
             )
+        if self.uses_rnd and _num(self.eps_max) != 0.0:
+            bad("eps_max", f"0 for {self.variant!r} (its actions are pi's own; Config.for_variant)")
+        if self.uses_rnd and self.bonus != "non-episodic":
+            bad("bonus", f"'non-episodic' for {self.variant!r} (RND's intrinsic return; Config.for_variant)")
         if self.bonus == "map-gain" and self.uses_world_model and not self.use_map:
             bad("bonus", f"not 'map-gain' for {self.variant!r}, which has no map to gain from")
-        if self.variant in BASELINES and self.bonus != "eq27":
+        if plain_baseline and self.bonus != "eq27":
             bad("bonus", f"'eq27' for the baseline {self.variant!r} (plain PPO, no bonus; for_variant)")
         if self.map_input == "z+obs" and self.uses_world_model and self.obs_embed_dim == 0:
             bad("map_input", "'z' when obs_embed_dim = 0 ('z+obs' reads the heads' observation embedding)")
@@ -411,7 +439,13 @@ class Config:
             bad("baseline_prev_action_reward", "True or False")
         for name, default in (("baseline_encoder", "dense"), ("baseline_prev_action_reward", False)):
             if self.uses_world_model and getattr(self, name) != default:
-                bad(name, f"{default!r} for variant {self.variant!r} (it applies to ppo-mlp/ppo-gru only)")
+                only = "/".join(BASELINES)
+                bad(name, f"{default!r} for variant {self.variant!r} (it applies to {only} only)")
+        if not 0.0 < _num(self.rnd_update_proportion) <= 1.0:
+            bad("rnd_update_proportion", "(0, 1] (the fraction of a minibatch the RND predictor trains on)")
+        for f in dataclasses.fields(self):  # rnd_*: ppo-gru-rnd's own fields (``shwm_jax.core.rnd``)
+            if f.name.startswith("rnd_") and not self.uses_rnd and _num(getattr(self, f.name)) != f.default:
+                bad(f.name, f"{f.default!r} for variant {self.variant!r} (it applies to ppo-gru-rnd only)")
         if self.variant == "no-ensemble" and self.ensemble_size != 1:
             bad("ensemble_size", "1 for variant 'no-ensemble' (use Config.for_variant)")
         if grid_size is None:

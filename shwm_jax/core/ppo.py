@@ -13,6 +13,9 @@
   and lambda_map * Eq. 23, replaying the map from the segment's first map (``replay``;
   truncated BPTT), minibatches over envs.  ``update`` = rollout + ``ppo_epochs`` epochs.
 * ``joint_training``: world-model steps of Eq. 28 after the PPO epochs; otherwise frozen.
+* The baselines (``baselines``): ``baseline_update``; ``ppo-gru-rnd`` adds RND (``rnd``): its
+  intrinsic reward through the non-episodic form's normalisation and GAE (``two_head_advantages``)
+  and the predictor's loss added to PPO's, stepped by ``rnd_optimizer``.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ import optax
 from flax import struct
 
 import envs
-from shwm_jax.core import agent, baselines, bonus, neural_map, uncertainty, world_model
+from shwm_jax.core import agent, baselines, bonus, neural_map, rnd, uncertainty, world_model
 from shwm_jax.core.config import Config
 
 
@@ -68,6 +71,7 @@ class PPOState:
     updates_done: jax.Array
     wm_opt_state: optax.OptState | None = None  # joint_training only
     int_stats: bonus.IntStats | None = None  # the non-episodic bonus only (RND's normalisation)
+    rnd: rnd.RNDState | None = None  # ppo-gru-rnd only: target, predictor, observation moments
 
 
 def learning_rate(config: Config):
@@ -82,6 +86,15 @@ def learning_rate(config: Config):
 
 def make_optimizer(config: Config) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(learning_rate(config)))
+
+
+def rnd_optimizer(config: Config) -> optax.GradientTransformation:
+    """``ppo-gru-rnd``'s optimiser of ``{"agent": the GRU net's parameters, "rnd": the predictor's}``:
+    ``make_optimizer``'s chain on each group alone (its own global-norm clip and Adam moments, the
+    same schedule), so the predictor's gradient never scales the policy's step."""
+    return optax.multi_transform(
+        {"agent": make_optimizer(config), "rnd": make_optimizer(config)}, {"agent": "agent", "rnd": "rnd"}
+    )
 
 
 def env_and_params(config: Config):
@@ -117,15 +130,20 @@ def init_ppo(key: jax.Array, wm_params: dict, config: Config) -> PPOState:
         actor = init_actor(k_env, config, config.num_envs)
     else:
         actor = baselines.init_carry(k_env, config, config.num_envs)
+    rnd_state, opt_state = None, None
+    if config.uses_rnd:  # its own key: the other variants' draws are unchanged
+        rnd_state = rnd.init_rnd(jax.random.fold_in(key, 7), config)
+        opt_state = rnd_optimizer(config).init({"agent": params, "rnd": rnd_state.predictor})
     return PPOState(
         agent_params=params,
-        opt_state=make_optimizer(config).init(params),
+        opt_state=make_optimizer(config).init(params) if opt_state is None else opt_state,
         wm_params=wm_params,
         actor=actor,
         key=k_run,
         updates_done=jnp.int32(0),
         wm_opt_state=world_model.joint_init(wm_params, config) if config.joint_training else None,
         int_stats=bonus.init_int_stats(config.num_envs) if agent.two_value_heads(config) else None,
+        rnd=rnd_state,
     )
 
 
@@ -350,18 +368,20 @@ def clipped_loss(new_logp, old_logp, adv, logits, values, targets, config: Confi
     return total, aux
 
 
-def sgd_epochs(loss_fn, params, opt_state, time_major, env_major, key, config: Config):
+def sgd_epochs(loss_fn, params, opt_state, time_major, env_major, key, config: Config, opt=None, keyed=False):
     """``ppo_epochs`` epochs of ``num_minibatches`` Adam steps of ``loss_fn(params, time_major,
     env_major) -> (loss, aux)``; each epoch splits the envs into minibatches anew (env axis 1 of the
-    ``time_major`` pytree, axis 0 of ``env_major``).  Returns (params, opt_state, mean aux + grad_norm)."""
-    opt = make_optimizer(config)
+    ``time_major`` pytree, axis 0 of ``env_major``).  Returns (params, opt_state, mean aux + grad_norm).
+    ``opt``: the optax transformation (default ``make_optimizer``); ``keyed``: ``loss_fn`` takes a
+    fourth argument, a key of its own per minibatch (drawn apart from the permutations' keys)."""
+    opt = make_optimizer(config) if opt is None else opt
     mb = config.num_envs // config.num_minibatches
 
-    def minibatch(carry, idx):
-        params, opt_state = carry
+    def minibatch(carry, xs):
+        (params, opt_state), (idx, extra) = carry, xs  # extra: () or (this minibatch's key,)
         sub_t = jax.tree.map(lambda x: jnp.take(x, idx, axis=1), time_major)
         sub_e = jax.tree.map(lambda x: jnp.take(x, idx, axis=0), env_major)
-        grads, aux = jax.grad(loss_fn, has_aux=True)(params, sub_t, sub_e)
+        grads, aux = jax.grad(loss_fn, has_aux=True)(params, sub_t, sub_e, *extra)
         updates, opt_state = opt.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
         aux["grad_norm"] = optax.tree.norm(grads)
@@ -369,7 +389,8 @@ def sgd_epochs(loss_fn, params, opt_state, time_major, env_major, key, config: C
 
     def epoch(carry, k):
         perm = jax.random.permutation(k, config.num_envs).reshape(config.num_minibatches, mb)
-        return jax.lax.scan(minibatch, carry, perm)
+        extra = (jax.random.split(jax.random.fold_in(k, 1), config.num_minibatches),) if keyed else ()
+        return jax.lax.scan(minibatch, carry, (perm, extra))
 
     keys = jax.random.split(key, config.ppo_epochs)
     (params, opt_state), aux = jax.lax.scan(epoch, (params, opt_state), keys)
@@ -475,12 +496,22 @@ def advantages(traj: Transition, next_values, int_stats, config: Config):
         if config.bonus in ("potential", "map-gain"):
             metrics["bonus_shaping"] = (rewards - traj.reward).mean()
         return adv, targets, None, metrics
-    int_stats, r_int = bonus.intrinsic_rewards(int_stats, traj.u_total, config.int_discount)
-    v, nv = traj.value, next_values
-    adv_ext, tgt_ext = gae(
-        traj.reward, v[..., 0], nv[..., 0], nv[-1, :, 0], traj.terminated, traj.truncated, gamma, lam
+    return two_head_advantages(
+        traj.reward, traj.u_total, traj.value, next_values, traj.terminated, traj.truncated, int_stats, config
     )
-    never = jnp.zeros_like(traj.terminated)  # the intrinsic return flows on across episodes
+
+
+def two_head_advantages(reward, u_int, v, nv, terminated, truncated, int_stats, config: Config):
+    """RND's two value heads (the ``"non-episodic"`` bonus, and ``ppo-gru-rnd``): the episodic GAE of
+    ``reward`` on V_ext and that of the intrinsic reward ``u_int`` [T, E], normalised by
+    ``bonus.intrinsic_rewards``, on V_int with ``int_discount`` and no cut at all.  ``v``, ``nv``
+    [T, E, 2]: (V_ext, V_int) of each step and of its next observation (``gae``'s ``final_values``;
+    the last step's is the segment end's).  Returns (A_ext + eta * A_int, targets [T, E, 2], the new
+    ``int_stats``, metrics)."""
+    gamma, lam = config.discount, config.gae_lambda
+    int_stats, r_int = bonus.intrinsic_rewards(int_stats, u_int, config.int_discount)
+    adv_ext, tgt_ext = gae(reward, v[..., 0], nv[..., 0], nv[-1, :, 0], terminated, truncated, gamma, lam)
+    never = jnp.zeros_like(terminated)  # the intrinsic return flows on across episodes
     adv_int, tgt_int = gae(r_int, v[..., 1], nv[..., 1], nv[-1, :, 1], never, never, config.int_discount, lam)
     metrics = {
         "value": v[..., 0].mean(),
@@ -493,26 +524,52 @@ def advantages(traj: Transition, next_values, int_stats, config: Config):
 
 def baseline_update(state: PPOState, config: Config) -> tuple[PPOState, dict]:
     """``update`` of a baseline (``baselines``, docs/design.md §6): rollout of pi, GAE on r (no bonus), the
-    clipped loss replayed from the segment's first hidden state, the same epochs and minibatches."""
+    clipped loss replayed from the segment's first hidden state, the same epochs and minibatches.
+
+    ``ppo-gru-rnd`` (``rnd``): the observation moments take in the segment's next observations, RND's
+    intrinsic reward of each step is the predictor's error on its next observation, normalised and
+    learned by V_int (``two_head_advantages``); the predictor's masked MSE is added to the PPO loss,
+    and ``rnd_optimizer`` steps both parameter groups in the same minibatch steps."""
     h0 = state.actor.hidden  # the GRU states at the segment start (the loss replays from them)
     key, k_roll, k_ep = jax.random.split(state.key, 3)
     actor, traj = baselines.rollout(state.agent_params, state.actor, k_roll, config)
-    adv, targets = gae(
-        traj.reward, traj.value, traj.next_value, traj.next_value[-1], traj.terminated, traj.truncated,
-        config.discount, config.gae_lambda,
-    )  # fmt: skip
+    if config.uses_rnd:
+        rnd_state, x, target_emb, i_t = rnd.segment_rewards(state.rnd, traj.next_obs, config)
+        adv, targets, int_stats, rnd_metrics = two_head_advantages(
+            traj.reward, i_t, traj.value, traj.next_value, traj.terminated, traj.truncated, state.int_stats,
+            config,
+        )  # fmt: skip
+        rnd_metrics["intrinsic_reward"] = i_t.mean()  # before the normalisation (int_reward: after)
+        traj = traj._replace(next_obs=x)  # what the predictor's loss reads: the normalised observations
+        params = {"agent": state.agent_params, "rnd": rnd_state.predictor}
+    else:
+        adv, targets = gae(
+            traj.reward, traj.value, traj.next_value, traj.next_value[-1], traj.terminated, traj.truncated,
+            config.discount, config.gae_lambda,
+        )  # fmt: skip
+        target_emb, params, rnd_metrics = None, state.agent_params, {}
 
-    def loss_fn(params, t, e):
-        (tr, sub_adv, sub_targets), (sub_h0,) = t, e
+    def ppo_loss_fn(params, t, e):
+        (tr, sub_adv, sub_targets, _), (sub_h0,) = t, e
         logits, values = baselines.replay(params, config, sub_h0, tr)
         logp = jnp.take_along_axis(jax.nn.log_softmax(logits), tr.action[..., None], axis=-1)[..., 0]
         return clipped_loss(logp, tr.log_prob, sub_adv, logits, values, sub_targets, config)
 
+    def rnd_loss_fn(params, t, e, k):
+        total, aux = ppo_loss_fn(params["agent"], t, e)
+        aux["rnd_loss"] = rnd.predictor_loss(params["rnd"], t[0].next_obs, t[3], k, config)
+        return total + aux["rnd_loss"], aux
+
     params, opt_state, metrics = sgd_epochs(
-        loss_fn, state.agent_params, state.opt_state, (traj, adv, targets), (h0,), k_ep, config
-    )
+        rnd_loss_fn if config.uses_rnd else ppo_loss_fn, params, state.opt_state,
+        (traj, adv, targets, target_emb), (h0,), k_ep, config,
+        opt=rnd_optimizer(config) if config.uses_rnd else None, keyed=config.uses_rnd,
+    )  # fmt: skip
     metrics.update(episode_stats(traj, _success(traj, config)))
-    metrics.update({"reward": traj.reward.mean(), "value": traj.value.mean()})
+    metrics.update({"reward": traj.reward.mean(), "value": traj.value.mean(), **rnd_metrics})
+    if config.uses_rnd:  # (and "value" is V_ext's mean)
+        state = state.replace(int_stats=int_stats, rnd=rnd_state.replace(predictor=params["rnd"]))
+        params = params["agent"]
     state = state.replace(
         agent_params=params, opt_state=opt_state, actor=actor, key=key, updates_done=state.updates_done + 1
     )

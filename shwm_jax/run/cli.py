@@ -214,9 +214,9 @@ class TrainArgs:
     | smoke (tests)."""
     variant: str = "shwm-nm"
     """shwm-nm | no-map | no-uncertainty-propagation | no-ensemble | no-bonus | deterministic-latent, or a
-    baseline not in the paper: ppo-mlp (PPO on the observation) | ppo-gru (the same with a GRU), or the
-    repaired agent, not in the paper: shwm-obs (obs embedding + potential bonus) | shwm-obs-no-bonus |
-    shwm-obs-no-map."""
+    baseline not in the paper: ppo-mlp (PPO on the observation) | ppo-gru (the same with a GRU) |
+    ppo-gru-rnd (ppo-gru with RND exploration), or the repaired agent, not in the paper: shwm-obs (obs
+    embedding + potential bonus) | shwm-obs-no-bonus | shwm-obs-no-map | shwm-obs-gain."""
     env: str = "GridNav-Paper-8x8"
     """GridNav-Paper-8x8 | GridNav-PO-8x8 | GridNav-Rooms-13x13, or a MiniGrid task of xminigrid:
     MiniGrid-FourRooms | MiniGrid-DoorKey-8x8 | MiniGrid-Memory-S8 |
@@ -478,7 +478,7 @@ def default_out_name(args: ExperimentsArgs) -> str:
     try:
         base = sweep.parse_set(args.overrides)
         # the baselines' own fields change neither the budget nor the observation (and shwm-nm refuses them)
-        base = {k: v for k, v in base.items() if not k.startswith("baseline_")}
+        base = {k: v for k, v in base.items() if not k.startswith(("baseline_", "rnd_"))}
         cfg = build_config(args.preset, "shwm-nm", args.env, base=base)
     except ValueError as e:
         fail(str(e))

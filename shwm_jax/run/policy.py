@@ -18,7 +18,8 @@ gymnasium env gives as ``info["agent_pos"]`` (the functional env: ``state.agent_
 be MiniGrid's own observation, the gymnasium dict ``{"image", "direction"}``, or the float planes
 ``env.get_obs`` returns.  ``PolicyState``: map, previous latent and action, start cell,
 first-observation flag, latest U_enc, U_dyn, U_map, U_total; for a baseline (``ppo-mlp``,
-``ppo-gru``) ``map`` holds the GRU state and the U's are NaN.  Works on any env with the trained
+``ppo-gru``, ``ppo-gru-rnd``: its saved agent is the GRU net, RND's networks only train) ``map`` holds
+the GRU state and the U's are NaN.  Works on any env with the trained
 ``Policy.obs_shape``.  Notes: docs/design-choices.md, "shwm_jax.run.policy".
 """
 
