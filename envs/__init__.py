@@ -48,6 +48,20 @@ PRESETS: dict[str, EnvParams | MiniGridParams] = {
         task="Memory", height=7, width=8, view_size=3, max_steps=320,
         tiles=(minigrid.FLOOR, minigrid.WALL, minigrid.BALL, minigrid.KEY),
     ),
+    # = xminigrid "MiniGrid-UnlockPickUp": two 6x6 rooms (6x11), 7x7 view, 8 * 6^2 = 288 steps; the object to
+    # pick up is a box and the blocker a ball, as in Farama MiniGrid (envs.minigrid._farama_objects).
+    "MiniGrid-UnlockPickUp": MiniGridParams(
+        task="UnlockPickUp", height=6, width=11, view_size=7, max_steps=288,
+        tiles=(minigrid.FLOOR, minigrid.WALL, minigrid.KEY, minigrid.DOOR_LOCKED, minigrid.DOOR_CLOSED,
+               minigrid.DOOR_OPEN, minigrid.SQUARE),
+    ),
+    # = xminigrid "MiniGrid-BlockedUnlockPickUp": the same with a ball in front of the door, 16 * 6^2 = 576
+    # steps.
+    "MiniGrid-BlockedUnlockPickUp": MiniGridParams(
+        task="BlockedUnlockPickUp", height=6, width=11, view_size=7, max_steps=576,
+        tiles=(minigrid.FLOOR, minigrid.WALL, minigrid.KEY, minigrid.DOOR_LOCKED, minigrid.DOOR_CLOSED,
+               minigrid.DOOR_OPEN, minigrid.SQUARE, minigrid.BALL),
+    ),
     # MiniGrid's MemoryS13: xminigrid's Memory class at its defaults (7x13, 3x3 view, 5 * 13^2 = 845
     # steps); xminigrid registers MemoryS8/16/32/64/128 but not S13.
     "MiniGrid-Memory-S13": MiniGridParams(
@@ -57,7 +71,9 @@ PRESETS: dict[str, EnvParams | MiniGridParams] = {
 }  # fmt: skip
 # The xminigrid environment each MiniGrid preset equals (None: the class at its default params).
 XMINIGRID_IDS = {"MiniGrid-FourRooms": "MiniGrid-FourRooms", "MiniGrid-DoorKey-8x8": "MiniGrid-DoorKey-8x8",
-                 "MiniGrid-Memory-S8": "MiniGrid-MemoryS8", "MiniGrid-Memory-S13": None}  # fmt: skip
+                 "MiniGrid-Memory-S8": "MiniGrid-MemoryS8", "MiniGrid-Memory-S13": None,
+                 "MiniGrid-UnlockPickUp": "MiniGrid-UnlockPickUp",
+                 "MiniGrid-BlockedUnlockPickUp": "MiniGrid-BlockedUnlockPickUp"}  # fmt: skip
 
 
 def make(name: str, **overrides) -> tuple[GridNav | MiniGrid, EnvParams | MiniGridParams]:

@@ -1,6 +1,7 @@
 """MiniGrid tasks of XLand-MiniGrid (``xminigrid``) behind the project's env API (docs/design.md §2).
 
-    env, params = envs.make("MiniGrid-FourRooms")  # also "MiniGrid-DoorKey-8x8", "MiniGrid-Memory-S8"/"-S13"
+    env, params = envs.make("MiniGrid-FourRooms")  # also "MiniGrid-DoorKey-8x8", "MiniGrid-Memory-S8"/"-S13",
+    # "MiniGrid-UnlockPickUp", "MiniGrid-BlockedUnlockPickUp"
     obs, state = env.reset(key, params)
     obs, state, reward, terminated, truncated, info = env.step(key, state, action, params)
 
@@ -36,7 +37,14 @@ are xminigrid's.  What the adapter adds:
 * **optimal_steps**: the fewest actions (turns included) from the current state to success,
   with the privileged state (the goal, the key and door, Memory's correct object): a backward
   breadth-first search over (cell, heading), staged for DoorKey (pick the key up, open the door,
-  reach the goal).  ``oracle_policy`` follows it.  ``max_steps`` is xminigrid's (= MiniGrid's).
+  reach the goal), and for the hold tasks (pick up the ball, drop it, pick up the key, open the
+  door, drop the key, pick up the box).  A drop lands on a floor cell beside no door and the dropped
+  object is taken to block only the move right after it, so on the hold tasks the value is a close
+  approximation (equal to a brute-force search on the tested states).  ``oracle_policy`` follows
+  it.  ``max_steps`` is xminigrid's (= MiniGrid's).
+* **The hold tasks** (``HOLD_TASKS``) are xminigrid's with Farama MiniGrid's objects: the object to
+  pick up is a box, the blocker a ball, and BlockedUnlockPickUp always has its key
+  (``_farama_objects``).
 
 Everything is jittable and vmappable; xminigrid is imported when first used (``import envs``
 stays cheap).  Choices and their reasons: docs/design-choices.md, "envs.minigrid".
@@ -91,7 +99,14 @@ TASKS = {
     "FourRooms": ("xminigrid.envs.minigrid.fourrooms", "FourRooms"),
     "DoorKey": ("xminigrid.envs.minigrid.doorkey", "DoorKey"),
     "Memory": ("xminigrid.envs.minigrid.memory", "Memory"),
+    "UnlockPickUp": ("xminigrid.envs.minigrid.unlockpickup", "UnlockPickUp"),
+    "BlockedUnlockPickUp": ("xminigrid.envs.minigrid.blockedunlockpickup", "BlockedUnlockPickUp"),
 }
+# The tasks whose goal is to pick up an object (xminigrid's ``AgentHoldGoal``): two rooms, a locked door
+# between them, its key in the agent's room, the object (a box) in the other; BlockedUnlockPickUp also
+# puts a ball in front of the door on the agent's side.
+HOLD_TASKS = ("UnlockPickUp", "BlockedUnlockPickUp")
+PICKABLE = (BALL, SQUARE, PYRAMID, KEY, HEX, STAR)  # xminigrid.core.constants.PICKABLE
 
 
 def _is_int(x: Any) -> bool:
@@ -146,6 +161,11 @@ class MiniGridParams:
             raise ValueError(
                 f"MiniGridParams height={h!r}, width={w!r} do not fit task 'DoorKey'; allowed: "
                 "height == width >= 5"
+            )
+        if self.task in HOLD_TASKS and (h < 3 or w < 7):
+            raise ValueError(
+                f"MiniGridParams height={h!r}, width={w!r} do not fit task {self.task!r}; allowed: "
+                "height >= 3 and width >= 7 (two rooms side by side)"
             )
         if self.task == "FourRooms" and (h != w or h < 7):
             raise ValueError(
@@ -383,10 +403,7 @@ def cost_to_go(walk: jax.Array, seed: jax.Array) -> jax.Array:
             [jnp.where(_ahead(walk, d, False), _ahead(v[..., d], d, inf) + 1, inf) for d in range(4)], axis=-1
         )
         v = jnp.minimum(v, fwd)
-        turns = jnp.minimum(
-            jnp.minimum(jnp.roll(v, 1, axis=-1), jnp.roll(v, -1, axis=-1)) + 1, jnp.roll(v, 2, axis=-1) + 2
-        )
-        v = jnp.minimum(v, turns)
+        v = jnp.minimum(v, _turned(v))
         return jnp.minimum(jnp.where(walk[..., None], v, inf), inf)
 
     def body(carry):
@@ -400,14 +417,94 @@ def cost_to_go(walk: jax.Array, seed: jax.Array) -> jax.Array:
 
 
 class _Tables(struct.PyTreeNode):
-    """Cost-to-go of the current state's stage and of the stages after a pickup / a toggle."""
+    """Cost-to-go of the current state's stage and of the stages after a pickup / a toggle / a drop;
+    the hold tasks also say which cells a useful pickup or drop faces."""
 
     now: jax.Array  # int32[H, W, 4]
     after_pickup: jax.Array | None = None
     after_toggle: jax.Array | None = None
+    after_drop: jax.Array | None = None
+    pick: jax.Array | None = None  # bool[H, W]: the object whose pickup leads to ``after_pickup``
+    put: jax.Array | None = None  # bool[H, W]: where a drop leads to ``after_drop``
+    target: jax.Array | None = None  # bool[H, W]: the object to pick up (success)
+
+
+def _turned(v: jax.Array) -> jax.Array:
+    """int32[H, W, 4]: the cost-to-go ``v`` from a pose after first turning away from the cell ahead
+    (left or right: 1 action, around: 2), the value of a pose just after a drop there: the dropped
+    object blocks the cell ahead, and a shortest path from the turned pose is taken not to pass it."""
+    return jnp.minimum(
+        jnp.minimum(jnp.roll(v, 1, axis=-1), jnp.roll(v, -1, axis=-1)) + 1, jnp.roll(v, 2, axis=-1) + 2
+    )
+
+
+def _hold_tables(state: MiniGridState, params: MiniGridParams) -> _Tables:
+    """The hold tasks' stages, last first: face the box and pick it up (``box``); carrying something
+    with the door open, drop it (``drop``); carrying the key, open the door (``unlock``; a closed,
+    unlocked door opens with an empty pocket too: ``reopen``); pick the key up (``key``); carrying the
+    ball, drop it (``dropblock``); pick up the ball in front of the door (``ball``).  Each stage's
+    walkable cells are the current ones plus what the stages before it clear (the ball, the key, the
+    door); a drop lands on a floor cell beside no door and is taken not to block (module docstring)."""
+    grid = state.xm.grid
+    tile = grid[..., 0]
+    inf = jnp.int32(UNREACHABLE)
+    walk = jnp.isin(tile, jnp.asarray(WALKABLE))
+    locked, closed = tile == DOOR_LOCKED, tile == DOOR_CLOSED
+    doors = locked | closed | (tile == DOOR_OPEN)
+    beside = _ahead(doors, 1, False) | _ahead(doors, 3, False)  # the cells left and right of a door
+    goal = state.xm.goal_encoding
+    target = (tile == goal[1]) & (grid[..., 1] == goal[2])
+    movable = jnp.isin(tile, jnp.asarray(PICKABLE)) & ~target
+    blocker = movable & (tile != KEY) & beside
+    pocket = state.xm.agent.pocket[0]
+    empty, shut, is_locked, blocked = (
+        pocket == EMPTY,
+        jnp.any(locked | closed),
+        jnp.any(locked),
+        jnp.any(blocker),
+    )
+    put_now = (tile == FLOOR) & ~beside
+    # the key carried while the ball still blocks the door (off the stages' order): the key is dropped
+    # first and picked up again later, from where it lies then (``put_now`` stands in for that cell)
+    odd = is_locked & (pocket == KEY) & blocked
+    keys = jnp.where(odd, put_now, (tile == KEY) & is_locked)  # a key on the floor to be picked up
+    w_ball = walk | blocker
+    w_key = w_ball | keys
+    w_open = w_key | doors
+    put_later = ((tile == FLOOR) | keys) & ~beside
+
+    def stage(walkable, cells, after):
+        return cost_to_go(walkable, jnp.where(_facing(cells), after + 1, inf))
+
+    box = cost_to_go(w_open, jnp.where(_facing(target), 1, inf))
+    drop = stage(w_open, put_later, _turned(box))
+    unlock = stage(w_key, locked | closed, drop)
+    reopen = stage(w_key, closed, box)
+    key = stage(w_ball, keys, unlock)
+    dropblock = stage(w_ball, put_now, _turned(key))
+    ball = stage(walk, blocker, dropblock)
+    key_first = stage(walk, put_now, _turned(ball))
+    on_floor = jnp.where(blocked, ball, key)
+    when_locked = jnp.where(
+        pocket == KEY, jnp.where(odd, key_first, unlock), jnp.where(empty, on_floor, dropblock)
+    )
+    when_shut = jnp.where(is_locked, when_locked, jnp.where(empty, reopen, unlock))
+    now = jnp.where(shut, when_shut, jnp.where(empty, box, drop))
+    drops_ball = is_locked & ~empty & (pocket != KEY)
+    return _Tables(
+        now,
+        after_pickup=jnp.where(blocked, dropblock, unlock),
+        after_toggle=jnp.where(empty, box, drop),
+        after_drop=_turned(jnp.where(shut, jnp.where(odd, ball, key), box)),
+        pick=jnp.where(blocked, blocker, keys) & is_locked,
+        put=jnp.where(shut, put_now & (drops_ball | odd), put_later),
+        target=target,
+    )
 
 
 def _tables(state: MiniGridState, params: MiniGridParams) -> _Tables:
+    if params.task in HOLD_TASKS:
+        return _hold_tables(state, params)
     grid = state.xm.grid
     tile = grid[..., 0]
     walk = jnp.isin(tile, jnp.asarray(WALKABLE))
@@ -436,20 +533,52 @@ def _tables(state: MiniGridState, params: MiniGridParams) -> _Tables:
 
 
 def _goal_step(xm, xm_action: jax.Array, params: MiniGridParams):
-    """``xminigrid.environment.Environment.step`` of FourRooms and DoorKey, specialised to their rule
-    (``EmptyRule``: nothing) and goal (``AgentOnTileGoal``, the green goal tile: a forward move onto
-    it), which the generic step dispatches among every rule and goal type with ``lax.switch`` (most
+    """``xminigrid.environment.Environment.step`` of FourRooms, DoorKey and the hold tasks, specialised
+    to their rule (``EmptyRule``: nothing) and goal (``AgentOnTileGoal``, the green goal tile: a forward
+    move onto it; the hold tasks' ``AgentHoldGoal``: a pickup that leaves the goal's object in the
+    pocket), which the generic step dispatches among every rule and goal type with ``lax.switch`` (most
     of a step's compile time: a vmapped ``step_env`` compiled in 6.2 s with it, 1.8 s without).
     Returns (state, terminated, reward); tests/test_minigrid.py checks it against xminigrid's own
     generic step."""
     take_action = _xminigrid("xminigrid.core.actions").take_action
     grid, agent, _ = take_action(xm.grid, xm.agent, xm_action)
     new = xm.replace(grid=grid, agent=agent, step_num=xm.step_num + 1)
-    on = grid[agent.position[0], agent.position[1]]
-    # the goal tile of both tasks is (GOAL, GREEN = 2) (xminigrid.envs.minigrid.fourrooms / doorkey)
-    terminated = (xm_action == 0) & (on[0] == GOAL) & (on[1] == 2)
+    if params.task in HOLD_TASKS:  # AgentHoldGoal: a pickup that leaves the goal's object in the pocket
+        terminated = (xm_action == 3) & jnp.all(agent.pocket == xm.goal_encoding[1:3])
+    else:
+        on = grid[agent.position[0], agent.position[1]]
+        # the goal tile of both tasks is (GOAL, GREEN = 2) (xminigrid.envs.minigrid.fourrooms / doorkey)
+        terminated = (xm_action == 0) & (on[0] == GOAL) & (on[1] == 2)
     reward = jnp.where(terminated, 1.0 - 0.9 * (new.step_num / params.max_steps), 0.0)
     return new, terminated, reward
+
+
+def _farama_objects(xm, params: MiniGridParams, key: jax.Array):
+    """A hold task's layout with Farama MiniGrid's objects, colours kept: the object to pick up (in the
+    right room) a box, the one in front of the door (BlockedUnlockPickUp) a ball.  xminigrid draws
+    each from five entities, three of which (pyramid, hex, star) MiniGrid has no encoding for; the
+    goal is the box.  xminigrid's BlockedUnlockPickUp puts the ball over the key when it drew the
+    key's cell in front of the door (7% of its episodes have no key and cannot be solved); the key
+    then goes to a cell of the agent's room drawn with ``key`` (a floor cell beside no door, not the
+    agent's), as Farama's ``place_obj`` would."""
+    grid = xm.grid
+    tile = grid[..., 0]
+    h, w = params.height, params.width
+    cols = jnp.arange(w)[None, :]
+    entity = jnp.isin(tile, jnp.asarray((BALL, SQUARE, PYRAMID, HEX, STAR)))
+    tile = jnp.where(entity & (cols > w // 2), SQUARE, jnp.where(entity, BALL, tile))
+    grid = grid.at[..., 0].set(tile.astype(grid.dtype))
+    doors = tile == DOOR_LOCKED
+    beside = _ahead(doors, 1, False) | _ahead(doors, 3, False)
+    free = (tile == FLOOR) & (cols < w // 2) & ~beside & ~_cell(xm.agent.position, h, w)
+    cell = jax.random.categorical(key, jnp.where(free, 0.0, -jnp.inf).reshape(-1))
+    door_colour = jnp.max(jnp.where(doors, grid[..., 1], 0))
+    key_tile = jnp.stack([jnp.uint8(KEY), door_colour.astype(jnp.uint8)])
+    placed = grid.at[cell // w, cell % w].set(key_tile.astype(grid.dtype))
+    grid = jnp.where(jnp.any(tile == KEY), grid, placed)
+    return xm.replace(
+        grid=grid, goal_encoding=xm.goal_encoding.at[1].set(jnp.asarray(SQUARE, xm.goal_encoding.dtype))
+    )
 
 
 def _pose(v: jax.Array, pos: jax.Array, d: jax.Array) -> jax.Array:
@@ -477,11 +606,17 @@ class MiniGrid:
         """A fresh episode's state from xminigrid's ``reset`` (no observation)."""
         # xminigrid's reset without its (unused) egocentric observation
         xm = xm_env(params.task)._generate_problem(params.xm_params(), key)
+        if params.task in HOLD_TASKS:
+            xm = _farama_objects(xm, params, jax.random.fold_in(key, 1))
         if jax.dtypes.issubdtype(xm.key.dtype, jax.dtypes.prng_key):
             # raw uint32 data, like the keys the rest of the state meets (none of these tasks reads it)
             xm = xm.replace(key=jax.random.key_data(xm.key))
         if params.task == "Memory":
             goal = xm.carry.success_pos.astype(jnp.int32)
+        elif params.task in HOLD_TASKS:  # the box's cell
+            at = (xm.grid[..., 0] == xm.goal_encoding[1]) & (xm.grid[..., 1] == xm.goal_encoding[2])
+            flat = jnp.argmax(at.reshape(-1))
+            goal = jnp.stack([flat // params.width, flat % params.width]).astype(jnp.int32)
         else:
             flat = jnp.argmax((xm.grid[..., 0] == GOAL).reshape(-1))
             goal = jnp.stack([flat // params.width, flat % params.width]).astype(jnp.int32)
@@ -658,6 +793,17 @@ def oracle_policy(key: jax.Array, state: MiniGridState, params: MiniGridParams) 
     moved = jnp.where(jnp.isin(ahead, jnp.asarray(WALKABLE)), front, pos)
     turns = [_pose(t.now, pos, (d - 1) % 4), _pose(t.now, pos, (d + 1) % 4)]
     q = [*turns, _pose(t.now, moved, d), inf, inf, inf]
+    if params.task in HOLD_TASKS:
+        pocket = state.xm.agent.pocket[0]
+        empty = pocket == EMPTY
+        q[3] = jnp.where(
+            empty & t.target[front[0], front[1]],
+            0,
+            jnp.where(empty & t.pick[front[0], front[1]], _pose(t.after_pickup, pos, d), inf),
+        )
+        q[4] = jnp.where(~empty & t.put[front[0], front[1]], _pose(t.after_drop, pos, d), inf)
+        opens = ((ahead == DOOR_LOCKED) & (pocket == KEY)) | (ahead == DOOR_CLOSED)
+        q[5] = jnp.where(opens, _pose(t.after_toggle, pos, d), inf)
     if params.task == "DoorKey":
         pocket = state.xm.agent.pocket[0]
         q[3] = jnp.where((ahead == KEY) & (pocket == EMPTY), _pose(t.after_pickup, pos, d), inf)

@@ -28,7 +28,10 @@ from envs import minigrid
 from envs.minigrid import MiniGrid, MiniGridParams
 
 ROOT = Path(__file__).resolve().parents[1]
-TASKS = ("MiniGrid-FourRooms", "MiniGrid-DoorKey-8x8", "MiniGrid-Memory-S8", "MiniGrid-Memory-S13")
+TASKS = ("MiniGrid-FourRooms", "MiniGrid-DoorKey-8x8", "MiniGrid-Memory-S8", "MiniGrid-Memory-S13",
+         "MiniGrid-UnlockPickUp", "MiniGrid-BlockedUnlockPickUp")  # fmt: skip
+HOLD = ("MiniGrid-UnlockPickUp", "MiniGrid-BlockedUnlockPickUp")
+ORACLE_PREFIX = 32  # hold tasks: up to this many oracle steps from the reset before the random walk
 ENV = MiniGrid()
 N_STATES = 96  # random states per task
 WALK = 48  # at most this many steps from the reset to a sampled state
@@ -70,6 +73,19 @@ def _facing(state, tile_id):
     return state.replace(xm=state.xm.replace(agent=agent))
 
 
+def _oracle_prefix(state, n, params: MiniGridParams):
+    """``state`` after ``n`` oracle steps (fewer if the episode ends: the last state before it ends)."""
+
+    def body(s, t):
+        _, s2, _, term, trunc, _ = ENV.step_env(
+            jax.random.key(0), s, minigrid.oracle_policy(None, s, params), params
+        )
+        go = (t < n) & ~term & ~trunc
+        return jax.tree.map(lambda x, y: jnp.where(go, x, y), s2, s), None
+
+    return jax.lax.scan(body, state, jnp.arange(ORACLE_PREFIX))[0]
+
+
 def _sample_one(key, params: MiniGridParams):
     """A mid-episode state (a reset, then up to WALK random actions that do not end the episode; on
     DoorKey a third each with the key carried and with the door open too; every third state one step
@@ -80,6 +96,10 @@ def _sample_one(key, params: MiniGridParams):
     if params.task == "DoorKey":
         state = _doorkey_progress(state, stage)
     length = jax.random.randint(k_len, (), 0, WALK)
+    hold = params.task in minigrid.HOLD_TASKS
+    if hold:  # a random walk seldom moves the ball, opens the door or drops the key: the oracle does first
+        state = _oracle_prefix(state, jax.random.randint(k_stage, (), 0, ORACLE_PREFIX), params)
+        length = length // 8
 
     def body(s, xs):
         t, k = xs
@@ -104,6 +124,9 @@ def _sample_one(key, params: MiniGridParams):
         )
         state = jax.tree.map(lambda a, b: jnp.where(face, a, b), faced, state)
         action = jnp.where(face, jnp.where(key_side, 3, 5), action)
+    if hold:  # a third of the states take the oracle's action: its pickups, drops, toggles and successes
+        face = jax.random.uniform(k_face) < 1 / 3
+        action = jnp.where(face, minigrid.oracle_policy(None, state, params), action)
     obs, new, reward, term, trunc, _ = ENV.step_env(key, state, action, params)
     theirs = _generic_step(state.xm, jnp.asarray(minigrid.XM_ACTION)[jnp.clip(action, 0, 5)], params)
     v = params.view_size
@@ -187,7 +210,7 @@ def test_make_rejects_unknown_override():
 
 
 # ------------------------------------------------------------------------ dynamics
-@pytest.mark.parametrize("name", TASKS)
+@pytest.mark.parametrize("name", [t for t in TASKS if t != "MiniGrid-UnlockPickUp"])  # Blocked: its superset
 def test_rollout_params_step_the_same_without_the_optimal_steps_search(name):
     """``envs.rollout_params`` (training rollouts) changes nothing ``step`` returns but the new
     episodes' ``episode_optimal_steps`` (-1: not computed), over 60 auto-reset steps of 64 envs."""
@@ -264,7 +287,10 @@ def test_transitions_agree_with_xminigrids_step(name):
     np.testing.assert_array_equal(ours.agent.direction[v], theirs.state.agent.direction[v])
     np.testing.assert_array_equal(ours.agent.pocket[v], theirs.state.agent.pocket[v])
     np.testing.assert_array_equal(ours.grid[v], theirs.state.grid[v])
-    np.testing.assert_array_equal(s["reward"][v], theirs.reward[v])
+    # to a float32 ulp: XLA may turn the division by the constant max_steps into a product with its
+    # reciprocal in one program and not in the other (seen at max_steps 288)
+    np.testing.assert_allclose(s["reward"][v], theirs.reward[v], rtol=1e-6, atol=0)
+    assert np.array_equal(s["reward"][v] > 0, theirs.reward[v] > 0)
     xm_term = theirs.discount == 0
     xm_done = theirs.step_type == 2
     np.testing.assert_array_equal(s["terminated"][v], xm_term[v])
@@ -291,6 +317,25 @@ def test_doorkey_samples_cover_key_and_door_and_goal():
     new_tiles, new_pocket = s["new"].xm.grid[..., 0], s["new"].xm.agent.pocket[:, 0]
     assert np.any((new_pocket == minigrid.KEY) & ~carried)
     assert np.any(np.any(new_tiles == minigrid.DOOR_OPEN, axis=(1, 2)) & ~door_open)
+
+
+@pytest.mark.parametrize("name", HOLD)
+def test_hold_samples_cover_every_stage_and_the_pickup_succeeds(name):
+    """The sampled states and steps of a hold task reach each stage (the ball moved, the key carried,
+    the door opened, the key dropped again) and include successful pickups of the box, with
+    xminigrid's own step agreeing (``test_transitions_agree_with_xminigrids_step``)."""
+    s = sample(name)
+    tile, pocket = s["state"].xm.grid[..., 0], s["state"].xm.agent.pocket[:, 0]
+    opened = np.any(tile == minigrid.DOOR_OPEN, axis=(1, 2))
+    carried = pocket == minigrid.KEY
+    assert (carried & ~opened).sum() >= 5 and (carried & opened).sum() >= 5
+    assert (opened & (pocket == minigrid.EMPTY)).sum() >= 5  # the key dropped after the door opened
+    success = s["terminated"] & (s["reward"] > 0)
+    assert success.sum() >= 3
+    np.testing.assert_array_equal(s["new"].xm.agent.pocket[success, 0], minigrid.SQUARE)
+    if name == "MiniGrid-BlockedUnlockPickUp":
+        ball_held = (pocket == minigrid.BALL).sum()
+        assert ball_held >= 3 and (np.any(tile == minigrid.BALL, axis=(1, 2)) & carried).sum() >= 3
 
 
 def test_memory_wrong_object_terminates_without_success():
@@ -423,6 +468,19 @@ def test_tiles_cover_the_task_and_colour_follows_the_tile(name):
     s = sample(name)
     grids = np.concatenate([s["state"].xm.grid, s["new"].xm.grid])
     assert set(np.unique(grids[..., 0]).tolist()) <= set(params.tiles)
+    if name in HOLD:  # colours vary, but the key always has the door's colour and there is one of each
+        tile, colour = grids[..., 0], grids[..., 1]
+        pocket = np.concatenate([s["state"].xm.agent.pocket, s["new"].xm.agent.pocket])
+        doors = np.isin(tile, (minigrid.DOOR_LOCKED, minigrid.DOOR_CLOSED, minigrid.DOOR_OPEN))
+        assert np.all(doors.sum(axis=(1, 2)) == 1)
+        door_colour = (colour * doors).max(axis=(1, 2))
+        on_floor = tile == minigrid.KEY
+        held = pocket[:, 0] == minigrid.KEY
+        assert np.all(on_floor.sum(axis=(1, 2)) + held == 1)
+        np.testing.assert_array_equal((colour * on_floor).max(axis=(1, 2))[~held], door_colour[~held])
+        np.testing.assert_array_equal(pocket[held, 1], door_colour[held])
+        assert held.any() and (~held).any()
+        return
     for t in np.unique(grids[..., 0]):
         assert len(np.unique(grids[..., 1][grids[..., 0] == t])) == 1, (name, t)
 
@@ -463,6 +521,7 @@ def _brute_force_steps(name: str, start, max_depth: int = 60) -> int:
     raise AssertionError(f"no success within {max_depth} actions")
 
 
+HOLD_DEPTH = 14  # the hold tasks' searched states are at most this many actions from success
 _PER = 10  # states per call of the search, each with all 6 actions (a fixed batch: one compile)
 
 
@@ -484,6 +543,12 @@ def test_optimal_steps_equal_a_brute_force_search(name):
         carried = state.xm.agent.pocket[:, 0] == minigrid.KEY
         opened = np.any(state.xm.grid[..., 0] == minigrid.DOOR_OPEN, axis=(1, 2))
         picks = [int(np.flatnonzero(m)[0]) for m in (~carried, carried & ~opened, opened)]
+    if name in HOLD:  # one state per late stage (the search's cost grows fast with the depth)
+        carried = state.xm.agent.pocket[:, 0] == minigrid.KEY
+        opened = np.any(state.xm.grid[..., 0] == minigrid.DOOR_OPEN, axis=(1, 2))
+        near = s["optimal"] <= HOLD_DEPTH
+        stages = (carried & ~opened, carried & opened, ~carried & opened)
+        picks = [int(np.flatnonzero(m & near)[0]) for m in stages]
     for b in picks:
         one = jax.tree.map(lambda x, b=b: x[b], state)
         one = one.replace(xm=one.xm.replace(step_num=np.int32(0)))

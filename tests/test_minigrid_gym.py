@@ -29,8 +29,14 @@ import envs
 from envs import minigrid as M
 from envs.gym_adapter import GridNavEnv, GridNavVectorEnv, env_id
 
-VIEW = {"MiniGrid-FourRooms": 7, "MiniGrid-DoorKey-8x8": 7, "MiniGrid-Memory-S8": 3, "MiniGrid-Memory-S13": 3}
-COMPARED = ("MiniGrid-FourRooms", "MiniGrid-DoorKey-8x8", "MiniGrid-Memory-S8")
+VIEW = {"MiniGrid-FourRooms": 7, "MiniGrid-DoorKey-8x8": 7, "MiniGrid-Memory-S8": 3, "MiniGrid-Memory-S13": 3,
+        "MiniGrid-UnlockPickUp": 7, "MiniGrid-BlockedUnlockPickUp": 7}  # fmt: skip
+COMPARED = (
+    "MiniGrid-FourRooms",
+    "MiniGrid-DoorKey-8x8",
+    "MiniGrid-Memory-S8",
+    "MiniGrid-BlockedUnlockPickUp",
+)
 # xminigrid colour -> Farama colour name (xminigrid.core.constants.Colors)
 COLOUR = {1: "red", 2: "green", 3: "blue", 4: "purple", 5: "yellow", 6: "grey"}
 
@@ -192,7 +198,7 @@ def test_observation_equals_farama_gen_obs(preset):
             outs = [(o, i, te, tr) for o, _, te, tr, i in (env.step(action) for env in pair)]
         else:
             raise AssertionError(f"{preset}: the oracle did not end the episode of seed {seed}")
-    if preset == "MiniGrid-DoorKey-8x8":
+    if preset in ("MiniGrid-DoorKey-8x8", "MiniGrid-BlockedUnlockPickUp"):
         assert seen["carrying"] > 0 and seen["door_open"] > 0, seen
     if preset != "MiniGrid-Memory-S8":  # Memory's 3x3 view rarely has a wall in front of another cell
         assert seen["occluded_differs"] > 0, seen

@@ -220,7 +220,7 @@ class TrainArgs:
     env: str = "GridNav-Paper-8x8"
     """GridNav-Paper-8x8 | GridNav-PO-8x8 | GridNav-Rooms-13x13, or a MiniGrid task of xminigrid:
     MiniGrid-FourRooms | MiniGrid-DoorKey-8x8 | MiniGrid-Memory-S8 |
-    MiniGrid-Memory-S13 (envs.PRESETS)."""
+    MiniGrid-Memory-S13 | MiniGrid-UnlockPickUp | MiniGrid-BlockedUnlockPickUp (envs.PRESETS)."""
     num_seeds: int = 5
     """Number of seeds, run vmapped (and sharded over --devices)."""
     seed: int = 0
@@ -367,7 +367,7 @@ class ExperimentsArgs:
     env: str = "GridNav-Paper-8x8"
     """GridNav-Paper-8x8 | GridNav-PO-8x8 | GridNav-Rooms-13x13, or a MiniGrid task of xminigrid:
     MiniGrid-FourRooms | MiniGrid-DoorKey-8x8 | MiniGrid-Memory-S8 |
-    MiniGrid-Memory-S13 (envs.PRESETS)."""
+    MiniGrid-Memory-S13 | MiniGrid-UnlockPickUp | MiniGrid-BlockedUnlockPickUp (envs.PRESETS)."""
     num_seeds: int = 10
     """Seeds per row, vmapped."""
     seed: int = 0
