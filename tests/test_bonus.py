@@ -13,19 +13,21 @@ import pytest
 
 import envs
 from shwm_jax.core import bonus, ppo
-from shwm_jax.core.config import BONUS_FORMS, Config, get_preset
+from shwm_jax.core.config import BONUS_FORMS, INTRINSIC_FORMS, Config, get_preset
 
 CFG = get_preset("smoke", num_envs=2, rollout_steps=6, num_minibatches=1).validate()
 
 
 def fake_traj(reward, u_total, terminated, truncated, two_heads: bool, map_gain=None):
-    """A ``ppo.Transition`` with the fields ``ppo.advantages`` reads ([T, E]); values all 0."""
+    """A ``ppo.Transition`` with the fields ``ppo.advantages`` reads ([T, E]); values all 0; U_dyn of
+    each prediction (``u_dyn_next``, the ``"disagreement"`` form's signal) = ``u_total``."""
     value = jnp.zeros(reward.shape + ((2,) if two_heads else ()))
     fields = dict.fromkeys(ppo.Transition._fields)
     gain = jnp.zeros_like(jnp.asarray(reward, jnp.float32)) if map_gain is None else jnp.asarray(map_gain)
     fields.update(
         reward=jnp.asarray(reward, jnp.float32), u_total=jnp.asarray(u_total, jnp.float32),
-        terminated=jnp.asarray(terminated), truncated=jnp.asarray(truncated), value=value, map_gain=gain,
+        u_dyn_next=jnp.asarray(u_total, jnp.float32), terminated=jnp.asarray(terminated),
+        truncated=jnp.asarray(truncated), value=value, map_gain=gain,
     )  # fmt: skip
     return ppo.Transition(**fields), jnp.zeros_like(value)
 
@@ -139,10 +141,12 @@ def test_on_a_chain_eq27_pays_to_avoid_the_goal_and_the_new_forms_prefer_it(form
     away from the goal (1.98 against 1.21); potential shaping and the non-episodic return rank
     reaching the goal first, and so does the map's gain (``"map-gain"``: the reaching policy writes a
     new cell each step, (1 - beta)(1 - u) = 0.35; the avoiding one goes back and forth between two
-    cells, whose gains fall by beta = 0.3 a visit)."""
+    cells, whose gains fall by beta = 0.3 a visit), and the online disagreement (RND's scheme on
+    U_dyn, here = U_total)."""
     t_len, goal_steps, limit, u = 200, 5, 50, 0.5
-    cfg = CFG.replace(bonus=form, eta=0.1, gae_lambda=1.0).validate()
-    two = form == "non-episodic"
+    joint = form == "disagreement"  # it needs the ensemble trained on (Config.validate)
+    cfg = CFG.replace(bonus=form, eta=0.1, gae_lambda=1.0, joint_training=joint).validate()
+    two = form in INTRINSIC_FORMS
     stats = bonus.init_int_stats(1) if two else None
     value = {}
     for policy in ("reach", "avoid"):
@@ -257,8 +261,8 @@ def test_bad_bonus_values_are_refused_naming_them(field, value, needle):
     with pytest.raises(ValueError) as e:
         CFG.replace(**{field: value}).validate()
     assert needle in str(e.value)
-    for form in BONUS_FORMS:
-        CFG.replace(bonus=form).validate()  # the three forms are accepted
+    for form in BONUS_FORMS:  # every form is accepted (the online disagreement with joint training)
+        CFG.replace(bonus=form, joint_training=form == "disagreement").validate()
     assert Config().bonus == "eq27" and Config().int_discount == 0.99
 
 

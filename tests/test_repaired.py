@@ -17,7 +17,14 @@ from tiny_env import learn, tiny_config
 
 import envs
 from shwm_jax.core import algorithm, evaluate, ppo, world_model
-from shwm_jax.core.config import NO_MAP_VARIANTS, PAPER_VARIANTS, REPAIRED_VARIANTS, VARIANTS, get_preset
+from shwm_jax.core.config import (
+    NO_MAP_VARIANTS,
+    PAPER_VARIANTS,
+    REPAIRED_VARIANTS,
+    RND_ETA,
+    VARIANTS,
+    get_preset,
+)
 from shwm_jax.run import experiments
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,16 +41,17 @@ def test_the_variants_switch_the_same_settings_on_every_env(preset):
         base = get_preset(preset, env_id=env_id)
         for v in REPAIRED_VARIANTS:
             cfg = base.for_variant(v).validate()
-            form = "map-gain" if v == "shwm-obs-gain" else "potential"
+            form = {"shwm-obs-gain": "map-gain", "shwm-obs-disagree": "disagreement"}.get(v, "potential")
             assert (cfg.obs_embed_dim, cfg.bonus) == (64, form), (v, env_id)
-            assert cfg.eta == (0.0 if v == "shwm-obs-no-bonus" else 0.1)
+            eta = {"shwm-obs-no-bonus": 0.0, "shwm-obs-disagree": RND_ETA}.get(v, 0.1)
+            assert cfg.eta == eta and cfg.joint_training == (v == "shwm-obs-disagree")
             assert cfg.use_map == (v != "shwm-obs-no-map")
             # everything else is the preset's: the same phase 1-2 (they reuse shwm-nm's world model)
             assert algorithm.pretrain_signature(cfg) == algorithm.pretrain_signature(base)
             left = {
                 k: x
                 for k, x in cfg.to_dict().items()
-                if k not in ("variant", "obs_embed_dim", "bonus", "eta")
+                if k not in ("variant", "obs_embed_dim", "bonus", "eta", "joint_training")
             }
             assert left == {k: x for k, x in base.to_dict().items() if k in left}
     assert set(REPAIRED_VARIANTS) <= set(VARIANTS) and not set(REPAIRED_VARIANTS) & set(PAPER_VARIANTS)

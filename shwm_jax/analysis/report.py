@@ -96,6 +96,7 @@ REPAIRED_ROWS: tuple[tuple[str, str, dict], ...] = (
     ("shwm-obs-no-bonus", "Repaired agent w/o bonus (`shwm-obs-no-bonus`; not in the paper)", {}),
     ("shwm-obs-no-map", "Repaired agent w/o Neural Map (`shwm-obs-no-map`; not in the paper)", {}),
     ("shwm-obs-gain", "Repaired agent, episodic map-gain bonus (`shwm-obs-gain`; not in the paper)", {}),
+    ("shwm-obs-disagree", "Repaired agent, online disagreement (`shwm-obs-disagree`; not in the paper)", {}),
 )  # fmt: skip
 
 # (metric key or None, label, paper value as the paper prints it, definition)

@@ -24,7 +24,7 @@ from flax import struct
 
 import envs
 from shwm_jax.core import baselines, neural_map, uncertainty, world_model
-from shwm_jax.core.config import Config
+from shwm_jax.core.config import INTRINSIC_FORMS, Config
 
 
 class PolicyNet(nn.Module):
@@ -74,7 +74,7 @@ class AgentNets(NamedTuple):
 def two_value_heads(config: Config) -> bool:
     """Whether the agent has the intrinsic value head ``value_int`` beside ``value`` (the
     non-episodic bonus, ``shwm_jax.core.bonus``): its value outputs are then [..., 2] = (V_ext, V_int)."""
-    return config.bonus == "non-episodic"
+    return config.bonus in INTRINSIC_FORMS
 
 
 def make_nets(config: Config) -> AgentNets:

@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from shwm_jax.core.config import Config
+from shwm_jax.core.config import INTRINSIC_FORMS, Config
 
 
 def eq27_rewards(reward: jax.Array, u_total: jax.Array, eta) -> jax.Array:
@@ -83,7 +83,7 @@ def episodic_rewards(reward, u_total, terminated, truncated, config: Config, map
         return map_gain_rewards(reward, map_gain, config.eta)
     if config.bonus == "potential":
         return reward + potential_shaping(u_total, terminated, truncated, config.eta, config.discount)
-    if config.bonus == "non-episodic":
+    if config.bonus in INTRINSIC_FORMS:
         return reward
     return eq27_rewards(reward, u_total, config.eta)
 

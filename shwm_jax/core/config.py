@@ -45,8 +45,10 @@ PAPER_VARIANTS = (
 # Not in the paper (docs/design-choices.md, "The repaired agent"): the heads' observation embedding
 # (obs_embed_dim 64) with the potential-based bonus (eta 0.1), the same without the bonus (eta 0) and
 # without the map; they run only where asked for (``--variant``, ``--variants``).
-# ``shwm-obs-gain``: the same agent with the episodic map-gain bonus (bonus "map-gain", eta 0.1) instead.
-REPAIRED_VARIANTS = ("shwm-obs", "shwm-obs-no-bonus", "shwm-obs-no-map", "shwm-obs-gain")
+# ``shwm-obs-gain``: the same agent with the episodic map-gain bonus (bonus "map-gain", eta 0.1) instead;
+# ``shwm-obs-disagree``: with the online ensemble's disagreement as RND's intrinsic reward (bonus
+# "disagreement", joint_training on, eta RND_ETA).
+REPAIRED_VARIANTS = ("shwm-obs", "shwm-obs-no-bonus", "shwm-obs-no-map", "shwm-obs-gain", "shwm-obs-disagree")
 # Not in the paper (docs/design.md §6): ``ppo-gru`` with random network distillation (Burda et al.
 # 2018, ``shwm_jax.core.rnd``), a baseline with an exploration bonus of its own; it runs only where
 # asked for (``--variant``, ``--variants``), like the repaired agent.
@@ -55,7 +57,10 @@ VARIANTS = PAPER_VARIANTS + REPAIRED_VARIANTS + RND_VARIANTS
 # The variants without the neural map (c = 0, U_map = 0; ``Config.use_map``).
 NO_MAP_VARIANTS = ("no-map", "shwm-obs-no-map")
 # The form of the uncertainty bonus (``Config.bonus``, ``shwm_jax.core.bonus``).
-BONUS_FORMS = ("eq27", "potential", "non-episodic", "map-gain")
+BONUS_FORMS = ("eq27", "potential", "non-episodic", "map-gain", "disagreement")
+# The forms whose bonus is a non-episodic intrinsic return with its own value head (RND's scheme).
+INTRINSIC_FORMS = ("non-episodic", "disagreement")
+JOINT_PARTS = ("all", "ensemble")  # Config.joint_parts
 # Not in the paper (docs/design.md §6): PPO on the observation itself, no world model, map or uncertainty.
 BASELINES = ("ppo-mlp", "ppo-gru") + RND_VARIANTS
 # ``ppo-gru-rnd``'s eta (A_ext + eta * A_int): RND's advantage coefficients, 2 (extrinsic) and 1
@@ -146,6 +151,10 @@ class Config:
     # world-model losses of Eq. 28 (recon + kl_weight*KL + dyn + reward, ``world_model.joint_update``)
     # keep training on the rollout transitions.
     joint_training: bool = static(False)
+    # What the joint steps train (``world_model.joint_update``): "all" (Eq. 28: encoder, decoder, ensemble
+    # and reward head) or "ensemble" (the transition ensemble alone, on the phase-2 encoder's latents:
+    # the online disagreement's fixed feature space, docs/design-choices.md "The bonus's form").
+    joint_parts: str = static("all")
     # Not in the paper: the width of a trainable embedding of the observation (ReLU(Dense(flat obs)),
     # ``agent.ObsEmbed``) that the policy and value heads see beside [z; c; U_total] (Eq. 24), so
     # that PPO can shape a view of the observation while the encoder stays frozen.  0 (default) =
@@ -174,7 +183,10 @@ class Config:
     # for staying alive; "non-episodic" = RND's (Burda et al. 2018) intrinsic return, normalised and
     # learned by a second value head (``value_int``), never cut by the end of an episode;
     # "map-gain" = r + eta * (the drop of the map's U at the cell each step writes), an episodic
-    # information gain, bounded per episode by the map's cell count (not in the paper).
+    # information gain, bounded per episode by the map's cell count (not in the paper);
+    # "disagreement" = RND's scheme ("non-episodic") with U_dyn of the step's prediction alone as the
+    # intrinsic reward, the ensemble trained on in phase 3 (joint_training required), so that the
+    # disagreement falls where the agent has been (Pathak et al. 2019; not in the paper).
     bonus: str = static("eq27")
     int_discount: float = 0.99  # the discount of the non-episodic intrinsic return (RND's gamma_int)
     eps_max: float = 0.3  # Eq. 25
@@ -285,6 +297,10 @@ class Config:
         elif variant in BASELINES:  # plain PPO: no bonus, no epsilon-random actions (docs/design.md §6)
             # (and no extra observation embedding: the baseline's network sees the observation)
             cfg = cfg.replace(eta=0.0, eps_max=0.0, eps_min=0.0, obs_embed_dim=0, bonus="eq27")
+        elif variant == "shwm-obs-disagree":  # the repaired agent with RND's weighting of A_int
+            cfg = cfg.replace(
+                obs_embed_dim=64, bonus="disagreement", eta=RND_ETA, joint_training=True, joint_parts="ensemble"
+            )
         elif variant in REPAIRED_VARIANTS:  # the same settings on every env (docs/design-choices.md)
             eta = 0.0 if variant == "shwm-obs-no-bonus" else 0.1
             form = "map-gain" if variant == "shwm-obs-gain" else "potential"
@@ -388,6 +404,10 @@ class Config:
             v = _num(getattr(self, name))
             if not (v >= 0 and math.isfinite(v)):
                 bad(name, "a finite number >= 0")
+        if self.joint_parts not in JOINT_PARTS:
+            bad("joint_parts", ", ".join(JOINT_PARTS))
+        if self.joint_parts != "all" and not self.joint_training:
+            bad("joint_parts", "'all' without joint_training (no joint steps to restrict)")
         if not isinstance(self.joint_training, bool):
             bad("joint_training", "True or False")
         d = self.obs_embed_dim
@@ -425,6 +445,14 @@ class Config:
             bad("eps_max", f"0 for {self.variant!r} (its actions are pi's own; Config.for_variant)")
         if self.uses_rnd and self.bonus != "non-episodic":
             bad("bonus", f"'non-episodic' for {self.variant!r} (RND's intrinsic return; Config.for_variant)")
+        if self.bonus == "disagreement" and not self.joint_training:
+            bad(
+                "joint_training",
+                "True with bonus='disagreement' (a frozen ensemble's disagreement does not fall where "
+                "the agent has been)",
+            )
+        if self.bonus == "disagreement" and not self.uses_world_model:
+            bad("bonus", f"not 'disagreement' for {self.variant!r}, which has no ensemble")
         if self.bonus == "map-gain" and self.uses_world_model and not self.use_map:
             bad("bonus", f"not 'map-gain' for {self.variant!r}, which has no map to gain from")
         if plain_baseline and self.bonus != "eq27":

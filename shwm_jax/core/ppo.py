@@ -483,6 +483,8 @@ def advantages(traj: Transition, next_values, int_stats, config: Config):
     termination does not bootstrap, a truncation bootstraps).  ``"non-episodic"`` (RND): the GAE of r
     on V_ext, episodic, and that of the normalised intrinsic reward on V_int with ``int_discount``
     and no cut at all; advantage A_ext + eta * A_int, targets [T, E, 2] for both value heads.
+    ``"disagreement"``: the same with U_dyn of each step's prediction (``u_dyn_next``, the current
+    ensemble's, trained on by ``joint_training``) as the intrinsic reward instead of U_total.
     """
     gamma, lam = config.discount, config.gae_lambda
     if not agent.two_value_heads(config):
@@ -496,8 +498,9 @@ def advantages(traj: Transition, next_values, int_stats, config: Config):
         if config.bonus in ("potential", "map-gain"):
             metrics["bonus_shaping"] = (rewards - traj.reward).mean()
         return adv, targets, None, metrics
+    u_int = traj.u_dyn_next if config.bonus == "disagreement" else traj.u_total
     return two_head_advantages(
-        traj.reward, traj.u_total, traj.value, next_values, traj.terminated, traj.truncated, int_stats, config
+        traj.reward, u_int, traj.value, next_values, traj.terminated, traj.truncated, int_stats, config
     )
 
 

@@ -280,6 +280,8 @@ def joint_update(params: WMParams, opt_state, batch: dict, key: jax.Array, confi
     ``batch``: flat arrays with a leading transition axis B: ``obs`` and ``next_obs`` [B, N, N, C]
     (``next_obs`` of an episode-ending step is the pre-reset final observation), ``action`` int [B],
     ``reward`` [B] (the env's r_t, without the bonus) and ``mask`` [B] (float or bool; 1 = valid).
+    ``config.joint_parts = "ensemble"``: only the ensemble's parameters change (the others are kept as
+    they were; their optimizer moments still move, unread).
     Loss and gradient routing are ``wm_loss``'s (``train_step``) with ``member_batch=None``: every
     member regresses sg(z_t) -> sg([d_{t+1}; mu_{t+1}]) on this same batch (z_t a fresh,
     stop-gradiented encoding of ``obs``).  ``key`` draws the samples s of z_{t+1} and z_t.
@@ -293,6 +295,8 @@ def joint_update(params: WMParams, opt_state, batch: dict, key: jax.Array, confi
     clean = {k: rows(batch[k]) for k in ("obs", "next_obs", "action", "reward")}
     clean["mask"] = mask.astype(jnp.float32)
     new_p, new_o, loss, aux = train_step(params, opt_state, clean, None, key, config)
+    if config.joint_parts == "ensemble":  # the encoder, decoder and reward head keep their values
+        new_p = {name: new_p[name] if name == "ensemble" else params[name] for name in params}
     any_valid = jnp.any(mask)
     params, opt_state = jax.tree.map(
         lambda a, o: jnp.where(any_valid, a, o), (new_p, new_o), (params, opt_state)

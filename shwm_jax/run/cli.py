@@ -216,7 +216,8 @@ class TrainArgs:
     """shwm-nm | no-map | no-uncertainty-propagation | no-ensemble | no-bonus | deterministic-latent, or a
     baseline not in the paper: ppo-mlp (PPO on the observation) | ppo-gru (the same with a GRU) |
     ppo-gru-rnd (ppo-gru with RND exploration), or the repaired agent, not in the paper: shwm-obs (obs
-    embedding + potential bonus) | shwm-obs-no-bonus | shwm-obs-no-map | shwm-obs-gain."""
+    embedding + potential bonus) | shwm-obs-no-bonus | shwm-obs-no-map | shwm-obs-gain |
+    shwm-obs-disagree."""
     env: str = "GridNav-Paper-8x8"
     """GridNav-Paper-8x8 | GridNav-PO-8x8 | GridNav-Rooms-13x13, or a MiniGrid task of xminigrid:
     MiniGrid-FourRooms | MiniGrid-DoorKey-8x8 | MiniGrid-Memory-S8 |
