@@ -64,6 +64,10 @@ SETTINGS = {
     "mlp-rooms-lr3e4-ent01": dict(preset="rooms", variant="ppo-mlp", policy_lr=3e-4, ent_coef=0.01),
     "mlp-rooms-h256": dict(preset="rooms", variant="ppo-mlp", baseline_hidden=256),
     "gru-rooms-lr3e4-ent01": dict(preset="rooms", variant="ppo-gru", policy_lr=3e-4, ent_coef=0.01),
+    "rnd-rooms": dict(preset="rooms", variant="ppo-gru-rnd"),  # the RND baseline
+    # the repaired agent with the bonuses that decay with visitation (docs/design-choices.md)
+    "gain-rooms": dict(preset="rooms", variant="shwm-obs-gain"),
+    "disagree-rooms": dict(preset="rooms", variant="shwm-obs-disagree"),
     # SHWM-NM at the rooms preset without Eq. 25's epsilon-random actions in the on-policy data
     "rooms-eps0": dict(preset="rooms", eps_max=0.0, eps_min=0.0),
     # the heads also see a trainable embedding of the observation (Config.obs_embed_dim; not in the paper)
