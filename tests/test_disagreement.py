@@ -41,9 +41,9 @@ def test_online_disagreement_falls_where_the_ensemble_has_been_trained(parts):
     the top half of the grid only.  ``joint_parts="ensemble"`` (the encoder fixed): their U_dyn falls
     well below its start and below that of the bottom half's, never trained on (ratio from about 1
     to below 0.8; benchmarks/disagreement_decay.py measures 0.55-0.68 at 600 steps over 3 seeds).
-    ``"all"`` (Eq. 28, the encoder trains too): U_dyn falls more than tenfold on both sets alike, as
-    the encoder's latents contract (the benchmark's ratio 0.76-1.02), which is why the online
-    disagreement trains the ensemble alone."""
+    ``"all"`` (Eq. 28, the encoder trains too; 300 steps): U_dyn falls more than tenfold on both sets
+    alike, as the encoder's latents contract (the benchmark's ratio 0.76-1.02), which is why the
+    online disagreement trains the ensemble alone."""
     cfg = CFG.replace(joint_training=True, joint_parts=parts).validate()
     batch, row = _transitions(1024, seed=0)
     top, bottom = row <= 3, row >= 5  # the interior is rows 1..6; row 4 is left out as a margin
@@ -61,7 +61,9 @@ def test_online_disagreement_falls_where_the_ensemble_has_been_trained(parts):
             p, o, _ = world_model.joint_update(p, o, train, k, cfg)
             return (p, o), None
 
-        return jax.lax.scan(body, (params, opt), jax.random.split(key, 600))[0]
+        return jax.lax.scan(body, (params, opt), jax.random.split(key, 600 if parts == "ensemble" else 300))[
+            0
+        ]
 
     before = (_mean_u_dyn(params, visited, cfg), _mean_u_dyn(params, never, cfg))
     new, _ = steps(params, opt, jax.random.PRNGKey(2))

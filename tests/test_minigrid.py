@@ -210,7 +210,7 @@ def test_make_rejects_unknown_override():
 
 
 # ------------------------------------------------------------------------ dynamics
-@pytest.mark.parametrize("name", [t for t in TASKS if t != "MiniGrid-UnlockPickUp"])  # Blocked: its superset
+@pytest.mark.parametrize("name", [t for t in TASKS if t not in HOLD])  # the hold tasks step as DoorKey does
 def test_rollout_params_step_the_same_without_the_optimal_steps_search(name):
     """``envs.rollout_params`` (training rollouts) changes nothing ``step`` returns but the new
     episodes' ``episode_optimal_steps`` (-1: not computed), over 60 auto-reset steps of 64 envs."""

@@ -45,13 +45,14 @@ def test_the_variants_switch_the_same_settings_on_every_env(preset):
             assert (cfg.obs_embed_dim, cfg.bonus) == (64, form), (v, env_id)
             eta = {"shwm-obs-no-bonus": 0.0, "shwm-obs-disagree": RND_ETA}.get(v, 0.1)
             assert cfg.eta == eta and cfg.joint_training == (v == "shwm-obs-disagree")
+            assert cfg.joint_parts == ("ensemble" if v == "shwm-obs-disagree" else "all")
             assert cfg.use_map == (v != "shwm-obs-no-map")
             # everything else is the preset's: the same phase 1-2 (they reuse shwm-nm's world model)
             assert algorithm.pretrain_signature(cfg) == algorithm.pretrain_signature(base)
             left = {
                 k: x
                 for k, x in cfg.to_dict().items()
-                if k not in ("variant", "obs_embed_dim", "bonus", "eta", "joint_training")
+                if k not in ("variant", "obs_embed_dim", "bonus", "eta", "joint_training", "joint_parts")
             }
             assert left == {k: x for k, x in base.to_dict().items() if k in left}
     assert set(REPAIRED_VARIANTS) <= set(VARIANTS) and not set(REPAIRED_VARIANTS) & set(PAPER_VARIANTS)
