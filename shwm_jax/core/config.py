@@ -298,9 +298,8 @@ class Config:
             # (and no extra observation embedding: the baseline's network sees the observation)
             cfg = cfg.replace(eta=0.0, eps_max=0.0, eps_min=0.0, obs_embed_dim=0, bonus="eq27")
         elif variant == "shwm-obs-disagree":  # the repaired agent with RND's weighting of A_int
-            cfg = cfg.replace(
-                obs_embed_dim=64, bonus="disagreement", eta=RND_ETA, joint_training=True, joint_parts="ensemble"
-            )
+            fields = dict(bonus="disagreement", eta=RND_ETA, joint_training=True, joint_parts="ensemble")
+            cfg = cfg.replace(obs_embed_dim=64, **fields)
         elif variant in REPAIRED_VARIANTS:  # the same settings on every env (docs/design-choices.md)
             eta = 0.0 if variant == "shwm-obs-no-bonus" else 0.1
             form = "map-gain" if variant == "shwm-obs-gain" else "potential"
