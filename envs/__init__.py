@@ -21,6 +21,9 @@ from envs.grid_nav import NUM_ACTIONS, EnvParams, EnvState, GridNav
 from envs.minigrid import MiniGrid, MiniGridParams, MiniGridState
 from envs.policies import REFERENCE_POLICIES, oracle_policy, random_policy
 
+# the tiles of the tasks with a key and a door (the floor, walls, the key and the door's three states)
+_DOOR_TILES = (minigrid.FLOOR, minigrid.WALL, minigrid.KEY, minigrid.DOOR_LOCKED, minigrid.DOOR_CLOSED,
+               minigrid.DOOR_OPEN)  # fmt: skip
 PRESETS: dict[str, EnvParams | MiniGridParams] = {
     # The paper's environment (§3.3.1): 8x8 with a wall border, full view, no slip.
     "GridNav-Paper-8x8": EnvParams(size=8, max_steps=50, view_radius=None, layout="empty"),
@@ -52,15 +55,13 @@ PRESETS: dict[str, EnvParams | MiniGridParams] = {
     # pick up is a box and the blocker a ball, as in Farama MiniGrid (envs.minigrid._farama_objects).
     "MiniGrid-UnlockPickUp": MiniGridParams(
         task="UnlockPickUp", height=6, width=11, view_size=7, max_steps=288,
-        tiles=(minigrid.FLOOR, minigrid.WALL, minigrid.KEY, minigrid.DOOR_LOCKED, minigrid.DOOR_CLOSED,
-               minigrid.DOOR_OPEN, minigrid.SQUARE),
+        tiles=_DOOR_TILES + (minigrid.SQUARE,),
     ),
     # = xminigrid "MiniGrid-BlockedUnlockPickUp": the same with a ball in front of the door, 16 * 6^2 = 576
     # steps.
     "MiniGrid-BlockedUnlockPickUp": MiniGridParams(
         task="BlockedUnlockPickUp", height=6, width=11, view_size=7, max_steps=576,
-        tiles=(minigrid.FLOOR, minigrid.WALL, minigrid.KEY, minigrid.DOOR_LOCKED, minigrid.DOOR_CLOSED,
-               minigrid.DOOR_OPEN, minigrid.SQUARE, minigrid.BALL),
+        tiles=_DOOR_TILES + (minigrid.SQUARE, minigrid.BALL),
     ),
     # MiniGrid's MemoryS13: xminigrid's Memory class at its defaults (7x13, 3x3 view, 5 * 13^2 = 845
     # steps); xminigrid registers MemoryS8/16/32/64/128 but not S13.

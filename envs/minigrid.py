@@ -429,6 +429,12 @@ class _Tables(struct.PyTreeNode):
     target: jax.Array | None = None  # bool[H, W]: the object to pick up (success)
 
 
+def _beside(doors: jax.Array) -> jax.Array:
+    """bool[H, W]: the cells left and right of a ``doors`` cell (the only ways through a door in the
+    vertical wall of the hold tasks)."""
+    return _ahead(doors, 1, False) | _ahead(doors, 3, False)
+
+
 def _turned(v: jax.Array) -> jax.Array:
     """int32[H, W, 4]: the cost-to-go ``v`` from a pose after first turning away from the cell ahead
     (left or right: 1 action, around: 2), the value of a pose just after a drop there: the dropped
@@ -451,7 +457,7 @@ def _hold_tables(state: MiniGridState, params: MiniGridParams) -> _Tables:
     walk = jnp.isin(tile, jnp.asarray(WALKABLE))
     locked, closed = tile == DOOR_LOCKED, tile == DOOR_CLOSED
     doors = locked | closed | (tile == DOOR_OPEN)
-    beside = _ahead(doors, 1, False) | _ahead(doors, 3, False)  # the cells left and right of a door
+    beside = _beside(doors)
     goal = state.xm.goal_encoding
     target = (tile == goal[1]) & (grid[..., 1] == goal[2])
     movable = jnp.isin(tile, jnp.asarray(PICKABLE)) & ~target
@@ -569,7 +575,7 @@ def _farama_objects(xm, params: MiniGridParams, key: jax.Array):
     tile = jnp.where(entity & (cols > w // 2), SQUARE, jnp.where(entity, BALL, tile))
     grid = grid.at[..., 0].set(tile.astype(grid.dtype))
     doors = tile == DOOR_LOCKED
-    beside = _ahead(doors, 1, False) | _ahead(doors, 3, False)
+    beside = _beside(doors)
     free = (tile == FLOOR) & (cols < w // 2) & ~beside & ~_cell(xm.agent.position, h, w)
     cell = jax.random.categorical(key, jnp.where(free, 0.0, -jnp.inf).reshape(-1))
     door_colour = jnp.max(jnp.where(doors, grid[..., 1], 0))
