@@ -564,9 +564,10 @@ def test_oracle_follows_optimal_steps():
 
 
 # ------------------------------------------------------------------------ end to end
-@pytest.mark.parametrize("name", ["MiniGrid-DoorKey-8x8", "MiniGrid-FourRooms", "MiniGrid-Memory-S13"])
-def test_train_smoke_runs_end_to_end_on_each_task(tmp_path, name):
-    """Every MiniGrid task of the tables runs from ``train.py --env``."""
+@pytest.mark.parametrize("name", ["MiniGrid-DoorKey-8x8", "MiniGrid-Memory-S13"])
+def test_train_smoke_runs_end_to_end_on_a_door_task_and_a_memory_task(tmp_path, name):
+    """A MiniGrid task with a door and one with Memory's cue run from ``train.py --env`` (FourRooms differs
+    from them only in its grid, which the step tests cover)."""
     out = tmp_path / "run"
     env = {**os.environ, "SHWM_CODE_VERSION": "tests"}
     args = ["--preset", "smoke", "--env", name, "--num-seeds", "1", "--eval-episodes", "8"]
