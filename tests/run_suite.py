@@ -22,9 +22,8 @@ FAILED = re.compile(r"^(?:FAILED|ERROR) (\S+)", re.MULTILINE)
 
 def crashed_only(output: str) -> list[str]:
     """The node ids of the crashed tests, if every failure in ``output`` is one; else ``[]``."""
-    crashed = sorted(set(CRASHED.findall(output)))
-    failed = set(FAILED.findall(output))
-    return crashed if crashed and failed <= set(crashed) else []
+    crashed = set(CRASHED.findall(output))
+    return sorted(crashed) if crashed and set(FAILED.findall(output)) <= crashed else []
 
 
 def main(argv: list[str]) -> int:
