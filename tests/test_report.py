@@ -428,6 +428,7 @@ def test_runs_without_the_sampled_evaluation_still_render(tmp_path):
         "gridnav-paper-8x8-5k",
         "gridnav-rooms-13x13-3.84m",
         "minigrid-memory-s8-1.28m-grid-frame",
+        "minigrid-memory-s8-1.28m",
     ],
 )
 def test_committed_results_render_with_their_numbers(tmp_path, name):
