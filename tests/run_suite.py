@@ -3,8 +3,8 @@ only where every failure was a test whose worker process died (a native crash, n
 assertion), those tests once more in one fresh process (docs/testing.md, "Crashed workers").
 
 XLA:CPU now and then crashes a long-lived pytest worker that has compiled hundreds of programs
-(aborts and segfaults inside compilation and the persistent cache's (de)serialisation, each time in
-a different test, none reproducible alone).  A test that fails on its own assertions is never run
+(aborts and segfaults inside compilation and the persistent cache's (de)serialisation, in tests
+that pass when run alone).  A test that fails on its own assertions is never run
 again: any such failure ends the run with pytest's exit code.
 
     python tests/run_suite.py [pytest arguments]
